@@ -1,0 +1,160 @@
+"""The known geometry of a cable, and the pytrees that the pipeline hands on.
+
+Every other module speaks these types. Shapes follow one convention throughout:
+
+- ``B``: frames in a batch (a leading axis; a single frame may omit it at the public edge),
+- ``M``: detection rows per frame (padded with NaN rows where nothing was seen),
+- ``N``: markers on the cable (slots ``0 .. N-1``, slot 0 at the anchored end),
+- ``S``: samples of the reconstructed centerline.
+
+Positions are in metres, angles in radians.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "DLOSpec",
+    "FrameStatus",
+    "Labeling",
+    "Estimate",
+    "status_summary",
+]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DLOSpec:
+    """What is known about the cable before any frame is seen.
+
+    Attributes:
+        n_markers: N, the number of markers on the cable (static: it fixes shapes).
+        spacing: arc length between neighbouring markers, metres; a scalar (the paper's
+            even spacing) or an array of shape (N-1,) with one arc length per gap. A pytree
+            leaf, so it can be traced and differentiated.
+
+    Markers sit at arc lengths ``s_k = sum(spacing[:k])``: slot 0 at arc length 0.
+
+    Example:
+        >>> spec = DLOSpec(n_markers=16, spacing=1.0 / 15)
+        >>> float(spec.length)
+        1.0
+    """
+
+    n_markers: int = dataclasses.field(metadata=dict(static=True))
+    spacing: jax.Array | float
+
+    def __post_init__(self):
+        # Validation runs only on concrete Python/numpy values: under jit the spacing
+        # is a tracer and was checked when the spec was first built.
+        if not isinstance(self.n_markers, (int, np.integer)) or isinstance(self.n_markers, bool):
+            raise ValueError(f"n_markers must be an integer, got {self.n_markers!r}")
+        if self.n_markers < 2:
+            raise ValueError(f"n_markers must be at least 2, got {self.n_markers}")
+        if isinstance(self.spacing, (int, float, np.ndarray, np.number, list, tuple)):
+            s = np.asarray(self.spacing, dtype=float)
+            if s.ndim not in (0, 1) or (s.ndim == 1 and s.shape[0] != self.n_markers - 1):
+                raise ValueError(
+                    f"spacing must be a scalar or have shape ({self.n_markers - 1},), "
+                    f"got shape {s.shape}"
+                )
+            if not np.all(np.isfinite(s)) or np.any(s <= 0):
+                raise ValueError(f"spacing must be positive and finite, got {self.spacing!r}")
+
+    @property
+    def gaps(self) -> jax.Array:
+        """Arc length of each gap, shape (N-1,), metres."""
+        return jnp.broadcast_to(jnp.asarray(self.spacing, dtype=float), (self.n_markers - 1,))
+
+    @property
+    def arclengths(self) -> jax.Array:
+        """Arc length s_k of each slot from slot 0, shape (N,), metres."""
+        return jnp.concatenate([jnp.zeros((1,), self.gaps.dtype), jnp.cumsum(self.gaps)])
+
+    @property
+    def length(self) -> jax.Array:
+        """Arc length from slot 0 to slot N-1, metres."""
+        return jnp.sum(self.gaps)
+
+    @property
+    def mean_spacing(self) -> jax.Array:
+        """The mean gap, metres: the scale that dimensionless parameters are relative to."""
+        return self.length / (self.n_markers - 1)
+
+
+class FrameStatus:
+    """Per-frame result codes: 0 is a good frame, anything else says why it is not.
+
+    Jitted code never raises on bad values; it returns one of these per frame, and
+    ``ok = status == OK``.
+    """
+
+    OK = 0
+    NON_FINITE = 1  # a detection had an inf, or a value that is not a number in one coordinate
+    TOO_FEW = 2  # fewer than two usable detections
+    NO_CHAIN = 3  # no chain explains the detections well enough
+
+    NAMES = {
+        OK: "ok",
+        NON_FINITE: "non-finite coordinates",
+        TOO_FEW: "too few detections",
+        NO_CHAIN: "no plausible chain",
+    }
+
+
+def status_summary(status) -> dict[str, int]:
+    """Counts of frames by reason, e.g. ``{"ok": 998, "too few detections": 2}``.
+
+    Args:
+        status: int array of shape (B,) of ``FrameStatus`` codes.
+    """
+    status = np.asarray(status).reshape(-1)
+    codes, counts = np.unique(status, return_counts=True)
+    return {FrameStatus.NAMES.get(int(c), f"code {int(c)}"): int(n) for c, n in zip(codes, counts)}
+
+
+class Labeling(NamedTuple):
+    """Result of :func:`dlojax.label` (a pytree; batched with a leading B axis).
+
+    Attributes:
+        order: int32 (B, N): row index of the detection at each slot, -1 where hidden.
+        labels: int32 (B, M): slot of each detection row, -1 for outliers and empty rows.
+        score: float (B,): log-likelihood of the chosen chain (higher is better).
+        ok: bool (B,): the frame was labelled.
+        status: int32 (B,): a ``FrameStatus`` code, ``OK`` exactly where ``ok``.
+    """
+
+    order: jax.Array
+    labels: jax.Array
+    score: jax.Array
+    ok: jax.Array
+    status: jax.Array
+
+
+class Estimate(NamedTuple):
+    """Result of :func:`dlojax.estimate` (a pytree; batched with a leading B axis).
+
+    Attributes:
+        order: int32 (B, N), as in :class:`Labeling`.
+        labels: int32 (B, M), as in :class:`Labeling`.
+        markers: float (B, N, 3), metres: every marker, hidden ones filled in.
+        curve: float (B, S, 3), metres: the centerline from slot 0 to slot N-1 at S points
+            evenly spaced in arc length.
+        score: float (B,), as in :class:`Labeling`.
+        ok: bool (B,), as in :class:`Labeling`.
+        status: int32 (B,), as in :class:`Labeling`.
+    """
+
+    order: jax.Array
+    labels: jax.Array
+    markers: jax.Array
+    curve: jax.Array
+    score: jax.Array
+    ok: jax.Array
+    status: jax.Array
