@@ -288,16 +288,31 @@ def _dot3(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _bend(x, w, lam, alpha, color):
-    """One colour of the curvature constraints x[i-1] - 2x[i] + x[i+1] = 0, i = 1..P-2.
+def _bending_inverse(w, alpha):
+    """(J W J^T + alpha I)^-1 for the curvature constraints, (P-2, P-2).
 
-    x (3, P, E); w (P, 1) inverse masses; lam (3, P-2, E) accumulated multipliers.
+    The constraints C_i = x[i-1] - 2 x[i] + x[i+1] are linear with a constant Jacobian
+    (the second difference, the same for each coordinate), so this matrix is fixed for a
+    whole run: one inverse, then every projection is one matrix product. A local
+    (Gauss-Seidel) sweep would spread a correction by a node or two per sweep and leave a
+    clamped 128-segment cable with almost no bending stiffness at its long wavelengths.
+    """
+    p = w.shape[0]
+    d = jnp.zeros((p - 2, p), w.dtype)
+    i = jnp.arange(p - 2)
+    d = d.at[i, i].set(1.0).at[i, i + 1].set(-2.0).at[i, i + 2].set(1.0)
+    a = (d * w[:, 0]) @ d.T + alpha * jnp.eye(p - 2, dtype=w.dtype)
+    return jnp.linalg.inv(a)
+
+
+def _bend(x, w, lam, alpha, a_inv):
+    """All curvature constraints at once (exact: they are linear).
+
+    x (3, P, E); w (P, 1) inverse masses; lam (3, P-2, E) accumulated multipliers;
+    a_inv from :func:`_bending_inverse`.
     """
     c = x[:, :-2] - 2.0 * x[:, 1:-1] + x[:, 2:]
-    denom = w[:-2] + 4.0 * w[1:-1] + w[2:] + alpha  # (P-2, 1)
-    mask = (jnp.arange(1, x.shape[1] - 1) % 3 == color)[:, None] & (denom > 0)
-    scale = jnp.where(mask, 1.0 / jnp.where(denom > 0, denom, 1.0), 0.0)
-    dlam = -(c + alpha * lam) * scale
+    dlam = jnp.einsum("ij,cje->cie", a_inv, -c - alpha * lam)
     dx = w * (_shift(dlam, 0, 2) - 2.0 * _shift(dlam, 1, 1) + _shift(dlam, 2, 0))
     return x + dx, lam + dlam
 
@@ -379,6 +394,7 @@ def _run(phys, x0, v0, base, imp, dt, *, n_frames, substeps, iterations, has_tab
     m_free = jnp.where(free, m_node, 0.0)[:, None]
     alpha_s = seg / phys["stretch_stiffness"] / h**2
     alpha_b = seg**3 / phys["bending_stiffness"] / h**2
+    a_inv = _bending_inverse(w, alpha_b)
     decay = jnp.exp(-phys["damping"] * h)
     g = phys["gravity"][:, None, None] * free[None, :, None]
     floor = phys["table_height"] + phys["radius"]
@@ -399,8 +415,7 @@ def _run(phys, x0, v0, base, imp, dt, *, n_frames, substeps, iterations, has_tab
         lam_b = jnp.zeros((3, n_nodes - 2, n_ep), x.dtype)
         lam_s = jnp.zeros((n_nodes - 1, n_ep), x.dtype)
         for _ in range(iterations):
-            for color in range(3):
-                xp, lam_b = _bend(xp, w, lam_b, alpha_b, color)
+            xp, lam_b = _bend(xp, w, lam_b, alpha_b, a_inv)
             xp, lam_s = _stretch(xp, w, lam_s, alpha_s, seg)
         if has_table:
             xp = _table(xp, x, floor, phys["friction"])
