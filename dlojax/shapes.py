@@ -81,6 +81,7 @@ def _mid_s(length, n_points):
     return length[..., None] * u
 
 
+@partial(jax.jit, static_argnames=("n", "n_points"))
 def line(n=1, length=1.0, n_points=257):
     """Straight cables along +x from the origin, (n, P, 3)."""
     _check_points(n_points)
@@ -88,6 +89,7 @@ def line(n=1, length=1.0, n_points=257):
     return integrate_tangents(t, jnp.full((n,), length, float))
 
 
+@partial(jax.jit, static_argnames=("n_points",))
 def arc(curvature, length=1.0, n_points=257):
     """Planar circular arcs in the xy plane, starting at the origin along +x, turning to +y.
 
@@ -105,6 +107,7 @@ def arc(curvature, length=1.0, n_points=257):
     return integrate_tangents(t, length)
 
 
+@partial(jax.jit, static_argnames=("n_points",))
 def helix(radius, pitch, length=1.0, n_points=257):
     """Circular helices about the z axis, starting at the origin.
 
@@ -145,12 +148,14 @@ def _quat_to_matrix(q):
     ], -2)
 
 
+@partial(jax.jit, static_argnames=("batch",))
 def random_rotation(key, batch):
     """Uniformly distributed rotation matrices (batch, 3, 3) (normalised Gaussian quaternions)."""
     _check_batch(batch)
     return _quat_to_matrix(jax.random.normal(key, (batch, 4)))
 
 
+@partial(jax.jit, static_argnames=("batch",))
 def random_rigid(key, batch, translation=0.5):
     """Random rigid motions: uniform rotations and translations uniform in a cube.
 
@@ -166,6 +171,7 @@ def random_rigid(key, batch, translation=0.5):
     return R, t
 
 
+@jax.jit
 def apply_rigid(R, t, x):
     """``R x + t`` on points x (B, ..., 3) with R (B, 3, 3), t (B, 3)."""
     x = jnp.asarray(x)
@@ -398,6 +404,7 @@ def loops(key, batch, spacing, gap=(0.2, 0.6), diameter=CABLE_DIAMETER, length=1
 # Markers and measures on polylines
 
 
+@jax.jit
 def arclength(curve):
     """Cumulative arc length of polylines (B, P, 3) -> (B, P), starting at 0."""
     seg = safe_norm(jnp.diff(curve, axis=-2))
@@ -421,14 +428,18 @@ def markers_on(curve, arclengths):
         raise ValueError(f"curve must have shape (B, P, 3), got {curve.shape}")
     s = jnp.broadcast_to(jnp.asarray(arclengths, curve.dtype),
                          curve.shape[:1] + jnp.shape(arclengths)[-1:])
-    cum = arclength(curve)
+    return _markers_on(curve, s)
 
+
+@jax.jit
+def _markers_on(curve, s):
     def one(c, cs, q):
         return jnp.stack([jnp.interp(q, cs, c[:, d]) for d in range(3)], -1)
 
-    return jax.vmap(one)(curve, cum, s)
+    return jax.vmap(one)(curve, arclength(curve), s)
 
 
+@jax.jit
 def nonlocal_min_distance(curve, min_separation):
     """Closest approach between parts of each curve at least ``min_separation`` apart in
     arc length: (B, P, 3) -> (B,), metres (inf when no such pair exists)."""

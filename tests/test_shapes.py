@@ -48,7 +48,7 @@ def test_every_family_has_exact_evenly_spaced_length(families, name):
 
 
 def test_other_point_counts_and_lengths():
-    c = shapes.smooth(KEY, 3, length=2.5, n_points=33)
+    c = shapes.helix(jnp.array([0.1, 0.2, 0.3]), 0.05, length=2.5, n_points=33)
     assert c.shape == (3, 33, 3)
     np.testing.assert_allclose(_lengths(c).sum(-1), 2.5, rtol=1e-4)
 
@@ -77,22 +77,23 @@ def test_helix_curvature_radius_and_rise():
 
 
 def test_smooth_is_smooth_and_bend_bounded():
-    c = shapes.smooth(KEY, 8, bend=(2.0, 8.0))
+    c = shapes.smooth(KEY, 6, bend=(2.0, 8.0), length=0.7)
     kd = _discrete_curvature(c)
     assert kd.max() < 8.0 * 1.01
     assert kd.max(-1).min() > 2.0 * 0.99
     # seeded: same key same curves, another key others
-    np.testing.assert_array_equal(c, shapes.smooth(KEY, 8, bend=(2.0, 8.0)))
-    assert not np.allclose(c, shapes.smooth(jax.random.PRNGKey(4), 8, bend=(2.0, 8.0)))
+    np.testing.assert_array_equal(c, shapes.smooth(KEY, 6, bend=(2.0, 8.0), length=0.7))
+    other = shapes.smooth(jax.random.PRNGKey(4), 6, bend=(2.0, 8.0), length=0.7)
+    assert not np.allclose(c, other)
     # 3D, not planar: the torsion leaves the plane
     sv = np.linalg.svd(np.asarray(c) - np.asarray(c).mean(1, keepdims=True),
                        compute_uv=False)
     assert (sv[:, 2] > 1e-3).any()
 
 
-def test_hanging_goes_down_from_a_fixed_end():
-    c = np.asarray(shapes.hanging(KEY, 16, base_box=0.2, base_height=1.0))
-    assert (np.abs(c[:, 0, :2]) <= 0.2).all() and (np.abs(c[:, 0, 2] - 1.0) <= 0.2).all()
+def test_hanging_goes_down_from_a_fixed_end(families):
+    c = np.asarray(families["hanging"])  # defaults: base in a 0.3 box around z = 1
+    assert (np.abs(c[:, 0, :2]) <= 0.3).all() and (np.abs(c[:, 0, 2] - 1.0) <= 0.3).all()
     # gravity: the end of a limp clamped cable, or the bottom of a catenary, is below
     assert (c[:, :, 2].min(1) < c[:, 0, 2] - 0.05).all()
 
@@ -129,13 +130,13 @@ def test_markers_on_line_and_arc():
         shapes.markers_on(jnp.zeros((4, 3)), s)
 
 
-def test_random_rigid_is_rigid():
-    R, t = shapes.random_rigid(KEY, 5)
+def test_random_rigid_is_rigid(families):
+    R, t = shapes.random_rigid(KEY, 6)
     R = np.asarray(R)
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape),
                                atol=1e-5)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
-    c = shapes.smooth(KEY, 5)
+    c = families["smooth"]
     moved = shapes.apply_rigid(R, t, c)
     np.testing.assert_allclose(_lengths(moved), _lengths(c), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(moved)[:, 0], np.asarray(t), atol=1e-6)
