@@ -7,6 +7,7 @@ in metres unless a name says otherwise (``length_error`` is in percent).
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -116,10 +117,16 @@ def match_score(pred_markers, true_markers, observed=None, tol=2e-3):
     if p.shape != t.shape or p.ndim != 3:
         raise ValueError(f"markers must both be (B, N, 3), got {p.shape} and {t.shape}")
     obs = jnp.ones(p.shape[:2], bool) if observed is None else jnp.asarray(observed, bool)
+    return _match(p, t, obs, tol)
+
+
+@jax.jit
+def _match(p, t, obs, tol):
     hit = jnp.linalg.norm(p - t, axis=-1) <= tol  # NaN compares False
     return _ratio(jnp.sum(hit & obs, -1), jnp.sum(obs, -1))
 
 
+@jax.jit
 def curve_length(curve):
     """Polyline arc length of curves (B, S, 3) -> (B,), metres."""
     return jnp.sum(safe_norm(jnp.diff(jnp.asarray(curve), axis=-2)), axis=-1)
@@ -141,6 +148,7 @@ def length_error(curve, true_length, signed=False):
     return e if signed else jnp.abs(e)
 
 
+@partial(jax.jit, static_argnames=("n",))
 def resample(curve, n):
     """Resample polylines (B, S, 3) at n points evenly spaced in their own arc length."""
     curve = jnp.asarray(curve)
@@ -174,6 +182,11 @@ def cross_section_error(curve, true_curve, n_samples=None) -> CrossSection:
         raise ValueError(f"curves must be (B, S, 3) and (B, P, 3), got {curve.shape} "
                          f"and {true_curve.shape}")
     n = n_samples or max(curve.shape[1], true_curve.shape[1])
+    return _cross_section(curve, true_curve, n)
+
+
+@partial(jax.jit, static_argnames=("n",))
+def _cross_section(curve, true_curve, n):
     d = jnp.linalg.norm(resample(curve, n) - resample(true_curve, n), axis=-1)
     return CrossSection(jnp.mean(d, -1), jnp.max(d, -1))
 
@@ -183,6 +196,7 @@ def coverage(ok):
     return jnp.mean(jnp.asarray(ok, jnp.float32))
 
 
+@jax.jit
 def curve_coverage(curve, true_curve, tol=5e-3):
     """Fraction of the true centerline within ``tol`` (metres) of the estimated one.
 

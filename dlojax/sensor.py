@@ -31,7 +31,7 @@ __all__ = ["TrackerModel", "Observation", "observe", "n_rows_of"]
 
 
 class TrackerModel(NamedTuple):
-    """The tracker's imperfections (hashable: it is a static argument of :func:`observe`).
+    """The tracker's imperfections, as plain Python values (validated by :func:`observe`).
 
     Attributes:
         noise_std: Gaussian noise per coordinate, metres (Polaris-class: 0.25 mm).
@@ -122,8 +122,6 @@ def _validate(model, n):
 
 def _hidden_bursts(key, n, h, burst):
     """Stationary two-state Markov chain along the slots: True where hidden, (N,)."""
-    if h <= 0:
-        return jnp.zeros((n,), bool)
     stay = 1.0 - 1.0 / burst
     start = h / (burst * (1.0 - h))
     u = jax.random.uniform(key, (n,))
@@ -145,36 +143,36 @@ def _points_on_cable(key, path, count):
     return jnp.stack([jnp.interp(s, cum, path[:, d]) for d in range(3)], -1)
 
 
-def _observe_frame(key, markers, path, model: TrackerModel, m_rows: int):
+def _observe_frame(key, markers, path, p, n_ghosts: int, m_rows: int):
+    """One frame. ``p`` holds the model's values as arrays (traced: a new noise level or
+    fraction does not recompile); only the ghost count and the row count fix shapes."""
     n = markers.shape[0]
-    g = model.n_ghosts
+    g = n_ghosts
     kn, kh, km, kgc, kgp, kgb, kgr, ks1, ks2 = jax.random.split(key, 9)
 
-    noisy = markers + model.noise_std * jax.random.normal(kn, markers.shape, markers.dtype)
-    seen = ~_hidden_bursts(kh, n, model.hide_fraction, model.burst_length)
+    noisy = markers + p["noise_std"] * jax.random.normal(kn, markers.shape, markers.dtype)
+    seen = ~_hidden_bursts(kh, n, p["hide_fraction"], p["burst_length"])
 
     # Line-of-sight merge: the visible pair whose camera rays are closest in angle.
-    if model.merge_fraction > 0:
-        rays = safe_normalize(noisy - jnp.asarray(model.camera, noisy.dtype))
-        cos = jnp.clip(rays @ rays.T, -1.0, 1.0)
-        pair_ok = seen[:, None] & seen[None, :] & ~jnp.eye(n, dtype=bool)
-        flat = jnp.argmax(jnp.where(pair_ok, cos, -jnp.inf))
-        i, j = flat // n, flat % n
-        close = cos[i, j] >= jnp.cos(model.merge_max_angle)
-        do = (jax.random.uniform(km) < model.merge_fraction) & pair_ok[i, j] & close
-        merged_pt = 0.5 * (noisy[i] + noisy[j])
-        gone = (jnp.arange(n) == i) | (jnp.arange(n) == j)
-        seen = seen & ~(do & gone)
-    else:
-        do = jnp.zeros((), bool)
-        merged_pt = jnp.zeros((3,), noisy.dtype)
+    # The chord between unit rays, 2 sin(angle / 2), keeps precision at small angles
+    # where a cosine near 1 would not.
+    rays = safe_normalize(noisy - p["camera"])
+    chord2 = jnp.sum((rays[:, None] - rays[None]) ** 2, -1)
+    pair_ok = seen[:, None] & seen[None, :] & ~jnp.eye(n, dtype=bool)
+    flat = jnp.argmin(jnp.where(pair_ok, chord2, jnp.inf))
+    i, j = flat // n, flat % n
+    close = chord2[i, j] <= (2.0 * jnp.sin(0.5 * jnp.minimum(p["merge_max_angle"], jnp.pi))) ** 2
+    do = (jax.random.uniform(km) < p["merge_fraction"]) & pair_ok[i, j] & close
+    merged_pt = 0.5 * (noisy[i] + noisy[j])
+    gone = (jnp.arange(n) == i) | (jnp.arange(n) == j)
+    seen = seen & ~(do & gone)
 
     # Ghosts near the cable.
     if g > 0:
-        count = g if model.exact_ghosts else jax.random.randint(kgc, (), 0, g + 1)
+        count = jnp.where(p["exact_ghosts"], g, jax.random.randint(kgc, (), 0, g + 1))
         centre = _points_on_cable(kgp, path, g)
         direction = safe_normalize(jax.random.normal(kgb, (g, 3), noisy.dtype))
-        radius = model.ghost_radius * jax.random.uniform(kgr, (g, 1)) ** (1.0 / 3.0)
+        radius = p["ghost_radius"] * jax.random.uniform(kgr, (g, 1)) ** (1.0 / 3.0)
         ghosts = centre + radius * direction
         ghost_ok = jnp.arange(g) < count
     else:
@@ -191,11 +189,10 @@ def _observe_frame(key, markers, path, model: TrackerModel, m_rows: int):
         cand_ok = jnp.concatenate([cand_ok, jnp.zeros((pad,), bool)])
         cand_lab = jnp.concatenate([cand_lab, -jnp.ones((pad,), int)])
     # Valid candidates first in random order; at most M of them exist, so keeping M rows
-    # drops only empty ones.
+    # drops only empty ones. Unless pad_last, the M rows are then shuffled once more.
     key1 = jnp.where(cand_ok, jax.random.uniform(ks1, cand_ok.shape), 2.0)
     keep = jnp.argsort(key1)[:m_rows]
-    if not model.pad_last:
-        keep = keep[jax.random.permutation(ks2, m_rows)]
+    keep = jnp.where(p["pad_last"], keep, keep[jax.random.permutation(ks2, m_rows)])
     ok = cand_ok[keep]
     points = jnp.where(ok[:, None], cand[keep], jnp.nan)
     labels = jnp.where(ok, cand_lab[keep], -1).astype(jnp.int32)
@@ -205,13 +202,21 @@ def _observe_frame(key, markers, path, model: TrackerModel, m_rows: int):
     return Observation(points, labels, order, order >= 0)
 
 
-@partial(jax.jit, static_argnames=("model",))
-def _observe(key, markers, curve, model):
-    b, n = markers.shape[:2]
-    m_rows = n_rows_of(model, n)
-    path = markers if curve is None else curve
-    keys = jax.random.split(key, b)
-    return jax.vmap(lambda k, x, p: _observe_frame(k, x, p, model, m_rows))(keys, markers, path)
+@partial(jax.jit, static_argnames=("n_ghosts", "m_rows"))
+def _observe(key, markers, path, p, n_ghosts, m_rows):
+    keys = jax.random.split(key, markers.shape[0])
+    return jax.vmap(lambda k, x, c: _observe_frame(k, x, c, p, n_ghosts, m_rows))(
+        keys, markers, path)
+
+
+def _values(model: TrackerModel, dtype):
+    f = {name: jnp.asarray(getattr(model, name), dtype) for name in (
+        "noise_std", "hide_fraction", "burst_length", "ghost_radius", "merge_fraction",
+        "merge_max_angle")}
+    f["camera"] = jnp.asarray(model.camera, dtype)
+    f["exact_ghosts"] = jnp.asarray(bool(model.exact_ghosts))
+    f["pad_last"] = jnp.asarray(bool(model.pad_last))
+    return f
 
 
 def observe(key, markers, model: TrackerModel = TrackerModel(), curve=None) -> Observation:
@@ -220,7 +225,8 @@ def observe(key, markers, model: TrackerModel = TrackerModel(), curve=None) -> O
     Args:
         key: a ``jax.random`` key (one per call; frames get independent sub-keys).
         markers: float (B, N, 3) true marker positions, metres, slot order.
-        model: a :class:`TrackerModel` (static: a new model recompiles).
+        model: a :class:`TrackerModel`; its values are passed as arrays, so a new noise
+            level or fraction does not recompile (``n_ghosts`` and ``n_rows`` do).
         curve: optional float (B, P, 3) true centerline that ghosts are placed around;
             default the polyline through the true markers.
 
@@ -243,4 +249,6 @@ def observe(key, markers, model: TrackerModel = TrackerModel(), curve=None) -> O
         if curve.ndim != 3 or curve.shape[0] != markers.shape[0] or curve.shape[-1] != 3:
             raise ValueError(f"curve must have shape (B, P, 3), got {curve.shape}")
     _validate(model, markers.shape[1])
-    return _observe(key, markers, curve, model)
+    path = markers if curve is None else curve
+    return _observe(key, markers, path, _values(model, markers.dtype), model.n_ghosts,
+                    n_rows_of(model, markers.shape[1]))

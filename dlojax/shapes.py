@@ -341,7 +341,7 @@ def _serpentine_heading(s, leg, g, lead):
 
 
 @partial(jax.jit, static_argnames=("batch", "n_points"))
-def loops(key, batch, spacing, gap=(0.2, 0.6), diameter=CABLE_DIAMETER, length=1.0,
+def loops(key, batch, spacing=1.0 / 15, gap=(0.2, 0.6), diameter=CABLE_DIAMETER, length=1.0,
           n_points=257, spiral=0.5, table_height=0.0, z_noise=2e-4, extent=0.3):
     """Cables lying on a table (z ~ ``table_height``) in spirals and serpentines.
 
@@ -355,7 +355,8 @@ def loops(key, batch, spacing, gap=(0.2, 0.6), diameter=CABLE_DIAMETER, length=1
     :func:`nonlocal_min_distance`.
 
     Args:
-        spacing: the marker spacing that ``gap`` is relative to, metres.
+        spacing: the marker spacing that ``gap`` is relative to, metres (default: 16
+            markers on 1 m).
         gap: range of the side-by-side distance, fraction of ``spacing``.
         diameter: cable diameter, metres.
         spiral: probability of a spiral (else a serpentine).

@@ -99,38 +99,42 @@ def _dist_to_polyline(p, poly):
 def test_ghosts_lie_within_radius_of_the_cable(cable16):
     c, x = cable16
     radius = 0.02
-    obs = _np(observe(KEY, x, TrackerModel(n_ghosts=4, ghost_radius=radius), curve=c))
+    model = EVERYTHING._replace(hide_fraction=0.0, merge_fraction=0.0, exact_ghosts=False,
+                                ghost_radius=radius)
+    obs = _np(observe(KEY, x, model, curve=c))
     _check_conventions(obs, 16)
     ghost = (obs.labels == -1) & np.isfinite(obs.points[..., 0])
     counts = ghost.sum(1)
-    assert set(counts) == {0, 1, 2, 3, 4}  # uniform in 0..G
+    assert set(counts) == {0, 1, 2, 3}  # uniform in 0..G
+    assert abs(counts.mean() - 1.5) < 5 * np.sqrt(1.25 / counts.size)
     cn = np.asarray(c)
     for bi in range(0, 200, 10):
         d = _dist_to_polyline(obs.points[bi][ghost[bi]], cn[bi])
         assert (d <= radius + 1e-6).all()
-    assert obs.points.shape[1] == 16 + 4 + 2
 
 
-def test_merge_takes_the_closest_rays_and_hides_both():
-    _, x = _helices(100, 8)
+def test_merge_takes_the_closest_rays_and_hides_both(cable16):
+    _, x = cable16
+    n = 16
     cam = (0.3, -0.2, 1.5)
     obs = _np(observe(KEY, x, TrackerModel(noise_std=0.0, merge_fraction=1.0, camera=cam)))
-    _check_conventions(obs, 8)
+    _check_conventions(obs, n)
+    assert obs.points.shape[1] == n + 0 + 2  # the default M = N + n_ghosts + 2
     xn = np.asarray(x)
-    assert (obs.visible.sum(1) == 6).all()
+    assert (obs.visible.sum(1) == n - 2).all()
     for bi in range(xn.shape[0]):
         rays = xn[bi] - np.array(cam)
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        cos = rays @ rays.T - 3 * np.eye(8)
-        i, j = np.unravel_index(np.argmax(cos), cos.shape)
-        assert set(np.flatnonzero(~obs.visible[bi])) == {i, j}
+        ang = np.arccos(np.clip(rays @ rays.T, -1, 1)) + 9 * np.eye(n)
+        i, j = np.flatnonzero(~obs.visible[bi])
+        assert ang[i, j] <= ang.min() + 1e-5  # the pair closest in angle (up to rounding)
         rows = np.flatnonzero((obs.labels[bi] == -1) & np.isfinite(obs.points[bi, :, 0]))
         assert len(rows) == 1
         np.testing.assert_allclose(obs.points[bi, rows[0]], 0.5 * (xn[bi, i] + xn[bi, j]),
                                    atol=1e-7)
     half = _np(observe(KEY, x, TrackerModel(merge_fraction=0.5)))
-    rate = (half.visible.sum(1) == 6).mean()
-    assert abs(rate - 0.5) < 5 * np.sqrt(0.25 / 100)
+    rate = (half.visible.sum(1) == n - 2).mean()
+    assert abs(rate - 0.5) < 5 * np.sqrt(0.25 / x.shape[0])
 
 
 def test_everything_at_once_keeps_the_conventions(cable16):
