@@ -55,36 +55,26 @@ def test_noise_has_the_requested_std(cable16):
     assert abs(err.mean()) < 5 * sigma / np.sqrt(n)
 
 
-def _runs(hidden_row):
-    """Lengths of hidden runs that touch neither end of the row."""
-    out, k, n = [], 0, len(hidden_row)
-    while k < n:
-        if hidden_row[k]:
-            j = k
-            while j < n and hidden_row[j]:
-                j += 1
-            if k > 0 and j < n:
-                out.append(j - k)
-            k = j
-        else:
-            k += 1
-    return out
-
-
-def test_occlusion_fraction_and_bursts():
-    _, x = _helices(400, 64)
+def test_occlusion_fraction_and_bursts(cable16):
+    _, x = cable16
     h, burst = 0.3, 3.0
     obs = _np(observe(KEY, x, TrackerModel(hide_fraction=h, burst_length=burst)))
-    _check_conventions(obs, 64)
+    _check_conventions(obs, 16)
     hidden = ~obs.visible
     n = hidden.size
     # runs make neighbours correlated: inflate the binomial error by ~ 2 burst
     assert abs(hidden.mean() - h) < 5 * np.sqrt(h * (1 - h) * 2 * burst / n)
-    runs = [r for row in hidden for r in _runs(row)]
-    assert abs(np.mean(runs) / burst - 1) < 0.1
+    # Burst structure, free of truncation at the ends: a hidden slot's successor is hidden
+    # with probability 1 - 1/burst (geometric runs of mean burst), a visible slot's with
+    # h / (burst (1 - h)).
+    prev, nxt = hidden[:, :-1].reshape(-1), hidden[:, 1:].reshape(-1)
+    for cond, p in ((prev, 1 - 1 / burst), (~prev, h / (burst * (1 - h)))):
+        assert abs(nxt[cond].mean() - p) < 5 * np.sqrt(p * (1 - p) / cond.sum())
     # the ends are hidden as often as any slot
     for end in (0, -1):
         assert abs(hidden[:, end].mean() - h) < 5 * np.sqrt(h * (1 - h) / hidden.shape[0])
+    none = _np(observe(KEY, x, TrackerModel(hide_fraction=0.0)))
+    assert none.visible.all()
 
 
 def _dist_to_polyline(p, poly):
