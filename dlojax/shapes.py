@@ -305,7 +305,8 @@ def hanging(key, batch, length=1.0, n_points=257, relax=(0.05, 1.5), catenary=0.
     theta = jnp.where(use_cat, theta_cat, theta_clamp)
     az0 = jax.random.uniform(ks[5], (batch, 1), maxval=2 * jnp.pi)
     tw = jax.random.uniform(ks[6], (batch, 1), minval=twist[0], maxval=twist[1])
-    wig = _random_profile(ks[7], 4, s[0] / length, jnp.full((batch,), wiggle))
+    u = (jnp.arange(n_points - 1) + 0.5) / (n_points - 1)
+    wig = _random_profile(ks[7], 4, u, jnp.full((batch,), wiggle))
     az = az0 + tw * s / length + wig
     t = jnp.stack([jnp.sin(theta) * jnp.cos(az), jnp.sin(theta) * jnp.sin(az),
                    -jnp.cos(theta)], -1)
@@ -390,7 +391,8 @@ def loops(key, batch, spacing=1.0 / 15, gap=(0.2, 0.6), diameter=CABLE_DIAMETER,
     # exact heading at each segment's mid arc length
     phi = sign * jnp.where(jax.random.uniform(ks[5], (batch, 1)) < spiral, h_sp, h_se)
     phi = phi + jax.random.uniform(ks[6], (batch, 1), maxval=2 * jnp.pi)
-    zprof = _random_profile(ks[7], 4, s[0] / length, jnp.full((batch,), z_noise))
+    u = (jnp.arange(n_points - 1) + 0.5) / (n_points - 1)
+    zprof = _random_profile(ks[7], 4, u, jnp.full((batch,), z_noise))
     slope = jnp.gradient(zprof, ds, axis=-1)
     ca, sa = jnp.cos(jnp.arctan(slope)), jnp.sin(jnp.arctan(slope))
     t = jnp.stack([jnp.cos(phi) * ca, jnp.sin(phi) * ca, sa], -1)

@@ -147,3 +147,8 @@ def test_bad_arguments_raise():
         shapes.line(1, n_points=1)
     with pytest.raises(ValueError, match="batch"):
         shapes.smooth(KEY, -1)
+
+
+def test_empty_batches():
+    for f in (shapes.smooth, shapes.hanging, shapes.loops):
+        assert f(KEY, 0).shape == (0, 257, 3)
