@@ -669,6 +669,9 @@ def observe(key, result: SimResult, spec, model: CableModel, tracker=None):
     markers = markers_at(result.positions, spec.arclengths, model)
     lead = markers.shape[:-2]
     flat = markers.reshape((-1,) + markers.shape[-2:])
-    obs = sensor.observe(key, flat, sensor.TrackerModel() if tracker is None else tracker)
+    # Ghost reflections gather around the true centerline, i.e. the nodes.
+    curve = result.positions.reshape((-1,) + result.positions.shape[-2:])
+    obs = sensor.observe(key, flat, sensor.TrackerModel() if tracker is None else tracker,
+                         curve=curve)
     obs = jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), obs)
     return obs, markers

@@ -244,3 +244,26 @@ def test_simulate_rejects_bad_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         sim.simulate(model, **args)
+
+
+def test_observe_places_markers_on_the_recording():
+    from dlojax.sensor import TrackerModel
+    from dlojax.spec import DLOSpec
+
+    model = CableModel(length=1.0, n_segments=8)
+    x0 = sim.straight(model)
+    res = sim.simulate(model, x0, n_frames=20, dt=0.02, substeps=5,
+                       impulses=Impulses(jnp.array([0.0, jnp.inf]),
+                                         jnp.array([[0.01, 0.0, 0.0], [0.0, 0.0, 0.0]])))
+    spec = DLOSpec(n_markers=5, spacing=0.25)
+    obs, markers = sim.observe(jax.random.PRNGKey(0), res, spec, model,
+                               TrackerModel(noise_std=0.0, n_ghosts=1))
+    assert markers.shape == (20, 5, 3)
+    assert obs.points.shape == (20, 5 + 1 + 2, 3) and obs.order.shape == (20, 5)
+    # Markers at 0, 0.25, ... are nodes 0, 2, 4, 6, 8.
+    np.testing.assert_allclose(markers, res.positions[:, ::2], atol=1e-6)
+    rows = np.take_along_axis(np.asarray(obs.points), np.asarray(obs.order)[..., None], 1)
+    vis = np.asarray(obs.visible)
+    np.testing.assert_allclose(rows[vis], np.asarray(markers)[vis], atol=1e-6)
+    with pytest.raises(ValueError, match="span"):
+        sim.observe(jax.random.PRNGKey(0), res, DLOSpec(n_markers=5, spacing=0.3), model)
