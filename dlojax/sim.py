@@ -12,21 +12,31 @@ and must do so at time steps large enough for thousands of episodes on a CPU. An
 explicit spring-mass chain needs stiff springs for that, hence tiny steps. Extended
 position-based dynamics (XPBD, Macklin et al. 2016, with the "small steps" scheme of
 Macklin et al. 2019) treats stretching and bending as compliant constraints, which is
-unconditionally stable. For stretching we solve all distance constraints of the chain at
-once: their linearised system is tridiagonal (a chain is a tree, as in Deul et al.'s
-direct position-based rod solver), so one LAPACK ``gtsv`` per iteration gives the exact
-Newton step and the length holds to well under 0.1 % in practice instead of the slow,
-stretchy convergence of Gauss-Seidel on a 128-segment chain. Bending is the discrete
-curvature constraint ``x[i-1] - 2 x[i] + x[i+1] = 0`` with the compliance of an elastic
-rod of bending stiffness ``EI``, solved by three-colour Gauss-Seidel (triples three
-nodes apart share no node, so each colour is one vector operation). A discrete elastic
-rod with twist would add torsion, which marker positions cannot see; we leave it out.
+unconditionally stable; its compliances come from the rod's ``EA`` and ``EI``, so the
+static equilibrium is the elastic one. XPBD's usual Gauss-Seidel sweeps, though, move a
+correction by a node or two per sweep: a 128-segment chain under gravity comes out
+stretchy and, worse, nearly without bending stiffness at long wavelengths (a clamped
+cantilever sagged 55 times the beam-theory value). So both constraint families are
+solved globally, each exactly:
 
-Known limits: bending is solved with a few Gauss-Seidel sweeps per substep, so long,
-slow bending modes come out somewhat softer than ``EI`` (the cantilever test measures
-it); there is no self-collision, so a cable may pass through itself; the table is a
-plane ``z = table_height`` that the cable's surface (nodes at ``radius`` above it)
-cannot enter.
+- stretching: the linearised distance constraints of a chain have a tridiagonal
+  ``J W J^T`` (a chain is a tree, as in Deul et al.'s direct position-based rod solver);
+  one Thomas solve per iteration is the exact Newton step, and the length holds to about
+  0.1 % under violent motion;
+- bending: the discrete curvature constraint ``x[i-1] - 2 x[i] + x[i+1] = 0`` with the
+  compliance of an elastic rod (energy ``EI / (2 l^3) |.|^2``, which is
+  ``EI phi^2 / (2 l)`` for a turning angle phi) is linear with a constant Jacobian, so
+  its system matrix is fixed for a run: one inverse up front, then a matrix product per
+  projection. A clamped cantilever then matches beam theory to a few percent.
+
+The two families alternate (``iterations`` times per substep), then the table contact
+projects and applies Coulomb friction. A discrete elastic rod with twist would add
+torsion, which marker positions cannot see; we leave it out.
+
+Known limits: no self-collision (a cable may pass through itself; loops laid on the
+table stay apart only because friction holds them); the table is a plane
+``z = table_height`` that the cable's surface (the centerline ``radius`` above it)
+cannot enter; impulses act on the last node only; damping is one rate for all motion.
 
 Shapes: ``E`` episodes, ``T`` recorded frames, ``P`` nodes. Metres, seconds, kilograms,
 radians. Frames are recorded every ``dt`` seconds, each integrated in ``substeps``

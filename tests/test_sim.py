@@ -267,3 +267,20 @@ def test_observe_places_markers_on_the_recording():
     np.testing.assert_allclose(rows[vis], np.asarray(markers)[vis], atol=1e-6)
     with pytest.raises(ValueError, match="span"):
         sim.observe(jax.random.PRNGKey(0), res, DLOSpec(n_markers=5, spacing=0.3), model)
+
+
+def test_limp_cable_lies_in_loops_and_stiff_one_springs_open():
+    # Spirals and serpentines from dlojax.shapes laid on the table: a limp cable stays as
+    # laid (friction holds it), a stiff one's elastic energy unwinds it.
+    from dlojax import shapes
+
+    drift = {}
+    for ei in (1e-5, 5e-3):
+        model = CableModel(table_height=0.0, bending_stiffness=ei)
+        curve = shapes.loops(jax.random.PRNGKey(0), 2, table_height=model.radius)
+        res = sim.simulate(model, sim.from_curve(curve, model), dt=0.01, **TABLE)
+        assert float(res.positions[:, 1:, :, 2].min()) >= model.radius - 1e-6
+        assert np.abs(_total_length(res.positions) - 1.0).max() < 0.01
+        drift[ei] = float(jnp.linalg.norm(res.positions[:, -1] - res.positions[:, 0],
+                                          axis=-1).max())
+    assert drift[1e-5] < 0.015 and drift[5e-3] > 0.1, drift
