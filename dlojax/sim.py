@@ -573,10 +573,12 @@ def from_curve(curve, model: CableModel):
     seg = safe_norm(curve[..., 1:, :] - curve[..., :-1, :])
     s = jnp.concatenate([jnp.zeros(seg.shape[:-1] + (1,)), jnp.cumsum(seg, -1)], -1)
     total = s[..., -1]
-    if not isinstance(total, jax.core.Tracer):
+    try:
         rel = np.abs(np.asarray(total) / model.length - 1.0)
-        if np.any(rel > 0.01):
-            raise ValueError(f"curve length differs from model.length by {rel.max():.1%}")
+    except jax.errors.TracerArrayConversionError:  # under jit: checked where it was built
+        rel = np.zeros(())
+    if np.any(rel > 0.01):
+        raise ValueError(f"curve length differs from model.length by {rel.max():.1%}")
     frac = jnp.linspace(0.0, 1.0, model.n_nodes)
 
     def one(c, sc):
@@ -588,7 +590,7 @@ def from_curve(curve, model: CableModel):
     return out.reshape(curve.shape[:-2] + out.shape[-2:])
 
 
-def base_for(nodes, t: float = 0.0) -> BaseTrajectory:
+def base_for(nodes) -> BaseTrajectory:
     """A fixed base that clamps the first segment of ``nodes`` (P, 3) or (E, P, 3) where it is."""
     nodes = jnp.asarray(nodes, jnp.float32)
     return BaseTrajectory.fixed(nodes[..., 0, :], nodes[..., 1, :] - nodes[..., 0, :])

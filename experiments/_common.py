@@ -1,0 +1,155 @@
+"""Shared pieces of the paper's experiments: simulated recordings, the labelers compared,
+and writing results.
+
+Everything here runs on the dynamic simulator (:mod:`dlojax.sim`) and the tracker model
+(:mod:`dlojax.sensor`); PCLG is :func:`dlojax.labeling.label` followed by
+:func:`dlojax.reconstruct.reconstruct`.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlojax import sim
+
+RESULTS = os.path.join("experiments", "results")
+MODEL = sim.CableModel()  # the paper's cable: 1 m, r = 5 mm, 128 segments
+
+
+def recordings(key, n_episodes, n_frames, *, moving=True, dt=0.02, substeps=20, settle=0.0):
+    """Simulated recordings of the full cable, (E, T, P, 3) in a SimResult.
+
+    moving: the base sways and moves like a robot flange and the free end is flicked
+    (the paper's "moving" case, and Table II's "moved under impulses on the end"); else
+    the base is fixed, its clamp pointing the cable in a random direction up to 0.6 pi
+    from straight down, and the cable is recorded after ``settle`` seconds as it comes to
+    rest (the "static" case).
+    """
+    kb, ki, kd = jax.random.split(key, 3)
+    duration = n_frames * dt + settle
+    if moving:
+        base = sim.random_base(kb, n_episodes, moves=2, duration=duration, amplitude=0.1,
+                               rot_amplitude=0.5, frequency=(0.3, 1.2))
+        imp = sim.random_impulses(ki, n_episodes, n_impulses=3, duration=duration,
+                                  max_impulse=0.03)
+    else:
+        angle = jax.random.uniform(kd, (n_episodes,), maxval=0.6 * jnp.pi)
+        phi = jax.random.uniform(ki, (n_episodes,), maxval=2 * jnp.pi)
+        d = jnp.stack([jnp.sin(angle) * jnp.cos(phi), jnp.sin(angle) * jnp.sin(phi),
+                       -jnp.cos(angle)], -1)
+        base = sim.BaseTrajectory.fixed(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.2]),
+                                                         (n_episodes, 3)), d)
+        imp = None
+    skip = int(round(settle / dt))
+    res = sim.simulate(MODEL, sim.straight(MODEL, base), n_frames=n_frames + skip, dt=dt,
+                       substeps=substeps, base=base, impulses=imp)
+    if skip:
+        res = res._replace(positions=res.positions[:, skip:], times=res.times[skip:],
+                           base_position=res.base_position[:, skip:],
+                           base_rotation=res.base_rotation[:, skip:],
+                           kinetic_energy=res.kinetic_energy[:, skip:])
+    return res
+
+
+def flat(a):
+    """(E, T, ...) -> (E*T, ...)."""
+    a = jnp.asarray(a)
+    return a.reshape((-1,) + a.shape[2:])
+
+
+def gather(points, order):
+    """Detections at each slot, (B, N, 3), NaN where the order says -1."""
+    points, order = np.asarray(points), np.asarray(order)
+    picked = np.take_along_axis(points, np.clip(order, 0, None)[..., None], axis=1)
+    return np.where((order >= 0)[..., None], picked, np.nan)
+
+
+def labels_of(order, n_rows):
+    """Row labels (B, M) from an order (B, N): slot of each row, -1 elsewhere."""
+    order = np.asarray(order)
+    b, n = order.shape
+    labels = np.full((b, n_rows), -1, np.int32)
+    rows, slots = np.nonzero(order >= 0)
+    labels[rows, order[rows, slots]] = slots
+    return labels
+
+
+def no_labeling(points, n_markers):
+    """"No labeling": the first N detections in the order the tracker reports them."""
+    valid = np.isfinite(np.asarray(points)).all(-1)
+    order = np.full(valid.shape[:1] + (n_markers,), -1, np.int32)
+    for b in range(valid.shape[0]):
+        rows = np.nonzero(valid[b])[0][:n_markers]
+        order[b, : rows.size] = rows
+    return order
+
+
+@partial(jax.jit, static_argnames=("n_markers",))
+def _naive(points, anchor, reach, n_markers):
+    def frame(pts, a):
+        valid = jnp.all(jnp.isfinite(pts), -1)
+        p = jnp.where(valid[:, None], pts, 0.0)
+        d0 = jnp.where(valid, jnp.linalg.norm(p - a, axis=-1), jnp.inf)
+        start = jnp.argmin(d0)
+        ok0 = jnp.isfinite(d0[start])
+
+        def step(carry, _):
+            cur, used, alive = carry
+            d = jnp.linalg.norm(p - p[cur], axis=-1)
+            d = jnp.where(valid & ~used & (d <= reach), d, jnp.inf)
+            nxt = jnp.argmin(d)
+            go = alive & jnp.isfinite(d[nxt])
+            return (jnp.where(go, nxt, cur), used.at[nxt].set(used[nxt] | go), go), \
+                jnp.where(go, nxt, -1)
+
+        used = jnp.zeros(pts.shape[0], bool).at[start].set(ok0)
+        _, rest = jax.lax.scan(step, (start, used, ok0), None, length=n_markers - 1)
+        return jnp.concatenate([jnp.where(ok0, start, -1)[None], rest]).astype(jnp.int32)
+
+    return jax.vmap(frame)(points, anchor)
+
+
+def naive_labeling(points, spec, anchor, slack=0.25):
+    """Naive sorting (Ge et al.): from the detection nearest the anchor, repeatedly the
+    nearest unused detection within ``(1 + slack)`` spacings; slots are consecutive, so a
+    hidden marker shifts every later slot and a ghost within reach is taken as a marker."""
+    reach = (1.0 + slack) * float(spec.mean_spacing)
+    return np.asarray(_naive(jnp.asarray(points), jnp.asarray(anchor), reach, spec.n_markers))
+
+
+def pclg(points, spec, anchor, samples=128, **label_kw):
+    """PCLG labeling and reconstruction. Returns (order, markers, curve, ok)."""
+    from dlojax.labeling import label
+    from dlojax.reconstruct import reconstruct
+
+    lab = label(points, spec, anchor=anchor, **label_kw)
+    markers, curve, diag = reconstruct(points, lab.order, spec, samples=samples)
+    return np.asarray(lab.order), markers, curve, np.asarray(lab.ok) & np.asarray(diag.ok)
+
+
+def pm(s, scale=1.0, digits=2):
+    """'mean ± std' of a metrics.summarize dict."""
+    return f"{s['mean'] * scale:.{digits}f} ± {s['std'] * scale:.{digits}f}"
+
+
+def write(name, title, table, notes=""):
+    """Print the markdown table and write it to experiments/results/NAME.md."""
+    os.makedirs(RESULTS, exist_ok=True)
+    text = f"# {title}\n\n{table}\n" + (f"\n{notes}\n" if notes else "")
+    with open(os.path.join(RESULTS, name + ".md"), "w") as f:
+        f.write(text)
+    print(text)
+
+
+def plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as pyplot
+
+    return pyplot
