@@ -36,7 +36,8 @@ torsion, which marker positions cannot see; we leave it out.
 Known limits: no self-collision (a cable may pass through itself; loops laid on the
 table stay apart only because friction holds them); the table is a plane
 ``z = table_height`` that the cable's surface (the centerline ``radius`` above it)
-cannot enter; impulses act on the last node only; damping is one rate for all motion.
+cannot enter; impulses act uniformly on the last ``impulse_span`` of the cable; damping is
+one rate for all motion.
 
 Shapes: ``E`` episodes, ``T`` recorded frames, ``P`` nodes. Metres, seconds, kilograms,
 radians. Frames are recorded every ``dt`` seconds, each integrated in ``substeps``
@@ -94,6 +95,9 @@ class CableModel(NamedTuple):
         gravity: acceleration (3,), m/s^2.
         table_height: z of a horizontal table plane, m, or None for no table.
         friction: Coulomb friction coefficient between cable and table.
+        impulse_span: length of the free end that an impulse acts on, m (a hand's grip):
+            its nodes all get the same velocity change, impulse / their mass. A kick on
+            the last node alone, a few tenths of a gram, would be a whip crack.
 
     The defaults describe a 1 m, 10 mm thick rubber-jacketed cable of 0.1 kg/m whose
     gravity-bending length ``(EI / (rho g))^(1/3)`` is about 0.17 m: it droops, but keeps
@@ -110,6 +114,7 @@ class CableModel(NamedTuple):
     gravity: tuple = (0.0, 0.0, -9.81)
     table_height: float | None = None
     friction: float = 0.5
+    impulse_span: float = 0.05
 
     @property
     def n_nodes(self) -> int:
@@ -192,7 +197,8 @@ class Impulses(NamedTuple):
     Attributes:
         times: (K,) s; an impulse acts in the substep that contains its time
             (``inf`` = never, to pad).
-        impulses: (K, 3) N s, applied to the last node.
+        impulses: (K, 3) N s, spread over the last ``CableModel.impulse_span`` of the
+            cable.
     """
 
     times: jax.Array
@@ -401,6 +407,10 @@ def _run(phys, x0, v0, base, imp, dt, *, n_frames, substeps, iterations, has_tab
     m_node = m_node.at[0].multiply(0.5).at[-1].multiply(0.5)
     free = jnp.arange(n_nodes) >= 2
     w = jnp.where(free, 1.0 / m_node, 0.0)[:, None]  # (P, 1)
+    s_node = jnp.arange(n_nodes) * seg
+    grip = free & (s_node >= phys["length"] - phys["impulse_span"] - 1e-6 * seg)
+    grip = grip.at[-1].set(True)  # at least the last node
+    kick_w = (grip / jnp.sum(jnp.where(grip, m_node, 0.0)))[:, None]  # dv per unit impulse
     m_free = jnp.where(free, m_node, 0.0)[:, None]
     alpha_s = seg / phys["stretch_stiffness"] / h**2
     alpha_b = seg**3 / phys["bending_stiffness"] / h**2
@@ -420,7 +430,7 @@ def _run(phys, x0, v0, base, imp, dt, *, n_frames, substeps, iterations, has_tab
         x, v = carry
         hit = (imp.times >= t) & (imp.times < t + h)  # (E, K)
         kick = jnp.sum(jnp.where(hit[..., None], imp.impulses, 0.0), axis=1)  # (E, 3)
-        v = (v + h * g).at[:, -1].add(w[-1] * kick.T) * decay
+        v = (v + h * g + kick_w * kick.T[:, None, :]) * decay
         xp, _, _ = clamp(x + h * v, t + h)
         lam_b = jnp.zeros((3, n_nodes - 2, n_ep), x.dtype)
         lam_s = jnp.zeros((n_nodes - 1, n_ep), x.dtype)
@@ -530,7 +540,7 @@ def simulate(model: CableModel, init, n_frames: int, dt: float = 0.01, substeps:
     phys = dict(
         length=model.length, radius=model.radius, linear_density=model.linear_density,
         bending_stiffness=model.bending_stiffness, stretch_stiffness=model.stretch_stiffness,
-        damping=model.damping, friction=model.friction,
+        damping=model.damping, friction=model.friction, impulse_span=model.impulse_span,
         table_height=0.0 if model.table_height is None else model.table_height,
     )
     phys = {k: jnp.float32(v) for k, v in phys.items()}
