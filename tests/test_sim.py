@@ -53,14 +53,14 @@ def test_length_within_one_percent_under_motion_and_impulses(moving_128):
 
 def test_base_segment_follows_the_trajectory(moving_128):
     model, base, _, res = moving_128
-    for e in range(2):
-        for k in (0, 17, 59):
-            one = jax.tree.map(lambda a: a[e], base)
-            p, r = sim.base_pose(one, res.times[k])
-            np.testing.assert_allclose(res.positions[e, k, 0], p, atol=1e-5)
-            np.testing.assert_allclose(res.positions[e, k, 1], p + model.segment_length * r[:, 2],
-                                       atol=1e-5)
-            np.testing.assert_allclose(res.base_position[e, k], p, atol=1e-6)
+    poses = jax.jit(jax.vmap(jax.vmap(sim.base_pose, in_axes=(None, 0)), in_axes=(0, None)))
+    p, r = poses(base, res.times)  # (E, T, 3), (E, T, 3, 3)
+    np.testing.assert_allclose(res.positions[:, :, 0], p, atol=1e-5)
+    np.testing.assert_allclose(res.positions[:, :, 1], p + model.segment_length * r[..., 2],
+                               atol=1e-5)
+    np.testing.assert_allclose(res.base_position, p, atol=1e-6)
+    np.testing.assert_allclose(res.base_rotation, r, atol=1e-6)
+    assert float(jnp.ptp(p, axis=1).max()) > 0.05  # it did move
 
 
 def test_hangs_straight_down_at_rest_without_bending_stiffness():
@@ -129,7 +129,7 @@ def test_table_friction_holds_below_the_cone_and_slides_above(mu, slides):
 def test_jit_and_vmap_agree_and_runs_are_deterministic():
     model = CableModel(length=0.5, n_segments=8)
     key = jax.random.PRNGKey(7)
-    base = sim.random_base(key, 3)
+    base = sim.random_base(key, 3, n_waves=1)
     imp = sim.random_impulses(key, 3, duration=0.3)
     x0 = sim.straight(model, base)
     kw = dict(n_frames=20, dt=0.02, substeps=5)
@@ -147,9 +147,9 @@ def test_jit_and_vmap_agree_and_runs_are_deterministic():
     jitted = jax.jit(lambda x: sim.simulate(model, x, base=base, impulses=imp, **kw).positions)
     np.testing.assert_allclose(jitted(x0), batch.positions, atol=2e-5)
     # Same key, same episodes; another key, other episodes.
-    b2 = sim.random_base(key, 3)
+    b2 = sim.random_base(key, 3, n_waves=1)
     assert all(np.array_equal(a, b) for a, b in zip(base, b2))
-    b3 = sim.random_base(jax.random.PRNGKey(8), 3)
+    b3 = sim.random_base(jax.random.PRNGKey(8), 3, n_waves=1)
     assert not np.allclose(base.wave_amplitude, b3.wave_amplitude)
 
 
