@@ -9,8 +9,6 @@ Everything here runs on the dynamic simulator (:mod:`dlojax.sim`) and the tracke
 from __future__ import annotations
 
 import os
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -79,47 +77,21 @@ def labels_of(order, n_rows):
     return labels
 
 
-def no_labeling(points, n_markers):
+def no_labeling(points, spec):
     """"No labeling": the first N detections in the order the tracker reports them."""
-    valid = np.isfinite(np.asarray(points)).all(-1)
-    order = np.full(valid.shape[:1] + (n_markers,), -1, np.int32)
-    for b in range(valid.shape[0]):
-        rows = np.nonzero(valid[b])[0][:n_markers]
-        order[b, : rows.size] = rows
-    return order
+    from dlojax.baselines import label_none
+
+    return np.asarray(label_none(points, spec).order)
 
 
-@partial(jax.jit, static_argnames=("n_markers",))
-def _naive(points, anchor, reach, n_markers):
-    def frame(pts, a):
-        valid = jnp.all(jnp.isfinite(pts), -1)
-        p = jnp.where(valid[:, None], pts, 0.0)
-        d0 = jnp.where(valid, jnp.linalg.norm(p - a, axis=-1), jnp.inf)
-        start = jnp.argmin(d0)
-        ok0 = jnp.isfinite(d0[start])
+def naive_labeling(points, spec, anchor):
+    """Naive sorting (Ge et al.), :func:`dlojax.baselines.label_naive`: from the detection
+    nearest the anchor, repeatedly the nearest unused detection within 1.25 spacings;
+    slots are consecutive, so a hidden marker shifts every later slot and a ghost within
+    reach is taken for a marker."""
+    from dlojax.baselines import label_naive
 
-        def step(carry, _):
-            cur, used, alive = carry
-            d = jnp.linalg.norm(p - p[cur], axis=-1)
-            d = jnp.where(valid & ~used & (d <= reach), d, jnp.inf)
-            nxt = jnp.argmin(d)
-            go = alive & jnp.isfinite(d[nxt])
-            return (jnp.where(go, nxt, cur), used.at[nxt].set(used[nxt] | go), go), \
-                jnp.where(go, nxt, -1)
-
-        used = jnp.zeros(pts.shape[0], bool).at[start].set(ok0)
-        _, rest = jax.lax.scan(step, (start, used, ok0), None, length=n_markers - 1)
-        return jnp.concatenate([jnp.where(ok0, start, -1)[None], rest]).astype(jnp.int32)
-
-    return jax.vmap(frame)(points, anchor)
-
-
-def naive_labeling(points, spec, anchor, slack=0.25):
-    """Naive sorting (Ge et al.): from the detection nearest the anchor, repeatedly the
-    nearest unused detection within ``(1 + slack)`` spacings; slots are consecutive, so a
-    hidden marker shifts every later slot and a ghost within reach is taken as a marker."""
-    reach = (1.0 + slack) * float(spec.mean_spacing)
-    return np.asarray(_naive(jnp.asarray(points), jnp.asarray(anchor), reach, spec.n_markers))
+    return np.asarray(label_naive(points, spec, anchor=anchor).order)
 
 
 def pclg(points, spec, anchor, samples=128, **label_kw):

@@ -40,7 +40,7 @@ def scores(res, spec, tracker, key):
     truth = np.asarray(C.flat(truth))
     vis = np.asarray(C.flat(obs.visible))
     orders = {
-        "none": C.no_labeling(points, N),
+        "none": C.no_labeling(points, spec),
         "naive": C.naive_labeling(points, spec, anchor),
         "PCLG": C.pclg(points, spec, anchor)[0],
     }
