@@ -168,6 +168,28 @@ def test_shared_impulse_kicks_the_tip():
     np.testing.assert_allclose(still.positions[..., :2], 0.0, atol=1e-6)
 
 
+def test_impulse_gives_its_momentum_to_the_grip():
+    # No gravity, no tension: a sideways impulse on a straight cable is not resisted to
+    # first order (the clamp only reacts through the chain's rotation), so the free
+    # nodes' centre of mass moves at exactly J / M, and the nodes within impulse_span of
+    # the end move together.
+    model = CableModel(length=0.5, n_segments=8, damping=0.0, gravity=(0.0, 0.0, 0.0),
+                       bending_stiffness=1e-9, impulse_span=0.2)
+    j = 0.002
+    imp = Impulses(jnp.array([0.0, jnp.inf]), jnp.array([[j, 0.0, 0.0], [1.0, 1.0, 1.0]]))
+    res = sim.simulate(model, sim.straight(model), impulses=imp, n_frames=20, dt=0.02,
+                       substeps=5)
+    m = np.full(9, model.linear_density * model.segment_length)
+    m[-1] *= 0.5
+    m[:2] = 0.0  # clamped
+    for k in (1, 3):
+        xcm = float((m * np.asarray(res.positions[k, :, 0])).sum() / m.sum())
+        np.testing.assert_allclose(xcm, j / m.sum() * k * 0.02, rtol=1e-4)
+    grip = np.asarray(res.positions[1, 5:, 0])  # s >= 0.3 m
+    np.testing.assert_allclose(grip, grip[-1], rtol=2e-3)
+    assert float(res.positions[1, 3, 0]) < 1e-3 * float(grip[-1])
+
+
 def test_rotvec_to_matrix_matches_scipy(rng):
     r = rng.normal(size=(20, 3)) * rng.uniform(0, 3, size=(20, 1))
     r[0] = 0.0
