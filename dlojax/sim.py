@@ -480,7 +480,8 @@ def simulate(model: CableModel, init, n_frames: int, dt: float = 0.01, substeps:
     Args:
         model: the cable's physical parameters.
         init: initial node positions (P, 3) or (E, P, 3), m, at rest unless
-            ``init_velocity`` is given. Nodes 0 and 1 are moved onto the base at t = 0.
+            ``init_velocity`` is given, above the table if there is one. Nodes 0 and 1
+            are moved onto the base at t = 0.
         n_frames: T, recorded frames including the initial one (static).
         dt: time between frames, s.
         substeps: integration steps per frame (static); the step is dt / substeps.
@@ -512,6 +513,15 @@ def simulate(model: CableModel, init, n_frames: int, dt: float = 0.01, substeps:
             raise ValueError(f"model.{name} must be positive, got {getattr(model, name)!r}")
     if not float(model.damping) >= 0 or not float(dt) > 0:
         raise ValueError("damping must be non-negative and dt positive")
+    if model.table_height is not None:
+        try:
+            # A tenth of the radius of slack: laid-out shapes carry a little height noise.
+            below = np.asarray(x0[..., 2]).min() < model.table_height + 0.9 * model.radius
+        except jax.errors.TracerArrayConversionError:  # traced: the caller's to check
+            below = False
+        if below:
+            raise ValueError("init lies inside the table: every node needs "
+                             "z >= table_height + radius (to a tenth of the radius)")
     if base is None:
         base = base_for(x0)
     if impulses is None:

@@ -254,6 +254,7 @@ def test_markers_at_material_arc_lengths():
     [
         (dict(init=np.zeros((5, 3))), "shape"),
         (dict(n_frames=0), "n_frames"),
+        (dict(model=CableModel(n_segments=8, table_height=0.5)), "inside the table"),
         (dict(substeps=0), "substeps"),
         (dict(model=CableModel(n_segments=8, length=-1.0)), "length"),
         (dict(base=sim.random_base(jax.random.PRNGKey(0), 2),
