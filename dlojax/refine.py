@@ -244,6 +244,10 @@ def refine_frame(x0, p, mask, s, params: RefineParams = RefineParams(),
 
     (z, _), _ = jax.lax.scan(step, (z0, state0), None, length=params.steps)
     x = x0 + scale * z
+    # Adam's normalised steps never stop dead: started at (or near) the optimum it can
+    # end a hair worse than it began. Keep the better of start and end.
+    e0, e1 = loss(z0), loss(z)
+    x = jnp.where(e1 <= e0, x, x0)
     t = energy_terms(x, p, mask, s, params, basis)
     n_obs = jnp.maximum(jnp.sum(mask), 1)
     diag = dict(
@@ -251,7 +255,7 @@ def refine_frame(x0, p, mask, s, params: RefineParams = RefineParams(),
         length_error=jnp.sum(t["lengths"]) - (s[-1] - s[0]),
         span_rms=jnp.sqrt(jnp.mean((t["lengths"] - jnp.diff(s)) ** 2)),
         bending=t["bending_raw"],
-        loss_start=loss(z0),
+        loss_start=e0,
         loss_end=t["data"] + t["length"] + t["bending"],
     )
     return x, diag

@@ -33,6 +33,7 @@ batch axis B and ``vmap`` those.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -376,10 +377,7 @@ def resample_frame(spline: Spline, samples: int = 128, sub: int = 4, nodes: int 
     return evaluate_frame(spline, q, extrapolate=extrapolate), q, total
 
 
-def _batched(fn, n_batched):
-    return jax.vmap(fn, in_axes=(0,) * n_batched)
-
-
+@partial(jax.jit, static_argnames=("bc",))
 def fit(s, y, mask=None, bc: str = "natural", d0=None, d1=None) -> Spline:
     """Batched :func:`fit_frame`: ``s`` (N,) or (B, N), ``y`` (B, N, 3), ``mask`` (B, N).
 
@@ -402,6 +400,7 @@ def fit(s, y, mask=None, bc: str = "natural", d0=None, d1=None) -> Spline:
     return jax.vmap(lambda a, b_, c: fit_frame(a, b_, c, bc))(s, y, mask)
 
 
+@partial(jax.jit, static_argnames=("derivs", "extrapolate"))
 def evaluate(spline: Spline, q, derivs: int = 0, extrapolate: str = "line"):
     """Batched :func:`evaluate_frame`; ``q`` (Q,) shared or (B, Q)."""
     bsz = spline.knots.shape[0]
@@ -409,6 +408,7 @@ def evaluate(spline: Spline, q, derivs: int = 0, extrapolate: str = "line"):
     return jax.vmap(lambda sp, qq: evaluate_frame(sp, qq, derivs, extrapolate))(spline, q)
 
 
+@partial(jax.jit, static_argnames=("nodes", "extrapolate"))
 def span_lengths(spline: Spline, breaks, nodes: int = 8, extrapolate: str = "line"):
     """Batched :func:`span_lengths_frame`; ``breaks`` (K+1,) shared or (B, K+1). -> (B, K)."""
     bsz = spline.knots.shape[0]
@@ -416,6 +416,9 @@ def span_lengths(spline: Spline, breaks, nodes: int = 8, extrapolate: str = "lin
     return jax.vmap(lambda sp, b_: span_lengths_frame(sp, b_, nodes, extrapolate))(spline, breaks)
 
 
-def resample(spline: Spline, samples: int = 128, **kw):
+@partial(jax.jit, static_argnames=("samples", "sub", "nodes", "newton", "extrapolate"))
+def resample(spline: Spline, samples: int = 128, sub: int = 4, nodes: int = 4, newton: int = 2,
+             extrapolate: str = "line"):
     """Batched :func:`resample_frame` -> ``(points (B,S,3), params (B,S), total (B,))``."""
-    return jax.vmap(lambda sp: resample_frame(sp, samples, **kw))(spline)
+    return jax.vmap(lambda sp: resample_frame(sp, samples, sub, nodes, newton, extrapolate))(
+        spline)
