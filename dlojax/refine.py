@@ -102,7 +102,9 @@ class RefineParams:
         sched = optax.cosine_decay_schedule(
             self.learning_rate, max(self.steps, 1), alpha=self.final_fraction
         )
-        return optax.adam(sched)
+        # eps_root keeps the square root differentiable where a gradient is exactly zero
+        # (a straight cable), so gradients through the refinement stay finite.
+        return optax.adam(sched, eps_root=1e-12)
 
 
 class RefineResult(NamedTuple):
