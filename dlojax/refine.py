@@ -30,8 +30,15 @@ Weights from first principles (``RefineParams`` defaults):
   observed markers, a hundredfold weaker one leaves gaps poorly filled.
 
 Optimisation: a fixed number of optax steps under ``lax.scan`` (Adam with a cosine-decayed
-learning rate by default: 100 steps from 0.02 h to 2e-4 h, where 200 steps lower the
-final energy by a further ~0.5 %), vmapped over frames. The variables are displacements
+learning rate by default: 100 steps from 0.02 h to 2e-4 h), vmapped over frames. With the
+length tolerance at its final value from the start, the problem is stiff: a hidden
+marker's distances to its neighbours are pinned to ~sigma while its sideways position is
+set only by the weak bending term, and Adam needs ~1000 steps to settle it. Penalty
+continuation removes that: the length tolerance starts 100 times looser (``relax_decades
+= 2``: 25 mm for the default noise, a fraction of any spacing) and tightens geometrically
+over the first half of the steps, so the gap is arranged by bending first and then pulled
+to length. 100 such steps reach a lower energy than 1000 plain ones (measured on 1 m
+cables with 16 and 8 markers and hidden bursts). The variables are displacements
 from the initial spline in units of the mean gap, so the step size is relative to the
 spacing and float32 keeps ~1e-7 h resolution. With every marker a knot at fixed arc
 lengths the spline is linear in the markers (:class:`SplineBasis`), so one step costs two
@@ -78,7 +85,12 @@ class RefineParams:
         final_fraction: end of the schedule, relative (static).
         nodes: Gauss-Legendre nodes per span for lengths and bending (static).
         optimizer: an ``optax.GradientTransformation`` to use instead of the default Adam
-            schedule (static; it sees displacements in units of the mean gap).
+            schedule (static; it sees displacements in units of the mean gap;
+            ``optax.lbfgs`` works too: the step passes ``value``/``grad``/``value_fn``).
+        relax_decades: penalty continuation (static): the length tolerance starts this
+            many decades looser and tightens geometrically to ``length_std`` over the
+            first ``relax_fraction`` of the steps; 0 turns it off.
+        relax_fraction: see ``relax_decades`` (static).
     """
 
     noise_std: Any = 0.25e-3
@@ -88,6 +100,8 @@ class RefineParams:
     learning_rate: float = dataclasses.field(default=0.02, metadata=dict(static=True))
     final_fraction: float = dataclasses.field(default=0.01, metadata=dict(static=True))
     nodes: int = dataclasses.field(default=6, metadata=dict(static=True))
+    relax_decades: float = dataclasses.field(default=2.0, metadata=dict(static=True))
+    relax_fraction: float = dataclasses.field(default=0.5, metadata=dict(static=True))
     optimizer: Any = dataclasses.field(default=None, metadata=dict(static=True))
 
     def __post_init__(self):
@@ -182,7 +196,8 @@ def _geometry(x, basis: SplineBasis):
     return lengths, bending
 
 
-def energy_terms(x, p, mask, s, params: RefineParams, basis: SplineBasis | None = None):
+def energy_terms(x, p, mask, s, params: RefineParams, basis: SplineBasis | None = None,
+                 length_relax=1.0):
     """The three terms of E for one frame (each already weighted), and raw residuals.
 
     Args:
@@ -200,6 +215,7 @@ def energy_terms(x, p, mask, s, params: RefineParams, basis: SplineBasis | None 
     """
     sigma = jnp.asarray(params.noise_std, x.dtype)
     sigma_l = sigma if params.length_std is None else jnp.asarray(params.length_std, x.dtype)
+    sigma_l = sigma_l * length_relax
     gaps = jnp.diff(s)
     h = jnp.mean(gaps)
     d = jnp.where(mask[:, None], x - jnp.where(mask[:, None], p, 0.0), 0.0)
@@ -216,8 +232,8 @@ def energy_terms(x, p, mask, s, params: RefineParams, basis: SplineBasis | None 
     )
 
 
-def _energy(x, p, mask, s, params, basis):
-    t = energy_terms(x, p, mask, s, params, basis)
+def _energy(x, p, mask, s, params, basis, length_relax=1.0):
+    t = energy_terms(x, p, mask, s, params, basis, length_relax)
     return t["data"] + t["length"] + t["bending"]
 
 
@@ -232,19 +248,30 @@ def refine_frame(x0, p, mask, s, params: RefineParams = RefineParams(),
     scale = jnp.mean(jnp.diff(s))
     p = jnp.where(mask[:, None], p, 0.0)
 
-    def loss(z):
-        return _energy(x0 + scale * z, p, mask, s, params, basis)
+    def loss(z, relax=1.0):
+        return _energy(x0 + scale * z, p, mask, s, params, basis, relax)
 
     z0 = jnp.zeros_like(x0)
     state0 = opt.init(z0)
 
-    def step(carry, _):
+    opt = optax.with_extra_args_support(opt)
+
+    n_relax = max(int(params.steps * params.relax_fraction), 1)
+
+    def step(carry, i):
         z, state = carry
-        g = jax.grad(loss)(z)
-        upd, state = opt.update(g, state, z)
+        # Penalty continuation: the length tolerance starts `relax_decades` looser and
+        # tightens geometrically to its value over the first `relax_fraction` of the steps.
+        frac = jnp.clip(1.0 - i / n_relax, 0.0, 1.0)
+        relax = 10.0 ** (params.relax_decades * frac)
+        fn = lambda zz: loss(zz, relax)  # noqa: E731
+        v, g = jax.value_and_grad(fn)(z)
+        # Line-search optimisers (optax.lbfgs) read value / grad / value_fn; others
+        # ignore them.
+        upd, state = opt.update(g, state, z, value=v, grad=g, value_fn=fn)
         return (optax.apply_updates(z, upd), state), None
 
-    (z, _), _ = jax.lax.scan(step, (z0, state0), None, length=params.steps)
+    (z, _), _ = jax.lax.scan(step, (z0, state0), jnp.arange(params.steps, dtype=x0.dtype))
     x = x0 + scale * z
     # Adam's normalised steps never stop dead: started at (or near) the optimum it can
     # end a hair worse than it began. Keep the better of start and end.
