@@ -54,10 +54,12 @@ def make_scene(key, scenario, n, frames):
     return spec, curve, obs
 
 
-def score(curve_est, curve_true, ok):
+def score(curve_est, curve_true, ok, subset=None):
     le = np.asarray(metrics.length_error(curve_est, 1.0))
     cs = np.asarray(metrics.cross_section_error(curve_est, curve_true).mean) * 1e3
     ok = np.asarray(ok) & np.isfinite(le) & np.isfinite(cs)
+    if subset is not None:
+        ok = ok & subset
     return le[ok], cs[ok]
 
 
@@ -78,10 +80,18 @@ def main():
             key, sub = jax.random.split(key)
             spec, curve, obs = make_scene(sub, scenario, n, args.frames)
             hidden_frac = 1.0 - float(np.mean(np.asarray(obs.visible)))
+            vis = np.asarray(obs.visible)
+            end_hidden = ~vis[:, 0] | ~vis[:, -1]
+            gap_only = (~vis).any(-1) & ~end_hidden
+            subsets = {"": None}
+            if scenario == "hidden":
+                subsets = {"": None, " [interior gaps only]": gap_only,
+                           " [an end hidden]": end_hidden}
             res = {}
             for name, ref in (("oracle", False), ("refined", True)):
                 _, c, d = reconstruct(obs.points, obs.order, spec, refine=ref)
-                res[name] = score(c, curve, d.ok)
+                for tag, sub_ in subsets.items():
+                    res[name + tag] = score(c, curve, d.ok, sub_)
             if _label is not None:
                 lab = _label(obs.points, spec)
                 for name, ref in (("PCLG + spline", False), ("PCLG + refined", True)):
@@ -95,14 +105,17 @@ def main():
             o_le, o_cs = np.mean(res["oracle"][0]), np.mean(res["oracle"][1])
             r_le, r_cs = np.mean(res["refined"][0]), np.mean(res["refined"][1])
             if scenario == "clean":
-                ok = r_le <= 1.1 * o_le and r_cs <= 1.1 * o_cs
+                ok = bool(r_le <= 1.1 * o_le and r_cs <= 1.1 * o_cs)
                 checks.append((f"clean N={n}: refined within 10 % of oracle or below",
                                f"length {r_le:.3f} vs {o_le:.3f} %, cs {r_cs:.3f} vs "
                                f"{o_cs:.3f} mm", ok))
             if scenario == "hidden" and n in (8, 16):
-                gain = 1.0 - r_cs / o_cs
-                checks.append((f"hidden N={n} ({100 * hidden_frac:.1f} % hidden): refined "
-                               "cs >= 30 % below oracle", f"{100 * gain:.1f} % below", gain >= 0.3))
+                for tag in ("", " [interior gaps only]", " [an end hidden]"):
+                    g = 1.0 - np.mean(res["refined" + tag][1]) / np.mean(res["oracle" + tag][1])
+                    checks.append((f"hidden N={n} ({100 * hidden_frac:.1f} % hidden){tag}: "
+                                   "refined cs >= 30 % below oracle",
+                                   f"{100 * g:.1f} % below ({len(res['oracle' + tag][1])} "
+                                   "frames)", bool(g >= 0.3)))
             if scenario == "loops":
                 checks.append((f"loops N={n}: max cross-section error", f"oracle "
                                f"{np.max(res['oracle'][1]):.1f} mm, refined "
@@ -111,7 +124,7 @@ def main():
             "frames |\n|---|---|---|---|---|---|---|")
     lines = [head] + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     table = "\n".join(lines)
-    chk = "\n".join(f"- {'PASS' if ok else ('FAIL' if ok is False else 'info')}: {a} — {b}"
+    chk = "\n".join(f"- {'info' if ok is None else ('PASS' if ok else 'FAIL')}: {a} — {b}"
                     for a, b, ok in checks)
     text = (f"# Reconstruction accuracy\n\n1 m cables, noise {SIGMA * 1e3:.2f} mm per "
             f"coordinate, {args.frames} frames per cell (half smooth random, half hanging; "

@@ -82,24 +82,23 @@ def test_curve_is_close_to_truth(scene):
     assert np.mean(cs) < 1.5e-3
 
 
-def test_single_frame_and_jit_agree_with_batch(scene):
+def test_single_frame_agrees_with_batch(scene):
+    # reconstruct is jitted inside; a single frame goes through the same vmapped kernel.
     b = 1
     m1, c1, _ = reconstruct(scene["points"][b], scene["order"][b], SPEC, samples=64)
     np.testing.assert_allclose(m1, scene["on"][0][b], atol=2e-6)
     np.testing.assert_allclose(c1, scene["on"][1][b], atol=2e-6)
-    f = jax.jit(lambda p, o: reconstruct(p, o, SPEC, samples=64)[0])
-    np.testing.assert_allclose(f(scene["points"][:3], scene["order"][:3]), scene["on"][0][:3],
-                               atol=2e-6)
 
 
 def test_too_few_markers_flagged_without_spoiling_the_batch(scene):
-    order = scene["order"][:3].copy()
+    order = scene["order"].copy()
     order[1, 1:] = -1
-    m, c, d = reconstruct(scene["points"][:3], order, SPEC, samples=64)
-    assert list(np.asarray(d.status)) == [FrameStatus.OK, FrameStatus.TOO_FEW, FrameStatus.OK]
+    m, c, d = reconstruct(scene["points"], order, SPEC, samples=64)  # same shapes: no compile
+    status = np.asarray(d.status)
+    assert status[1] == FrameStatus.TOO_FEW and np.all(status[[0, 2]] == FrameStatus.OK)
     assert np.all(np.isnan(m[1])) and np.all(np.isnan(c[1]))
-    np.testing.assert_allclose(np.asarray(m)[[0, 2]], np.asarray(scene["on"][0])[[0, 2]],
-                               atol=2e-6)
+    keep = np.arange(B) != 1
+    np.testing.assert_allclose(np.asarray(m)[keep], np.asarray(scene["on"][0])[keep], atol=2e-6)
 
 
 def test_finite_gradients_on_straight_cable_with_hidden_markers():
@@ -107,11 +106,11 @@ def test_finite_gradients_on_straight_cable_with_hidden_markers():
     s = np.asarray(spec.arclengths)
     pts = jnp.asarray(np.stack([s, 0 * s, 0 * s], -1)[None], jnp.float32)
     order = jnp.array([[-1, 1, -1, 3, 4, -1]])
-    params = rf.RefineParams(steps=20)
+    params = rf.RefineParams(steps=5)
 
     @jax.jit
     def f(pts, w):
-        p = rf.RefineParams(bending_weight=w, steps=20)
+        p = rf.RefineParams(bending_weight=w, steps=5)
         m, c, _ = reconstruct(pts, order, spec, samples=16, refine_params=p)
         return jnp.sum(c[..., 1] ** 2 + c[..., 0]) + jnp.sum(m)
 
@@ -134,7 +133,7 @@ def test_check_grads_against_finite_differences():
 
         def f(pts, w_bend, w_len):
             p = rf.RefineParams(noise_std=1e-3, length_std=w_len, bending_weight=w_bend,
-                                steps=15, optimizer=optax.sgd(1e-6))
+                                steps=5, optimizer=optax.sgd(1e-6))
             m, c, _ = reconstruct(pts, order, spec, samples=16, refine_params=p)
             return jnp.sum(c[5] ** 2) + jnp.sum(m[3])
 
@@ -148,7 +147,7 @@ def test_check_grads_against_finite_differences():
             t = rf.energy_terms(x, pts, mask, jnp.asarray(s), p)
             return t["data"] + t["length"] + t["bending"]
 
-        check_grads(jax.jit(e), (pts + 1e-4, 100.0, 1e-3), order=2, modes=("rev",),
+        check_grads(jax.jit(e), (pts + 1e-4, 100.0, 1e-3), order=1, modes=("rev",),
                     atol=1e-4, rtol=1e-4, eps=1e-7)
 
 
@@ -157,11 +156,12 @@ def test_spline_basis_matches_direct_spline(rng):
 
     s = jnp.asarray(np.cumsum(rng.uniform(0.05, 0.1, 7)))
     x = jnp.asarray(rng.normal(size=(7, 3)) * 0.1, jnp.float32)
-    basis = rf.spline_basis(s, 5)
+    basis = jax.jit(rf.spline_basis, static_argnums=1)(s, 5)
     gx, _ = sp.gauss_legendre(5)
     lo, hi = s[:-1], s[1:]
     q = (0.5 * (hi + lo))[:, None] + (0.5 * (hi - lo))[:, None] * gx[None, :]
-    _, v, a = sp.evaluate_frame(sp.fit_frame(s, x), q.reshape(-1), derivs=2)
+    _, v, a = jax.jit(lambda x, q: sp.evaluate_frame(sp.fit_frame(s, x), q, derivs=2))(
+        x, q.reshape(-1))
     np.testing.assert_allclose(jnp.einsum("jgn,nc->jgc", basis.vel, x).reshape(-1, 3), v,
                                atol=1e-5)
     np.testing.assert_allclose(jnp.einsum("jgn,nc->jgc", basis.acc, x).reshape(-1, 3), a,

@@ -1,0 +1,47 @@
+"""The whole estimator: label the detections, then reconstruct and refine the cable.
+
+``estimate`` = :func:`dlojax.labeling.label` + :func:`dlojax.reconstruct.reconstruct`,
+returning the :class:`dlojax.spec.Estimate` pytree that the CLI writes.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from dlojax.reconstruct import reconstruct
+from dlojax.refine import RefineParams
+from dlojax.spec import DLOSpec, Estimate, FrameStatus
+
+__all__ = ["estimate"]
+
+
+def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128,
+             refine: bool = True, refine_params: RefineParams | None = None,
+             **label_kw) -> Estimate:
+    """Shape of the cable in every frame from its unordered detections.
+
+    Args:
+        points: float (B, M, 3) or (M, 3) detections, metres; NaN rows are empty.
+        spec: the cable's :class:`~dlojax.spec.DLOSpec`.
+        params: labeling field parameters (``dlojax.field.FieldParams``; default from
+            the spec).
+        anchor: None, (3,) or (B, 3) metres: where slot 0 sits.
+        samples: S, points on each returned centerline (static).
+        refine: refine under known length and least bending (static).
+        refine_params: :class:`~dlojax.refine.RefineParams` (defaults if ``None``).
+        **label_kw: passed on to :func:`dlojax.labeling.label` (``beam``, ...).
+
+    Returns:
+        :class:`~dlojax.spec.Estimate`: order (B, N), labels (B, M), markers (B, N, 3),
+        curve (B, S, 3), score (B,), ok (B,), status (B,) (the labeling's reason where it
+        failed, else the reconstruction's). Without a batch axis for (M, 3) input.
+    """
+    from dlojax.labeling import label  # its own module; imported late to keep this light
+
+    lab = label(points, spec, params, anchor, **label_kw)
+    markers, curve, recon = reconstruct(points, lab.order, spec, samples=samples,
+                                        refine=refine, refine_params=refine_params)
+    ok = lab.ok & recon.ok
+    status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
+    return Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
+                    score=lab.score, ok=ok, status=status.astype(jnp.int32))
