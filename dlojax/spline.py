@@ -9,10 +9,14 @@ Hidden markers are not knots. A frame's observed knots are packed to the front o
 fixed-size arrays (stable order, so they stay sorted) and the slots past ``count`` are
 padding whose rows of the linear system are the identity: one shape for every frame, no
 Python branching on the mask. The spline is evaluated over the whole parameter range
-``[s_0, s_{N-1}]``; past the first or last *observed* knot (a hidden end) it continues
-along the end tangent, at unit speed, so that the extrapolated piece has arc length equal
-to its parameter length (a free end of a cable carries no bending moment: a straight
-continuation is the least-bending guess).
+``[s_0, s_{N-1}]``. Past the first or last *observed* knot (a hidden end) there is no data,
+only a prior, and two are offered (``extrapolate=``), both at unit speed so that the
+extrapolated piece has arc length equal to its parameter length: ``"line"`` (the default
+here), straight along the end tangent, the least-bending guess; ``"arc"``, the circle
+through the three outermost observed knots, the piecewise-constant-curvature guess of the
+paper's model. On smooth random and hanging cables the arc was measured closer (see
+``experiments/reconstruction_accuracy.py``), so :func:`dlojax.reconstruct.reconstruct`
+uses it.
 
 Boundary conditions: ``"natural"`` (zero second derivative at both end knots, the default:
 a free cable end carries no moment) or ``"clamped"`` (given first derivatives ``d0``, ``d1``
@@ -24,8 +28,13 @@ dominant, so it is solved without pivoting by the Thomas algorithm (a forward an
 backward ``lax.scan`` over the knots).
 
 Arc lengths are Gauss-Legendre quadratures of the speed ``|dy/ds|`` (a square root of a
-quartic on each span); the default 8 nodes per span are exact to float32 rounding on
-circles turning up to about 2 rad per span (see the tests).
+quartic on each span); with the default 8 nodes per span they agree with a fine polyline
+of the same spline to 1e-7 relative on a circle and a helix turning 0.3-0.6 rad per span
+(float64, tests), far below the spline's own O(h^4) interpolation error.
+
+Resampling in arc length inverts the cumulative length by a table (4 sub-intervals per
+gap) plus two Newton steps with exact partial quadratures: the samples are even in arc
+length to 1e-8 m in float64 and ~1e-6 m in float32 on a 1.4 m curve (tests).
 
 Kernels are written for one frame (``*_frame``); the public functions take a leading
 batch axis B and ``vmap`` those.

@@ -50,6 +50,8 @@ def scipy_frames(points, order, s, samples, limit=500):
     for i in range(b):
         o = order[i]
         keep = o >= 0
+        if keep.sum() < 2:
+            continue
         CubicSpline(s[keep], pts[i, o[keep]], bc_type="natural")(q)
     return (time.perf_counter() - t) / b
 
