@@ -6,6 +6,7 @@ returning the :class:`dlojax.spec.Estimate` pytree that the CLI writes.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from dlojax.reconstruct import reconstruct
@@ -38,10 +39,17 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
     """
     from dlojax.labeling import label  # its own module; imported late to keep this light
 
+    points = jnp.asarray(points)
+    single = points.ndim == 2
+    if single:
+        points = points[None]
     lab = label(points, spec, params, anchor, **label_kw)
     markers, curve, recon = reconstruct(points, lab.order, spec, samples=samples,
                                         refine=refine, refine_params=refine_params)
     ok = lab.ok & recon.ok
     status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
-    return Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
-                    score=lab.score, ok=ok, status=status.astype(jnp.int32))
+    est = Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
+                   score=lab.score, ok=ok, status=status.astype(jnp.int32))
+    if single:
+        est = jax.tree_util.tree_map(lambda a: a[0], est)
+    return est

@@ -23,8 +23,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dlojax import refine as rf
 from dlojax import spline as sp
+from dlojax.refine import RefineParams, energy_terms, spline_basis
+from dlojax.refine import refine as _refine
 from dlojax.spec import DLOSpec, FrameStatus
 
 __all__ = ["Reconstruction", "reconstruct", "gather_slots"]
@@ -81,7 +82,7 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
     spl0 = sp.fit(s, p, mask)
     x0 = sp.evaluate(spl0, s, extrapolate=extrapolate)
     if refine:
-        res = rf.refine(x0, p, mask, s, params)
+        res = _refine(x0, p, mask, s, params)
         # Frames without two observed markers keep the (meaningless) start; flagged below.
         x = jnp.where(ok[:, None, None], res.markers, x0)
         spl = sp.fit(s, x)
@@ -91,10 +92,10 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
     else:
         x = x0
         curve, _, total = sp.resample(spl0, samples, extrapolate=extrapolate)
-        basis = rf.spline_basis(s, params.nodes)
+        basis = spline_basis(s, params.nodes)
 
         def one(xx, pp, mm):
-            t = rf.energy_terms(xx, pp, mm, s, params, basis)
+            t = energy_terms(xx, pp, mm, s, params, basis)
             n_obs = jnp.maximum(jnp.sum(mm), 1)
             e = t["data"] + t["length"] + t["bending"]
             return (jnp.sqrt(jnp.sum(t["sq"]) / n_obs), jnp.sum(t["lengths"]) - (s[-1] - s[0]),
@@ -111,7 +112,7 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
 
 
 def reconstruct(points, order, spec: DLOSpec, samples: int = 128, refine: bool = True,
-                refine_params: rf.RefineParams | None = None, extrapolate: str = "arc"):
+                refine_params: RefineParams | None = None, extrapolate: str = "arc"):
     """Markers and centerline of each frame from its labelled detections.
 
     Args:
@@ -155,7 +156,7 @@ def reconstruct(points, order, spec: DLOSpec, samples: int = 128, refine: bool =
         raise ValueError(f"samples must be an integer >= 2, got {samples!r}")
     if extrapolate not in ("arc", "line"):
         raise ValueError(f"extrapolate must be 'arc' or 'line', got {extrapolate!r}")
-    params = rf.RefineParams() if refine_params is None else refine_params
+    params = RefineParams() if refine_params is None else refine_params
     if not jnp.issubdtype(points.dtype, jnp.floating):
         points = points.astype(float)
     s = jnp.asarray(spec.arclengths, points.dtype)

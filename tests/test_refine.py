@@ -4,9 +4,9 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from dlojax import refine as rf
 from dlojax import shapes
 from dlojax.reconstruct import reconstruct
+from dlojax.refine import RefineParams, energy_terms, spline_basis
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec, FrameStatus
 
@@ -106,11 +106,11 @@ def test_finite_gradients_on_straight_cable_with_hidden_markers():
     s = np.asarray(spec.arclengths)
     pts = jnp.asarray(np.stack([s, 0 * s, 0 * s], -1)[None], jnp.float32)
     order = jnp.array([[-1, 1, -1, 3, 4, -1]])
-    params = rf.RefineParams(steps=5)
+    params = RefineParams(steps=5)
 
     @jax.jit
     def f(pts, w):
-        p = rf.RefineParams(bending_weight=w, steps=5)
+        p = RefineParams(bending_weight=w, steps=5)
         m, c, _ = reconstruct(pts, order, spec, samples=16, refine_params=p)
         return jnp.sum(c[..., 1] ** 2 + c[..., 0]) + jnp.sum(m)
 
@@ -132,7 +132,7 @@ def test_check_grads_against_finite_differences():
         import optax
 
         def f(pts, w_bend, w_len):
-            p = rf.RefineParams(noise_std=1e-3, length_std=w_len, bending_weight=w_bend,
+            p = RefineParams(noise_std=1e-3, length_std=w_len, bending_weight=w_bend,
                                 steps=5, optimizer=optax.sgd(1e-6))
             m, c, _ = reconstruct(pts, order, spec, samples=16, refine_params=p)
             return jnp.sum(c[5] ** 2) + jnp.sum(m[3])
@@ -143,8 +143,8 @@ def test_check_grads_against_finite_differences():
         mask = jnp.array([True, True, True, False, True, True])
 
         def e(x, w_bend, sigma):
-            p = rf.RefineParams(noise_std=sigma, bending_weight=w_bend)
-            t = rf.energy_terms(x, pts, mask, jnp.asarray(s), p)
+            p = RefineParams(noise_std=sigma, bending_weight=w_bend)
+            t = energy_terms(x, pts, mask, jnp.asarray(s), p)
             return t["data"] + t["length"] + t["bending"]
 
         check_grads(jax.jit(e), (pts + 1e-4, 100.0, 1e-3), order=1, modes=("rev",),
@@ -156,7 +156,7 @@ def test_spline_basis_matches_direct_spline(rng):
 
     s = jnp.asarray(np.cumsum(rng.uniform(0.05, 0.1, 7)))
     x = jnp.asarray(rng.normal(size=(7, 3)) * 0.1, jnp.float32)
-    basis = jax.jit(rf.spline_basis, static_argnums=1)(s, 5)
+    basis = jax.jit(spline_basis, static_argnums=1)(s, 5)
     gx, _ = sp.gauss_legendre(5)
     lo, hi = s[:-1], s[1:]
     q = (0.5 * (hi + lo))[:, None] + (0.5 * (hi - lo))[:, None] * gx[None, :]
@@ -176,4 +176,4 @@ def test_rejects_bad_arguments(scene):
     with pytest.raises(ValueError, match="integer"):
         reconstruct(scene["points"], scene["order"].astype(float), SPEC)
     with pytest.raises(ValueError, match="steps"):
-        rf.RefineParams(steps=-1)
+        RefineParams(steps=-1)
