@@ -93,7 +93,7 @@ def main():
                 for tag, sub_ in subsets.items():
                     res[name + tag] = score(c, curve, d.ok, sub_)
             if _label is not None:
-                lab = _label(obs.points, spec)
+                lab = _label(obs.points, spec, anchor=curve[:, 0])  # slot 0 at the true start
                 for name, ref in (("PCLG + spline", False), ("PCLG + refined", True)):
                     _, c, d = reconstruct(obs.points, lab.order, spec, refine=ref)
                     res[name] = score(c, curve, d.ok & lab.ok)
