@@ -1,0 +1,377 @@
+"""The PCC probability field of PCLG and its learnable parameters.
+
+A candidate ``q`` seen from the current chain point ``p`` with unit tangent ``t`` at ``p``
+has polar coordinates ``rho = |q - p|`` and ``theta = angle(t, q - p)`` in ``[0, pi]``.
+Under piecewise constant curvature an arc of length ``L`` leaving ``p`` along ``t`` ends on
+the locus ``rho*(theta) = L sin(theta) / theta``. The measurement is Gaussian around that
+locus in the dimensionless coordinates ``(r, theta)`` with ``r = rho / L``:
+
+    log p(q | p) = max over mu in [0, pi] of log N([r, theta]; [sinc(mu), mu], Sigma).
+
+The maximum over ``mu`` is taken in closed form to first order (the Sampson distance: the
+Mahalanobis distance to the locus linearised at ``mu = theta``), which is exact on the
+locus, smooth, and O(1) per pair instead of a grid over ``mu``:
+
+    d^2 = (r - sinc(theta))^2 / (n^T Sigma n),   n = (1, -sinc'(theta)).
+
+Making ``r`` relative to the arc length ``L`` keeps one parameter set valid for any
+spacing and cable length; only the noise part of ``Sigma`` depends on ``noise / L``
+(see :func:`default_params`).
+
+Tangents: the walk estimates the tangent at the current point locally, from the circle
+through the last three chain points (:func:`circle_tangent`), or from the last chord and
+its known arc length (the cone rule, :func:`cone_theta`); the paper's rule reflects the
+previous tangent across the chord (:func:`reflect`), which accumulates error.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dlojax.geometry import safe_arccos, safe_div, safe_norm, safe_normalize, sinc_arc
+
+__all__ = [
+    "FieldParams",
+    "default_params",
+    "covariance",
+    "slack",
+    "occlusion_penalty",
+    "outlier_penalty",
+    "bend_weight",
+    "inv_sinc",
+    "log_likelihood",
+    "log_likelihood_matrix",
+    "polar",
+    "reflect",
+    "circle_tangent",
+    "cone_theta",
+    "step_logits",
+    "null_logit",
+]
+
+# The default tracker noise (Polaris-class), metres per coordinate.
+NOISE_STD = 0.25e-3
+
+
+class FieldParams(NamedTuple):
+    """Learnable parameters of the field and the walk (a pytree; every leaf a float array).
+
+    Attributes:
+        sigma_chol: (3,) log-Cholesky factor of Sigma over (r, theta):
+            ``[log l11, l21, log l22]``, ``Sigma = L L^T``, positive-definite by construction.
+        log_slack: log of sigma_L / delta (the connectivity slack relative to the arc length).
+        log_occlusion: log of the penalty (nats) per hidden marker (skipped inside the
+            chain or missing at its ends).
+        log_outlier: log of the penalty (nats) per detection that no chain explains.
+        log_bend: log of the weight w of the bending prior ``-w theta^2`` per step.
+    """
+
+    sigma_chol: jax.Array
+    log_slack: jax.Array
+    log_occlusion: jax.Array
+    log_outlier: jax.Array
+    log_bend: jax.Array
+
+
+def default_params(
+    spec=None,
+    noise_std: float = NOISE_STD,
+    model_r: float = 0.03,
+    model_theta: float = 0.15,
+    occlusion: float = math.log(10.0),
+    outlier: float = 5.0,
+    bend: float = 0.5,
+) -> FieldParams:
+    """Parameters derived from geometry and the tracker noise.
+
+    ``Sigma`` is diagonal: ``var_r = (sqrt(2) noise / delta)^2 + model_r^2`` (a chord
+    between two noisy points has sqrt(2) times the per-coordinate noise; ``model_r`` is the
+    relative chord-length error of the constant-curvature assumption on a segment whose
+    curvature varies) and ``var_theta = (3 noise / delta)^2 + model_theta^2`` (a local
+    tangent from three noisy points is off by a few noise/delta; ``model_theta`` (rad) is
+    the tangent's model error where the curvature changes between segments).
+    The slack ``sigma_L`` is 4 standard deviations of ``r``. The occlusion penalty is the
+    log-odds of a marker being hidden at a tracker that loses about 1 marker in 10; an
+    outlier costs 5 nats, so a candidate is accepted up to about 4 sigma off the locus;
+    the bending prior is a Gaussian on theta of 1 rad standard deviation, so it breaks
+    ties in favour of the straighter continuation without vetoing sharp bends.
+
+    Args:
+        spec: a :class:`dlojax.spec.DLOSpec` for the noise term relative to its mean
+            spacing; ``None`` uses the model terms only (valid for any spacing where the
+            noise is small against the spacing).
+        noise_std: tracker noise, metres per coordinate.
+
+    Returns:
+        A :class:`FieldParams` of float32 leaves.
+    """
+    if spec is not None:
+        rel = float(noise_std) / float(spec.mean_spacing)
+    else:
+        rel = 0.0
+    s_r = math.sqrt(2.0 * rel**2 + model_r**2)
+    s_t = math.sqrt(9.0 * rel**2 + model_theta**2)
+    f = jnp.float32
+    return FieldParams(
+        sigma_chol=jnp.array([math.log(s_r), 0.0, math.log(s_t)], f),
+        log_slack=jnp.array(math.log(4.0 * s_r), f),
+        log_occlusion=jnp.array(math.log(occlusion), f),
+        log_outlier=jnp.array(math.log(outlier), f),
+        log_bend=jnp.array(math.log(bend), f),
+    )
+
+
+def _chol(params: FieldParams):
+    c = params.sigma_chol
+    return jnp.exp(c[0]), c[1], jnp.exp(c[2])
+
+
+def covariance(params: FieldParams) -> jax.Array:
+    """Sigma over (r, theta), shape (2, 2), positive-definite."""
+    l11, l21, l22 = _chol(params)
+    return jnp.array([[l11 * l11, l11 * l21], [l11 * l21, l21 * l21 + l22 * l22]])
+
+
+def slack(params: FieldParams) -> jax.Array:
+    """sigma_L relative to the arc length of the step (dimensionless)."""
+    return jnp.exp(params.log_slack)
+
+
+def occlusion_penalty(params: FieldParams) -> jax.Array:
+    """Nats per skipped hidden marker."""
+    return jnp.exp(params.log_occlusion)
+
+
+def outlier_penalty(params: FieldParams) -> jax.Array:
+    """Nats per unexplained detection."""
+    return jnp.exp(params.log_outlier)
+
+
+def bend_weight(params: FieldParams) -> jax.Array:
+    """Weight w of the bending prior ``-w theta^2`` per step."""
+    return jnp.exp(params.log_bend)
+
+
+def _dsinc(theta):
+    """d/dtheta of sin(theta)/theta, finite (-theta/3) near 0."""
+    small = jnp.abs(theta) < 1e-3
+    t = jnp.where(small, 1.0, theta)
+    return jnp.where(small, -theta / 3.0, (t * jnp.cos(t) - jnp.sin(t)) / (t * t))
+
+
+def inv_sinc(x, iters: int = 4):
+    """theta in [0, pi] with sin(theta)/theta = x, for x in [0, 1] (clipped).
+
+    Newton from the series guess ``sqrt(6 (1 - x))``; differentiable, shapes preserved.
+    """
+    x = jnp.clip(x, 0.0, 1.0)
+    th = jnp.minimum(jnp.sqrt(6.0 * (1.0 - x) + 1e-12), math.pi)
+    # A better start far from 0: the guess above overshoots for small x.
+    th = jnp.where(x < 0.5, math.pi * (1.0 - x) ** 0.72, th)
+    for _ in range(iters):
+        d = _dsinc(th)
+        th = th - safe_div(sinc_arc(th) - x, jnp.where(jnp.abs(d) > 1e-6, d, -1e-6))
+        th = jnp.clip(th, 0.0, math.pi)
+    return th
+
+
+def log_likelihood(r, theta, params: FieldParams, skip=1):
+    """Field log-likelihood of a candidate at dimensionless ``(r, theta)`` (any shape).
+
+    Args:
+        r: rho / L, the chord to the candidate over the arc length of the step.
+        theta: angle between the tangent and the chord, radians in [0, pi].
+        skip: k, the step in slots (any shape broadcasting with ``r``): a step over
+            k - 1 hidden markers spans k arcs, and its covariance is ``k Sigma`` (the
+            constant-curvature model's error grows with the arc it spans).
+
+    Returns:
+        ``log N`` at the nearest point of the PCC locus (closed-form max over mu_theta),
+        including the Gaussian's normaliser; same shape as ``r``.
+    """
+    l11, l21, l22 = _chol(params)
+    s11 = l11 * l11
+    s12 = l11 * l21
+    s22 = l21 * l21 + l22 * l22
+    ds = _dsinc(theta)
+    kf = jnp.asarray(skip, ds.dtype)
+    var = kf * (s11 + 2.0 * s12 * ds + s22 * ds * ds)  # n^T (k Sigma) n, n = (1, -sinc')
+    e = r - sinc_arc(theta)
+    logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2]) + 2.0 * jnp.log(kf)
+    return -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * logdet
+
+
+def polar(base, tangent, q):
+    """(rho, theta) of ``q`` (..., 3) seen from ``base`` (..., 3) with unit ``tangent``."""
+    d = q - base
+    rho = safe_norm(d)
+    cos_t = safe_div(jnp.sum(d * tangent, axis=-1), rho)
+    return rho, safe_arccos(cos_t)
+
+
+def reflect(tangent, chord_dir):
+    """The paper's rule: tangent at the chord's end, the start tangent reflected across it."""
+    return 2.0 * jnp.sum(tangent * chord_dir, -1, keepdims=True) * chord_dir - tangent
+
+
+def circle_tangent(a, b, c):
+    """Unit tangent at ``c`` (pointing onward) of the circle through ``a, b, c`` (..., 3).
+
+    The tangent at the middle point is ``|e2| e1/|e1| + |e1| e2/|e2|`` (it splits the
+    turning angle in the ratio of the half arc angles); reflecting it across the chord
+    ``b -> c`` gives the tangent at ``c``. Collinear points give the line's direction, with
+    no division by the (infinite) radius.
+    """
+    e1 = b - a
+    e2 = c - b
+    n1 = safe_norm(e1, keepdims=True)
+    n2 = safe_norm(e2, keepdims=True)
+    u1 = safe_div(e1, n1)
+    u2 = safe_div(e2, n2)
+    m = safe_normalize(n2 * u1 + n1 * u2)
+    return safe_normalize(reflect(m, u2))
+
+
+def cone_theta(prev_dir, prev_half_angle, d, rho):
+    """theta of chords ``d`` (..., 3) (lengths ``rho``) from the cone of tangents.
+
+    The last chord (unit ``prev_dir``) of an arc with half angle ``a`` leaves its end at
+    angle ``a`` to the chord, in a plane the two points do not fix: the tangent lies on a
+    cone around ``prev_dir``. The angle of ``d`` to the nearest tangent on it is
+    ``|phi - a|`` with ``phi = angle(prev_dir, d)``.
+    """
+    cos_phi = safe_div(jnp.sum(d * prev_dir, axis=-1), rho)
+    return jnp.abs(safe_arccos(cos_phi) - prev_half_angle)
+
+
+def null_logit(params: FieldParams) -> jax.Array:
+    """Gain of stopping the chain: the reference 0 against which step logits compare.
+
+    A candidate's logit (see :func:`step_logits`) already includes the outlier penalty it
+    saves, so stopping (every remaining detection an outlier) scores 0.
+    """
+    return jnp.zeros((), params.log_outlier.dtype)
+
+
+def step_logits(
+    prev_points,
+    candidates,
+    mask,
+    spec,
+    params: FieldParams,
+    slot=0,
+    prev_arcs=None,
+    tangent="circle",
+    max_skip: int = 4,
+):
+    """Log-likelihood gain of each candidate as the next chain point (differentiable).
+
+    This is the exact per-step score the walk of :func:`dlojax.labeling.label` uses for
+    its local tangent modes; softmax over it (with :func:`null_logit` appended for "the
+    chain ends here") is the teacher-forced next-point distribution of a known chain.
+
+    Args:
+        prev_points: (H, 3) metres, H in {1, 2, 3}: the last chain points, oldest first,
+            the current point last. NaN-free; H fixes which rule applies (H = 1: first
+            step, theta free; H = 2: cone rule; H = 3: circle or cone, per ``tangent``).
+        candidates: (C, 3) metres.
+        mask: (C,) bool, candidates that may be chosen.
+        spec: :class:`dlojax.spec.DLOSpec`.
+        params: :class:`FieldParams`.
+        slot: slot of the current point (int; sets the arc lengths of each skip).
+        prev_arcs: (H-1,) arc lengths between consecutive ``prev_points`` (metres);
+            default: one spacing each.
+        tangent: ``"circle"`` or ``"chord"``.
+        max_skip: largest step in slots (skips over up to ``max_skip - 1`` hidden markers).
+
+    Returns:
+        logits (C,) (``-inf`` where masked or out of reach) and skips (C,) int32, the
+        number of slots each candidate would advance.
+    """
+    prev_points = jnp.asarray(prev_points)
+    h = prev_points.shape[0]
+    arcl = spec.arclengths
+    if prev_arcs is None:
+        prev_arcs = jnp.broadcast_to(spec.mean_spacing, (max(h - 1, 0),))
+    p0 = prev_points[-1]
+    d = candidates - p0
+    rho = safe_norm(d)
+    tan = None
+    if h >= 2:
+        chord = p0 - prev_points[-2]
+        cn = safe_norm(chord)
+        a1 = inv_sinc(safe_div(cn, prev_arcs[-1]))
+        cone = cone_theta(safe_div(chord, cn), a1, d, rho)
+    if h >= 3 and tangent == "circle":
+        tan = circle_tangent(prev_points[-3], prev_points[-2], p0)
+    if h == 1:
+        theta = None
+    elif tan is not None:
+        theta = safe_arccos(safe_div(d @ tan, rho))
+    else:
+        theta = cone
+    return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
+
+
+def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_skip: int):
+    """Gains of candidates at chord lengths ``rho`` (metres) and angles ``theta``.
+
+    ``theta=None`` marks the first step of a chain (no tangent yet): theta is then the
+    angle that puts the candidate on the locus, ``inv_sinc(r)``, and the skip assumes a
+    nearly straight step. Shared by the walk and :func:`step_logits`.
+
+    Returns:
+        (gain, skip): gain = field log-likelihood - w theta^2 + outlier penalty +
+        occlusion penalty (``-inf`` where masked, out of reach or past the last slot), and
+        the skip k in slots, int32; both of the shape of ``rho``.
+    """
+    n = arclengths.shape[0]
+    slot = jnp.asarray(slot)
+    s0 = jnp.take(arclengths, jnp.clip(slot, 0, n - 1))
+    gap = jnp.take(arclengths, jnp.clip(slot + 1, 0, n - 1)) - s0
+    gap = jnp.where(gap > 0, gap, 1.0)
+    sl = slack(params)
+    if theta is None:
+        kf = jnp.ceil(rho / (gap * (1.0 + sl)))
+    else:
+        kf = jnp.round(safe_div(rho, gap * sinc_arc(theta)))
+    k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, max_skip), 1, max_skip).astype(jnp.int32)
+    arc = jnp.take(arclengths, jnp.clip(slot + k, 0, n - 1)) - s0
+    arc_ok = (slot + k) <= n - 1
+    arc = jnp.where(arc > 0, arc, 1.0)
+    r = rho / arc
+    if theta is None:
+        theta = inv_sinc(r)
+    ll = log_likelihood(r, theta, params, k)
+    # Every marker off the chain is hidden (occlusion penalty each, ends included) and
+    # every detection off it an outlier: a step to a new detection saves one of each,
+    # whatever k (the markers it skips are hidden either way). Long skips pay through
+    # the widening covariance k Sigma instead.
+    gain = (
+        ll
+        - bend_weight(params) * theta * theta
+        + outlier_penalty(params)
+        + occlusion_penalty(params)
+    )
+    reach = rho <= arc * (1.0 + sl)
+    ok = mask & arc_ok & reach
+    return jnp.where(ok, gain, -jnp.inf), k
+
+
+def log_likelihood_matrix(points, tangents, arc, params: FieldParams):
+    """The field as a matrix: entry (i, j) is log p(q_j | p_i, t_i) for an arc ``arc``.
+
+    Args:
+        points: (M, 3) metres; tangents: (M, 3) unit tangents at each point;
+        arc: scalar arc length of the step (metres).
+
+    Returns:
+        (M, M) log-likelihoods (the diagonal is meaningless: a point is no neighbour of
+        itself). Batch with ``jax.vmap`` for (B, M, M).
+    """
+    rho, theta = polar(points[:, None, :], tangents[:, None, :], points[None, :, :])
+    return log_likelihood(rho / arc, theta, params)

@@ -1,0 +1,391 @@
+"""PCLG labeling: order unordered marker detections along the cable.
+
+One frame at a time (:func:`label_frame`), batched with ``vmap`` at the public edge
+(:func:`label`). For every start (all detections, or the most end-like ones) a beam of the
+K best partial chains walks ``N - 1`` steps under ``lax.scan``; each step scores every
+detection with the PCC field (:mod:`dlojax.field`) given a local tangent, may skip over
+hidden markers, or stops. A chain's score is
+
+    sum over steps [field log-likelihood - w theta^2]
+        - occlusion penalty * (hidden markers) - outlier penalty * (detections left out),
+
+and the chain of highest score wins; among chains within ``tie_margin`` nats of the best
+the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
+label -1; hidden markers get order -1.
+
+Orientation: with an ``anchor`` the chain end nearer the anchor is slot 0's side, and the
+number of hidden slots before the first detection is the slot whose arc length is nearest
+the anchor's distance to it (the anchor is where slot 0 sits, e.g. the clamp). Without an
+anchor, slot 0 is the chain end nearer the coordinate origin and the chain starts at slot
+0 (hidden markers at the ends are all put after the last detection).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlojax import field as F
+from dlojax.geometry import safe_div, safe_norm
+from dlojax.spec import DLOSpec, FrameStatus, Labeling
+
+__all__ = ["label", "label_frame", "TANGENTS"]
+
+TANGENTS = ("circle", "chord", "reflect")
+
+# Counts traces of the batched core (a test checks a second call does not retrace).
+_TRACES = {"n": 0}
+
+
+class _Beam(NamedTuple):
+    score: jax.Array  # (K,) nats
+    bend: jax.Array  # (K,) sum of theta^2
+    alive: jax.Array  # (K,) bool: may still extend
+    cur: jax.Array  # (K,) row of the current point
+    prev: jax.Array  # (K,) row of the previous point
+    prev2: jax.Array  # (K,) row of the one before
+    npts: jax.Array  # (K,) points on the chain
+    slot: jax.Array  # (K,) relative slot of the current point
+    arc_last: jax.Array  # (K,) arc length of the last step, metres
+    tan: jax.Array  # (K, 3) tangent at the current point (where npts >= 3)
+    visited: jax.Array  # (K, M) bool
+    order: jax.Array  # (K, N) row at each relative slot, -1 where none
+
+
+def _sanitize(points):
+    """Rows, a validity mask and whether a row is partly or wholly non-finite (not NaN)."""
+    empty = jnp.all(jnp.isnan(points), axis=-1)
+    finite = jnp.all(jnp.isfinite(points), axis=-1)
+    bad = ~finite & ~empty
+    pts = jnp.where(finite[:, None], points, 0.0)
+    return pts, finite, bad
+
+
+def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
+    """Beam walk from one start row. Returns the final beam (K entries)."""
+    m = pts.shape[0]
+    n = spec.n_markers
+    arcl = spec.arclengths.astype(pts.dtype)
+    dt = pts.dtype
+
+    # First step: no tangent; theta is the angle that puts the candidate on the locus.
+    p0 = pts[start]
+    rho0 = safe_norm(pts - p0)
+    mask0 = valid & (jnp.arange(m) != start)
+    gain0, k0 = F.candidate_gain(rho0, None, mask0, 0, arcl, params, max_skip)
+    theta0 = F.inv_sinc(rho0 / jnp.where(arcl[jnp.clip(k0, 0, n - 1)] > 0,
+                                         arcl[jnp.clip(k0, 0, n - 1)], 1.0))
+    # Options: K extensions or stop right away (a lone detection: score 0).
+    opts = jnp.concatenate([gain0, jnp.zeros((1,), dt)])
+    top, idx = jax.lax.top_k(opts, k_beam)
+    if k_beam > m:  # pragma: no cover - k_beam is clipped by the caller
+        raise ValueError
+    is_stop = idx == m
+    j = jnp.where(is_stop, start, idx)
+    kk = jnp.where(is_stop, 0, k0[jnp.clip(idx, 0, m - 1)])
+    # A second "stop" option would duplicate the first: only the first stop lives.
+    first_stop = jnp.cumsum(is_stop) <= 1
+    score = jnp.where(is_stop & ~first_stop, -jnp.inf, top)
+    visited = jnp.zeros((k_beam, m), bool).at[:, start].set(True)
+    visited = visited.at[jnp.arange(k_beam), j].set(True)
+    order = jnp.full((k_beam, n), -1, jnp.int32).at[:, 0].set(start)
+    order = order.at[jnp.arange(k_beam), kk].set(j.astype(jnp.int32))
+    arc_last = jnp.where(is_stop, 1.0, arcl[jnp.clip(kk, 0, n - 1)])
+    beam = _Beam(
+        score=score,
+        bend=jnp.where(is_stop, 0.0, theta0[jnp.clip(idx, 0, m - 1)] ** 2),
+        alive=~is_stop,
+        cur=j.astype(jnp.int32),
+        prev=jnp.full((k_beam,), start, jnp.int32),
+        prev2=jnp.full((k_beam,), start, jnp.int32),
+        npts=jnp.where(is_stop, 1, 2).astype(jnp.int32),
+        slot=kk.astype(jnp.int32),
+        arc_last=arc_last.astype(dt),
+        tan=jnp.zeros((k_beam, 3), dt),
+        visited=visited,
+        order=order,
+    )
+
+    def entry_gains(b: _Beam):
+        """Gains (M,) of every candidate for one beam entry, and their skips, thetas."""
+        pc = pts[b.cur]
+        d = pts - pc
+        rho = safe_norm(d)
+        chord = pc - pts[b.prev]
+        cn = safe_norm(chord)
+        a1 = F.inv_sinc(safe_div(cn, b.arc_last))
+        u1 = safe_div(chord, cn)
+        cone = F.cone_theta(u1, a1, d, rho)
+        if tangent == "chord":
+            theta = cone
+        else:
+            th_t = jnp.arccos(jnp.clip(safe_div(d @ b.tan, rho), -1.0 + 1e-7, 1.0 - 1e-7))
+            theta = jnp.where(b.npts >= 3, th_t, cone)
+        mask = valid & ~b.visited & b.alive
+        g, k = F.candidate_gain(rho, theta, mask, b.slot, arcl, params, max_skip)
+        return g, k, theta, a1, u1
+
+    def new_tangent(b: _Beam, j, a1, u1):
+        """Tangent at the new point j, reached from b.cur (npts after the step >= 3)."""
+        pc = pts[b.cur]
+        q = pts[j]
+        if tangent == "circle":
+            return F.circle_tangent(pts[b.prev], pc, q)
+        if tangent == "reflect":
+            d = q - pc
+            u2 = safe_div(d, safe_norm(d))
+            # At the third point the tangent at the current one comes from the cone,
+            # in the plane of the two chords; afterwards it is carried by reflection.
+            w = u2 - jnp.dot(u2, u1) * u1
+            wn = safe_norm(w)
+            w = jnp.where(wn > 1e-9, safe_div(w, wn), 0.0)
+            t_cone = jnp.cos(a1) * u1 + jnp.sin(a1) * w
+            t_cur = jnp.where(b.npts >= 3, b.tan, t_cone)
+            return F.reflect(t_cur, u2)
+        return b.tan
+
+    def step(beam: _Beam, _):
+        g, k, theta, a1, u1 = jax.vmap(entry_gains)(beam)  # (K, M)
+        ext = beam.score[:, None] + g
+        stay = beam.score[:, None]
+        opts = jnp.concatenate([ext, stay], axis=1).reshape(-1)
+        if k_beam == 1:
+            idx = jnp.argmax(opts)[None]
+            top = opts[idx]
+        else:
+            top, idx = jax.lax.top_k(opts, k_beam)
+        parent = idx // (m + 1)
+        choice = idx % (m + 1)
+        is_stop = choice == m
+        b = jax.tree_util.tree_map(lambda x: x[parent], beam)
+        jj = jnp.clip(choice, 0, m - 1)
+        kk = jnp.where(is_stop, 0, k[parent, jj])
+        th = theta[parent, jj]
+        ext_ok = ~is_stop
+        tan_new = jax.vmap(new_tangent)(b, jj, a1[parent], u1[parent])
+        new_slot = b.slot + kk
+        rows = jnp.arange(k_beam)
+        visited = b.visited.at[rows, jj].set(b.visited[rows, jj] | ext_ok)
+        order = b.order.at[rows, jnp.where(ext_ok, new_slot, n)].set(
+            jj.astype(jnp.int32), mode="drop")
+        arc_new = arcl[jnp.clip(new_slot, 0, n - 1)] - arcl[jnp.clip(b.slot, 0, n - 1)]
+        out = _Beam(
+            score=top,
+            bend=jnp.where(ext_ok, b.bend + th * th, b.bend),
+            alive=b.alive & ext_ok,
+            cur=jnp.where(ext_ok, jj, b.cur).astype(jnp.int32),
+            prev=jnp.where(ext_ok, b.cur, b.prev),
+            prev2=jnp.where(ext_ok, b.prev, b.prev2),
+            npts=b.npts + ext_ok.astype(jnp.int32),
+            slot=new_slot.astype(jnp.int32),
+            arc_last=jnp.where(ext_ok, arc_new, b.arc_last),
+            tan=jnp.where(ext_ok[:, None], tan_new, b.tan),
+            visited=visited,
+            order=order,
+        )
+        return out, None
+
+    if n > 2:
+        beam, _ = jax.lax.scan(step, beam, None, length=n - 2)
+    return beam
+
+
+def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
+    """Final (N,) order from relative slots 0..last_slot, oriented and shifted."""
+    n = order_rel.shape[0]
+    first = pts[order_rel[0]]
+    last = pts[order_rel[jnp.clip(last_slot, 0, n - 1)]]
+    if has_anchor:
+        d0 = safe_norm(first - anchor)
+        d1 = safe_norm(last - anchor)
+        rev = d1 < d0
+        dnear = jnp.minimum(d0, d1)
+        spare = n - 1 - last_slot
+        h = jnp.arange(n)
+        # A chord is never longer than its arc: the first slot whose arc length reaches
+        # the anchor distance (less the slack) counts the hidden slots before the chain.
+        reach = (arcl >= dnear - tol) & (h <= spare)
+        h0 = jnp.where(jnp.any(reach), jnp.argmax(reach), spare)
+    else:
+        rev = safe_norm(last) < safe_norm(first)
+        h0 = 0
+    i = jnp.arange(n) - h0
+    src = jnp.where(rev, last_slot - i, i)
+    ok = (i >= 0) & (i <= last_slot)
+    return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
+
+
+def end_scores(pts, valid, spacing):
+    """How end-like each detection is (M,), higher = more end-like.
+
+    An interior marker has detections at about one spacing on both sides; an end has
+    them on one side only. The score is minus the best "opposite pair": the most negative
+    cosine between the directions to two detections within 1.3 spacings. Used to restrict
+    the starts of the walk.
+    """
+    d = pts[None, :, :] - pts[:, None, :]
+    rho = safe_norm(d)
+    u = safe_div(d, rho[..., None])
+    near = valid[None, :] & valid[:, None] & (rho > 0.3 * spacing) & (rho < 1.3 * spacing)
+    c = jnp.einsum("ijc,ikc->ijk", u, u)
+    pair = near[:, :, None] & near[:, None, :]
+    worst = jnp.min(jnp.where(pair, c, 1.0), axis=(1, 2))
+    return jnp.where(valid, worst, -jnp.inf)
+
+
+def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
+                max_skip=8, tangent="circle", n_starts=None, tie_margin=1.0):
+    """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
+
+    Returns a :class:`dlojax.spec.Labeling` without the batch axis:
+    order (N,), labels (M,), score (), ok (), status ().
+    """
+    m = points.shape[0]
+    n = spec.n_markers
+    pts, valid, bad = _sanitize(points)
+    arcl = spec.arclengths.astype(pts.dtype)
+    n_valid = jnp.sum(valid)
+    k_beam = int(min(beam, m + 1))
+
+    if n_starts is None or n_starts >= m:
+        starts = jnp.arange(m)
+        start_ok = valid
+    else:
+        es = end_scores(pts, valid, spec.mean_spacing.astype(pts.dtype))
+        _, starts = jax.lax.top_k(es, n_starts)
+        start_ok = valid[starts]
+
+    walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
+                             k_beam=k_beam, max_skip=max_skip, tangent=tangent)
+    beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
+    score = jnp.where(start_ok[:, None], beams.score, -jnp.inf).reshape(-1)
+    bend = beams.bend.reshape(-1)
+    best = jnp.max(score)
+    near = score >= best - tie_margin
+    pick = jnp.argmin(jnp.where(near, bend, jnp.inf))
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
+    order_rel = flat.order[pick]
+    last_slot = flat.slot[pick]
+    npts = flat.npts[pick]
+    chain_score = (score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
+                   - F.occlusion_penalty(params) * (n - 1))
+
+    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
+    tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
+    order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
+    labels = jnp.full((m,), -1, jnp.int32).at[jnp.where(order >= 0, order, m)].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop")
+
+    status = jnp.where(
+        jnp.any(bad), FrameStatus.NON_FINITE,
+        jnp.where(n_valid < 2, FrameStatus.TOO_FEW,
+                  jnp.where(~jnp.isfinite(best) | (npts < 2), FrameStatus.NO_CHAIN,
+                            FrameStatus.OK))).astype(jnp.int32)
+    ok = status == FrameStatus.OK
+    order = jnp.where(ok, order, -1).astype(jnp.int32)
+    labels = jnp.where(ok, labels, -1)
+    chain_score = jnp.where(ok, chain_score, -jnp.inf)
+    return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status)
+
+
+@functools.partial(jax.jit, static_argnames=("beam", "max_skip", "tangent", "n_starts",
+                                             "has_anchor", "tie_margin"))
+def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
+                 has_anchor, tie_margin):
+    _TRACES["n"] += 1
+
+    def one(p, a):
+        return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
+                           max_skip=max_skip, tangent=tangent, n_starts=n_starts,
+                           tie_margin=tie_margin)
+
+    return jax.vmap(one)(points, anchor)
+
+
+def _check_inputs(points, spec, anchor):
+    if not isinstance(spec, DLOSpec):
+        raise ValueError(f"spec must be a DLOSpec, got {type(spec).__name__}")
+    pts = jnp.asarray(points)
+    if not jnp.issubdtype(pts.dtype, jnp.floating):
+        if jnp.issubdtype(pts.dtype, jnp.integer):
+            pts = pts.astype(jnp.float32)
+        else:
+            raise ValueError(f"points must be a float array, got dtype {pts.dtype}")
+    single = pts.ndim == 2
+    if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
+        raise ValueError(f"points must have shape (M, 3) or (B, M, 3), got {pts.shape}")
+    if single:
+        pts = pts[None]
+    b, m = pts.shape[0], pts.shape[1]
+    if m < 1:
+        raise ValueError("points must have at least one row (M >= 1)")
+    has_anchor = anchor is not None
+    if has_anchor:
+        a = jnp.asarray(anchor, pts.dtype)
+        if a.shape == (3,):
+            a = jnp.broadcast_to(a, (b, 3))
+        elif a.shape != (b, 3):
+            raise ValueError(f"anchor must have shape (3,) or ({b}, 3), got {a.shape}")
+    else:
+        a = jnp.zeros((b, 3), pts.dtype)
+    return pts, a, has_anchor, single
+
+
+def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
+          beam: int = 4, max_skip: int = 8, tangent: str = "circle",
+          n_starts: int | None = None, tie_margin: float = 1.0) -> Labeling:
+    """Order unordered detections along the cable (PCLG), batched and jitted.
+
+    Args:
+        points: (M, 3) or (B, M, 3) float, metres; NaN rows are empty slots.
+        spec: the cable's :class:`dlojax.spec.DLOSpec` (N markers, spacing).
+        params: :class:`dlojax.field.FieldParams`; default
+            ``dlojax.field.default_params(spec)``.
+        anchor: None, (3,) or (B, 3) metres: where slot 0 sits (e.g. the clamp).
+        beam: K, partial chains kept per start and step (1 = the paper's greedy walk).
+        max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
+        tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
+            the last chord) or ``"reflect"`` (the paper's reflection rule).
+        n_starts: None walks from every detection; an int walks from that many of the
+            most end-like detections (faster, see :func:`end_scores`).
+        tie_margin: nats within which the least-bending chain wins.
+
+    Returns:
+        :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
+        (M, 3): B = 1 then). ``ok`` is False (and ``status`` says why) for frames with
+        non-finite coordinates, fewer than 2 detections, or no plausible chain.
+
+    Example:
+        >>> import numpy as np
+        >>> from dlojax.spec import DLOSpec
+        >>> spec = DLOSpec(4, 0.1)
+        >>> pts = np.array([[0.2, 0, 0], [0, 0, 0], [0.3, 0, 0], [0.1, 0, 0]])
+        >>> label(pts, spec, anchor=[0, 0, 0]).order.tolist()
+        [[1, 3, 0, 2]]
+    """
+    pts, a, has_anchor, _ = _check_inputs(points, spec, anchor)
+    if tangent not in TANGENTS:
+        raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
+    if int(beam) < 1:
+        raise ValueError(f"beam must be >= 1, got {beam}")
+    if int(max_skip) < 1:
+        raise ValueError(f"max_skip must be >= 1, got {max_skip}")
+    if n_starts is not None and int(n_starts) < 1:
+        raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
+    if params is None:
+        params = F.default_params(spec)
+    return _label_batch(pts, a, spec, params, beam=int(beam), max_skip=int(max_skip),
+                        tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
+                        has_anchor=has_anchor, tie_margin=float(tie_margin))
+
+
+def trace_count() -> int:
+    """How often the batched core has been traced (compiled) so far in this process."""
+    return _TRACES["n"]
+
+
+_ = np  # numpy is used by callers' doctest examples only
