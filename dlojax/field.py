@@ -248,13 +248,14 @@ def cone_theta(prev_dir, prev_half_angle, d, rho):
     return jnp.abs(safe_arccos(cos_phi) - prev_half_angle)
 
 
-def null_logit(params: FieldParams) -> jax.Array:
-    """Gain of stopping the chain: the reference 0 against which step logits compare.
+def null_logit(params: FieldParams, remaining) -> jax.Array:
+    """Gain of stopping the chain with ``remaining`` slots after the current one.
 
-    A candidate's logit (see :func:`step_logits`) already includes the outlier penalty it
-    saves, so stopping (every remaining detection an outlier) scores 0.
+    Those slots' markers are then hidden: ``-occlusion * remaining``. A candidate's logit
+    (see :func:`step_logits`) counts the outlier penalty its detection saves, so every
+    detection left over after a stop is already accounted for.
     """
-    return jnp.zeros((), params.log_outlier.dtype)
+    return -occlusion_penalty(params) * jnp.asarray(remaining, params.log_occlusion.dtype)
 
 
 def step_logits(
@@ -325,8 +326,8 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
     nearly straight step. Shared by the walk and :func:`step_logits`.
 
     Returns:
-        (gain, skip): gain = field log-likelihood - w theta^2 + outlier penalty +
-        occlusion penalty (``-inf`` where masked, out of reach or past the last slot), and
+        (gain, skip): gain = field log-likelihood - occlusion penalty (k - 1)
+        - w theta^2 + outlier penalty (``-inf`` where masked, out of reach or past the last slot), and
         the skip k in slots, int32; both of the shape of ``rho``.
     """
     n = arclengths.shape[0]
@@ -339,7 +340,10 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
         kf = jnp.ceil(rho / (gap * (1.0 + sl)))
     else:
         kf = jnp.round(safe_div(rho, gap * sinc_arc(theta)))
-    k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, max_skip), 1, max_skip).astype(jnp.int32)
+    # A step never runs past the last slot: a candidate whose rounded skip would, is
+    # judged as the longest step left (rounding by a poor tangent must not veto it).
+    kmax = jnp.clip(n - 1 - slot, 1, max_skip)
+    k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, max_skip), 1, kmax).astype(jnp.int32)
     arc = jnp.take(arclengths, jnp.clip(slot + k, 0, n - 1)) - s0
     arc_ok = (slot + k) <= n - 1
     arc = jnp.where(arc > 0, arc, 1.0)
@@ -347,15 +351,15 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
     if theta is None:
         theta = inv_sinc(r)
     ll = log_likelihood(r, theta, params, k)
-    # Every marker off the chain is hidden (occlusion penalty each, ends included) and
-    # every detection off it an outlier: a step to a new detection saves one of each,
-    # whatever k (the markers it skips are hidden either way). Long skips pay through
-    # the widening covariance k Sigma instead.
+    # Every marker off the chain is hidden (occlusion penalty each) and every detection
+    # off it an outlier. A step charges the k - 1 markers it skips at once (and a chain
+    # that stops pays for the slots left after it, see null_logit), so that partial
+    # chains compare fairly in the beam; it saves the detection from being an outlier.
     gain = (
         ll
+        - occlusion_penalty(params) * (k - 1).astype(ll.dtype)
         - bend_weight(params) * theta * theta
         + outlier_penalty(params)
-        + occlusion_penalty(params)
     )
     reach = rho <= arc * (1.0 + sl)
     ok = mask & arc_ok & reach

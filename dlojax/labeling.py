@@ -9,6 +9,9 @@ hidden markers, or stops. A chain's score is
     sum over steps [field log-likelihood - w theta^2]
         - occlusion penalty * (hidden markers) - outlier penalty * (detections left out),
 
+(the hidden markers charged as soon as a step skips them or the chain stops, so that
+partial chains compare fairly in the beam)
+
 and the chain of highest score wins; among chains within ``tie_margin`` nats of the best
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
@@ -54,6 +57,8 @@ class _Beam(NamedTuple):
     tan: jax.Array  # (K, 3) tangent at the current point (where npts >= 3)
     visited: jax.Array  # (K, M) bool
     order: jax.Array  # (K, N) row at each relative slot, -1 where none
+    head: jax.Array  # (K, 4) rows of the first four chain points (-1 where none yet)
+    gain0: jax.Array  # (K,) gain of the first step (theta free), re-scored at the end
 
 
 def _sanitize(points):
@@ -80,10 +85,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
     theta0 = F.inv_sinc(rho0 / jnp.where(arcl[jnp.clip(k0, 0, n - 1)] > 0,
                                          arcl[jnp.clip(k0, 0, n - 1)], 1.0))
     # Options: K extensions or stop right away (a lone detection: score 0).
-    opts = jnp.concatenate([gain0, jnp.zeros((1,), dt)])
+    opts = jnp.concatenate([gain0, F.null_logit(params, n - 1)[None].astype(dt)])
     top, idx = jax.lax.top_k(opts, k_beam)
-    if k_beam > m:  # pragma: no cover - k_beam is clipped by the caller
-        raise ValueError
     is_stop = idx == m
     j = jnp.where(is_stop, start, idx)
     kk = jnp.where(is_stop, 0, k0[jnp.clip(idx, 0, m - 1)])
@@ -108,6 +111,9 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         tan=jnp.zeros((k_beam, 3), dt),
         visited=visited,
         order=order,
+        head=jnp.full((k_beam, 4), -1, jnp.int32).at[:, 0].set(start).at[:, 1].set(
+            jnp.where(is_stop, -1, j).astype(jnp.int32)),
+        gain0=jnp.where(is_stop, 0.0, gain0[jnp.clip(idx, 0, m - 1)]),
     )
 
     def entry_gains(b: _Beam):
@@ -151,7 +157,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
     def step(beam: _Beam, _):
         g, k, theta, a1, u1 = jax.vmap(entry_gains)(beam)  # (K, M)
         ext = beam.score[:, None] + g
-        stay = beam.score[:, None]
+        stay = beam.score[:, None] + jnp.where(
+            beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
         opts = jnp.concatenate([ext, stay], axis=1).reshape(-1)
         if k_beam == 1:
             idx = jnp.argmax(opts)[None]
@@ -173,6 +180,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         order = b.order.at[rows, jnp.where(ext_ok, new_slot, n)].set(
             jj.astype(jnp.int32), mode="drop")
         arc_new = arcl[jnp.clip(new_slot, 0, n - 1)] - arcl[jnp.clip(b.slot, 0, n - 1)]
+        hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
+        head = b.head.at[rows, hpos].set(jj.astype(jnp.int32), mode="drop")
         out = _Beam(
             score=top,
             bend=jnp.where(ext_ok, b.bend + th * th, b.bend),
@@ -186,12 +195,43 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
             tan=jnp.where(ext_ok[:, None], tan_new, b.tan),
             visited=visited,
             order=order,
+            head=head,
+            gain0=b.gain0,
         )
         return out, None
 
     if n > 2:
         beam, _ = jax.lax.scan(step, beam, None, length=n - 2)
-    return beam
+    return beam._replace(score=beam.score + jax.vmap(
+        lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam))
+
+
+def _rescore_first(pts, b: _Beam, arcl, params, tangent):
+    """Score change when the first step is judged like every other one (one entry).
+
+    The first step had no tangent, so any detection within an arc's reach fitted the
+    locus. Once the chain has more points, the tangent at its second point is known
+    looking backwards (circle through points 3, 2, 1, or the cone of chord 2 -> 1), and
+    the first point is scored with it, as a walk from the other end would.
+    """
+    h = jnp.clip(b.head, 0, pts.shape[0] - 1)
+    p0, p1, p2, p3 = pts[h[0]], pts[h[1]], pts[h[2]], pts[h[3]]
+    k0 = jnp.argmax(b.order == b.head[1]).astype(jnp.int32)  # slot of the second point
+    d = p0 - p1
+    rho = safe_norm(d)
+    arc = jnp.where(k0 > 0, arcl[jnp.clip(k0, 0, arcl.shape[0] - 1)], 1.0)
+    chord = p1 - p2
+    cn = safe_norm(chord)
+    s2 = jnp.argmax(b.order == b.head[2])
+    a1 = F.inv_sinc(safe_div(cn, arcl[jnp.clip(s2, 0, arcl.shape[0] - 1)] - arc))
+    theta = F.cone_theta(safe_div(chord, cn), a1, d, rho)
+    if tangent != "chord":
+        tb = F.circle_tangent(p3, p2, p1)
+        th_c = jnp.arccos(jnp.clip(safe_div(jnp.dot(d, tb), rho), -1.0 + 1e-7, 1.0 - 1e-7))
+        theta = jnp.where(b.npts >= 4, th_c, theta)
+    g = (F.log_likelihood(rho / arc, theta, params, k0) - F.bend_weight(params) * theta**2
+         - F.occlusion_penalty(params) * (k0 - 1) + F.outlier_penalty(params))
+    return jnp.where(b.npts >= 3, g - b.gain0, 0.0)
 
 
 def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
@@ -271,8 +311,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     order_rel = flat.order[pick]
     last_slot = flat.slot[pick]
     npts = flat.npts[pick]
-    chain_score = (score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
-                   - F.occlusion_penalty(params) * (n - 1))
+    chain_score = score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
 
     a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
     tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
