@@ -1,0 +1,334 @@
+"""Plain numpy reference of PCLG labeling: one frame at a time, Python loops.
+
+The same algorithm as :func:`dlojax.labeling.label` (same field, tangents, beam, skips,
+stops, first-step re-scoring, tie-break and orientation), written independently of JAX
+with loops over frames, starts, steps and beam entries (numpy only over the candidates
+of one entry). The tests use it as an independent check; the benchmark as the speed
+baseline. Float64 throughout.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dlojax.spec import DLOSpec, FrameStatus, Labeling
+
+__all__ = ["label_reference"]
+
+
+def _p(params):
+    c = np.asarray(params.sigma_chol, float)
+    l11, l21, l22 = math.exp(c[0]), float(c[1]), math.exp(c[2])
+    return dict(
+        s11=l11 * l11, s12=l11 * l21, s22=l21 * l21 + l22 * l22,
+        logdet=2.0 * (c[0] + c[2]),
+        slack=math.exp(float(params.log_slack)),
+        occ=math.exp(float(params.log_occlusion)),
+        out=math.exp(float(params.log_outlier)),
+        bend=math.exp(float(params.log_bend)),
+    )
+
+
+def _sinc(t):
+    t = np.asarray(t, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = np.sin(t) / np.where(np.abs(t) < 1e-4, 1.0, t)
+    return np.where(np.abs(t) < 1e-4, 1.0 - t * t / 6.0 + t**4 / 120.0, v)
+
+
+def _dsinc(t):
+    t = np.asarray(t, float)
+    tt = np.where(np.abs(t) < 1e-3, 1.0, t)
+    return np.where(np.abs(t) < 1e-3, -t / 3.0, (tt * np.cos(tt) - np.sin(tt)) / (tt * tt))
+
+
+def _div(a, b):
+    b = np.asarray(b, float)
+    ok = np.abs(b) > 1e-12
+    return np.where(ok, a / np.where(ok, b, 1.0), 0.0)
+
+
+def _acos(c):
+    return np.arccos(np.clip(c, -1.0 + 1e-7, 1.0 - 1e-7))
+
+
+def _inv_sinc(x):
+    x = np.clip(np.asarray(x, float), 0.0, 1.0)
+    th = np.minimum(np.sqrt(6.0 * (1.0 - x) + 1e-12), math.pi)
+    th = np.where(x < 0.5, math.pi * (1.0 - x) ** 0.72, th)
+    for _ in range(4):
+        d = _dsinc(th)
+        th = th - _div(_sinc(th) - x, np.where(np.abs(d) > 1e-6, d, -1e-6))
+        th = np.clip(th, 0.0, math.pi)
+    return th
+
+
+def _ll(r, theta, k, p):
+    ds = _dsinc(theta)
+    var = k * (p["s11"] + 2.0 * p["s12"] * ds + p["s22"] * ds * ds)
+    e = r - _sinc(theta)
+    return -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * (p["logdet"] + 2.0 * np.log(k))
+
+
+def _norm(v):
+    return np.sqrt(np.sum(v * v, axis=-1))
+
+
+def _unit(v):
+    n = _norm(v)
+    return v / n if n > 1e-12 else np.zeros_like(v)
+
+
+def _reflect(t, u):
+    return 2.0 * np.dot(t, u) * u - t
+
+
+def _circle_tangent(a, b, c):
+    e1, e2 = b - a, c - b
+    n1, n2 = _norm(e1), _norm(e2)
+    u1, u2 = _unit(e1), _unit(e2)
+    m = _unit(n2 * u1 + n1 * u2)
+    return _unit(_reflect(m, u2))
+
+
+def _gain(rho, theta, mask, slot, arcl, p, max_skip):
+    """Candidate gains and skips (see dlojax.field.candidate_gain)."""
+    n = arcl.shape[0]
+    s0 = arcl[min(max(slot, 0), n - 1)]
+    gap = arcl[min(slot + 1, n - 1)] - s0
+    gap = gap if gap > 0 else 1.0
+    if theta is None:
+        kf = np.ceil(rho / (gap * (1.0 + p["slack"])))
+    else:
+        kf = np.round(_div(rho, gap * _sinc(theta)))
+    kmax = min(max(n - 1 - slot, 1), max_skip)
+    k = np.clip(np.where(np.isfinite(kf), kf, max_skip), 1, kmax).astype(int)
+    arc = arcl[np.clip(slot + k, 0, n - 1)] - s0
+    arc_ok = slot + k <= n - 1
+    arc = np.where(arc > 0, arc, 1.0)
+    r = rho / arc
+    if theta is None:
+        theta = _inv_sinc(r)
+    g = _ll(r, theta, k, p) - p["occ"] * (k - 1) - p["bend"] * theta * theta + p["out"]
+    ok = mask & arc_ok & (rho <= arc * (1.0 + p["slack"]))
+    return np.where(ok, g, -np.inf), k, theta
+
+
+def _top(opts, k):
+    idx = np.argsort(-opts, kind="stable")[:k]
+    return opts[idx], idx
+
+
+def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
+    m, n = pts.shape[0], arcl.shape[0]
+    rho0 = _norm(pts - pts[start])
+    mask0 = valid.copy()
+    mask0[start] = False
+    g0, k0, th0 = _gain(rho0, None, mask0, 0, arcl, p, max_skip)
+    opts = np.concatenate([g0, [-p["occ"] * (n - 1)]])
+    top, idx = _top(opts, k_beam)
+    beam = []
+    for sc, i in zip(top, idx):
+        e = dict(score=sc, alive=True, cur=start, prev=start, npts=1, slot=0, arc_last=1.0,
+                 tan=np.zeros(3), visited=np.zeros(m, bool), order=-np.ones(n, int),
+                 head=[start], gain0=0.0, bend=0.0)
+        e["visited"][start] = True
+        e["order"][0] = start
+        if i == m:
+            e["alive"] = False
+        else:
+            e.update(cur=int(i), npts=2, slot=int(k0[i]), arc_last=arcl[k0[i]],
+                     gain0=g0[i], bend=th0[i] ** 2, head=[start, int(i)])
+            e["visited"][i] = True
+            e["order"][k0[i]] = i
+        beam.append(e)
+
+    for _ in range(max(n - 2, 0)):
+        cands = []
+        for bi, e in enumerate(beam):
+            pc = pts[e["cur"]]
+            d = pts - pc
+            rho = _norm(d)
+            chord = pc - pts[e["prev"]]
+            cn = _norm(chord)
+            a1 = _inv_sinc(_div(cn, e["arc_last"]))
+            u1 = _div(chord, cn)
+            cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
+            if tangent == "chord" or e["npts"] < 3:
+                theta = cone
+            else:
+                theta = _acos(_div(d @ e["tan"], rho))
+            mask = valid & ~e["visited"] & e["alive"]
+            g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
+            stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
+            cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
+        opts = np.concatenate([c[0] for c in cands])
+        if k_beam == 1:
+            idx = np.array([int(np.argmax(opts))])
+            top = opts[idx]
+        else:
+            top, idx = _top(opts, k_beam)
+        new = []
+        for sc, i in zip(top, idx):
+            par, j = divmod(int(i), m + 1)
+            e = beam[par]
+            e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),
+                      head=list(e["head"]))
+            if j == m:
+                e2["alive"] = False
+                new.append(e2)
+                continue
+            _, g, k, theta, a1, u1 = cands[par]
+            kk = int(k[j])
+            pc, q = pts[e["cur"]], pts[j]
+            if tangent == "circle":
+                tan = _circle_tangent(pts[e["prev"]], pc, q)
+            elif tangent == "reflect":
+                u2 = _div(q - pc, _norm(q - pc))
+                w = u2 - np.dot(u2, u1) * u1
+                wn = _norm(w)
+                w = w / wn if wn > 1e-9 else np.zeros(3)
+                t_cone = math.cos(a1) * u1 + math.sin(a1) * w
+                tan = _reflect(e["tan"] if e["npts"] >= 3 else t_cone, u2)
+            else:
+                tan = e["tan"]
+            ns = e["slot"] + kk
+            e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], npts=e["npts"] + 1,
+                      slot=ns, arc_last=arcl[min(ns, n - 1)] - arcl[e["slot"]], tan=tan)
+            e2["visited"][j] = True
+            e2["order"][ns] = j
+            if len(e2["head"]) < 4:
+                e2["head"].append(j)
+            new.append(e2)
+        beam = new
+
+    for e in beam:  # re-score the first step, judged backwards like the others
+        if not np.isfinite(e["score"]) or e["npts"] < 3:
+            continue
+        h = e["head"]
+        p0, p1, p2 = pts[h[0]], pts[h[1]], pts[h[2]]
+        k0_ = int(np.argmax(e["order"] == h[1]))
+        s2 = int(np.argmax(e["order"] == h[2]))
+        d = p0 - p1
+        rho = _norm(d)
+        arc = arcl[k0_] if k0_ > 0 else 1.0
+        chord = p1 - p2
+        cn = _norm(chord)
+        a1 = _inv_sinc(_div(cn, arcl[s2] - arc))
+        theta = abs(float(_acos(_div(d @ _div(chord, cn), rho))) - float(a1))
+        if tangent != "chord" and e["npts"] >= 4:
+            tb = _circle_tangent(pts[h[3]], p2, p1)
+            theta = float(_acos(_div(np.dot(d, tb), rho)))
+        g = (_ll(rho / arc, theta, k0_, p) - p["bend"] * theta**2 - p["occ"] * (k0_ - 1)
+             + p["out"])
+        e["score"] = e["score"] + float(g) - e["gain0"]
+    return beam
+
+
+def _end_scores(pts, valid, spacing):
+    m = pts.shape[0]
+    out = np.full(m, -np.inf)
+    for i in range(m):
+        if not valid[i]:
+            continue
+        d = pts - pts[i]
+        rho = _norm(d)
+        u = d / np.where(rho > 1e-12, rho, 1.0)[:, None]
+        near = valid & (rho > 0.3 * spacing) & (rho < 1.3 * spacing)
+        c = u[near] @ u[near].T
+        out[i] = c.min() if c.size else 1.0
+    return out
+
+
+def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margin, spacing):
+    m, n = points.shape[0], arcl.shape[0]
+    empty = np.all(np.isnan(points), axis=1)
+    valid = np.all(np.isfinite(points), axis=1)
+    fail = Labeling(-np.ones(n, int), -np.ones(m, int), -np.inf, False, None)
+    if np.any(~valid & ~empty):
+        return fail._replace(status=FrameStatus.NON_FINITE)
+    if valid.sum() < 2:
+        return fail._replace(status=FrameStatus.TOO_FEW)
+    pts = np.where(valid[:, None], points, 0.0)
+    k_beam = min(beam, m + 1)
+    if n_starts is None or n_starts >= m:
+        starts = range(m)
+    else:
+        es = _end_scores(pts, valid, spacing)
+        starts = np.argsort(-es, kind="stable")[:n_starts]
+    entries = []
+    for s in starts:
+        bm = _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent)
+        for e in bm:
+            if not valid[s]:
+                e = dict(e, score=-np.inf)
+            entries.append(e)
+    scores = np.array([e["score"] for e in entries])
+    best = scores.max()
+    if not np.isfinite(best):
+        return fail._replace(status=FrameStatus.NO_CHAIN)
+    bends = np.array([e["bend"] for e in entries])
+    pick = int(np.argmin(np.where(scores >= best - tie_margin, bends, np.inf)))
+    e = entries[pick]
+    if e["npts"] < 2:
+        return fail._replace(status=FrameStatus.NO_CHAIN)
+    order_rel, last = e["order"], e["slot"]
+    first, lastp = pts[order_rel[0]], pts[order_rel[last]]
+    if anchor is not None:
+        d0, d1 = _norm(first - anchor), _norm(lastp - anchor)
+        rev = d1 < d0
+        dnear = min(d0, d1)
+        spare = n - 1 - last
+        tol = p["slack"] * spacing
+        reach = [h for h in range(n) if arcl[h] >= dnear - tol and h <= spare]
+        h0 = reach[0] if reach else spare
+    else:
+        rev = _norm(lastp) < _norm(first)
+        h0 = 0
+    order = -np.ones(n, int)
+    for i in range(n):
+        r = i - h0
+        if 0 <= r <= last:
+            order[i] = order_rel[last - r if rev else r]
+    labels = -np.ones(m, int)
+    for slot, row in enumerate(order):
+        if row >= 0:
+            labels[row] = slot
+    score = e["score"] - p["out"] * (valid.sum() - 1)
+    return Labeling(order, labels, score, True, FrameStatus.OK)
+
+
+def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=4, max_skip=8,
+                    tangent="circle", n_starts=None, tie_margin=1.0) -> Labeling:
+    """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
+
+    Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
+    """
+    from dlojax.field import default_params
+
+    pts = np.asarray(points, float)
+    if pts.ndim == 2:
+        pts = pts[None]
+    if pts.ndim != 3 or pts.shape[-1] != 3:
+        raise ValueError(f"points must have shape (M, 3) or (B, M, 3), got {pts.shape}")
+    b = pts.shape[0]
+    if params is None:
+        params = default_params(spec)
+    p = _p(params)
+    arcl = np.asarray(spec.arclengths, float)
+    spacing = float(spec.mean_spacing)
+    anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
+    res = [
+        _frame(pts[i], arcl, p, None if anchors is None else anchors[i], beam, max_skip,
+               tangent, n_starts, tie_margin, spacing)
+        for i in range(b)
+    ]
+    return Labeling(
+        order=np.stack([r.order for r in res]).astype(np.int32),
+        labels=np.stack([r.labels for r in res]).astype(np.int32),
+        score=np.array([r.score for r in res], float),
+        ok=np.array([r.ok for r in res], bool),
+        status=np.array([r.status for r in res], np.int32),
+    )
