@@ -312,7 +312,7 @@ def step_logits(
     if h == 1:
         theta = None
     elif tan is not None:
-        theta = safe_arccos(safe_div(d @ tan, rho))
+        theta = safe_arccos(safe_div(jnp.sum(d * tan, -1), rho))
     else:
         theta = cone
     return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
@@ -379,3 +379,38 @@ def log_likelihood_matrix(points, tangents, arc, params: FieldParams):
     """
     rho, theta = polar(points[:, None, :], tangents[:, None, :], points[None, :, :])
     return log_likelihood(rho / arc, theta, params)
+
+
+def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldParams):
+    """:func:`candidate_gain` for the walk's inner loop, given cos and sin of theta.
+
+    The same quantity with fewer transcendental functions: ``sin`` and ``cos`` of theta
+    come from the chord's dot product, the arc length of each skip from a per-entry
+    table ``arc_k`` (max_skip,) (``arc_k[k-1]`` = arc length of a step of k slots), and
+    ``kmax`` (the longest step left) is a per-entry scalar.
+    """
+    max_skip = arc_k.shape[-1]
+    small = theta < 1e-4
+    th = jnp.where(small, 1.0, theta)
+    t2 = theta * theta
+    sinc = jnp.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, sin_t / th)
+    dsinc = jnp.where(theta < 1e-3, -theta / 3.0, (th * cos_t - sin_t) / (th * th))
+    kf = jnp.round(safe_div(rho, gap * sinc))
+    k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, max_skip), 1, kmax).astype(jnp.int32)
+    onehot = k[..., None] == jnp.arange(1, max_skip + 1)
+    arc = jnp.sum(jnp.where(onehot, arc_k, 0.0), -1)
+    logk = jnp.sum(jnp.where(onehot, jnp.log(jnp.arange(1, max_skip + 1.0)), 0.0), -1)
+    kk = k.astype(rho.dtype)
+    arc_ok = arc > 0
+    arc = jnp.where(arc_ok, arc, 1.0)
+    r = rho / arc
+    l11, l21, l22 = _chol(params)
+    s11, s12, s22 = l11 * l11, l11 * l21, l21 * l21 + l22 * l22
+    var = kk * (s11 + 2.0 * s12 * dsinc + s22 * dsinc * dsinc)
+    e = r - sinc
+    logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
+    ll = -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * logdet - logk
+    gain = (ll - occlusion_penalty(params) * (kk - 1.0) - bend_weight(params) * t2
+            + outlier_penalty(params))
+    ok = mask & arc_ok & (rho <= arc * (1.0 + slack(params)))
+    return jnp.where(ok, gain, -jnp.inf), k

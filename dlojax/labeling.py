@@ -125,14 +125,23 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         cn = safe_norm(chord)
         a1 = F.inv_sinc(safe_div(cn, b.arc_last))
         u1 = safe_div(chord, cn)
-        cone = F.cone_theta(u1, a1, d, rho)
-        if tangent == "chord":
-            theta = cone
-        else:
-            th_t = jnp.arccos(jnp.clip(safe_div(d @ b.tan, rho), -1.0 + 1e-7, 1.0 - 1e-7))
-            theta = jnp.where(b.npts >= 3, th_t, cone)
+        # One arccos per candidate: against the tangent, or (cone rule) against the last
+        # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
+        use_cone = (b.npts < 3) if tangent != "chord" else jnp.array(True)
+        t = jnp.where(use_cone, u1, b.tan)
+        c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
+        sn = jnp.sqrt(1.0 - c * c)
+        phi = jnp.arccos(c)
+        ca, sa = jnp.cos(a1), jnp.sin(a1)
+        theta = jnp.where(use_cone, jnp.abs(phi - a1), phi)
+        cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
+        sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
         mask = valid & ~b.visited & b.alive
-        g, k = F.candidate_gain(rho, theta, mask, b.slot, arcl, params, max_skip)
+        s0 = arcl[jnp.clip(b.slot, 0, n - 1)]
+        ks = b.slot + jnp.arange(1, max_skip + 1)
+        arc_k = jnp.where(ks <= n - 1, arcl[jnp.clip(ks, 0, n - 1)] - s0, 0.0)
+        kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
+        g, k = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, arc_k[0], kmax, params)
         return g, k, theta, a1, u1
 
     def new_tangent(b: _Beam, j, a1, u1):
@@ -146,7 +155,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
             u2 = safe_div(d, safe_norm(d))
             # At the third point the tangent at the current one comes from the cone,
             # in the plane of the two chords; afterwards it is carried by reflection.
-            w = u2 - jnp.dot(u2, u1) * u1
+            w = u2 - jnp.sum(u2 * u1) * u1
             wn = safe_norm(w)
             w = jnp.where(wn > 1e-9, safe_div(w, wn), 0.0)
             t_cone = jnp.cos(a1) * u1 + jnp.sin(a1) * w
@@ -168,7 +177,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         parent = idx // (m + 1)
         choice = idx % (m + 1)
         is_stop = choice == m
-        b = jax.tree_util.tree_map(lambda x: x[parent], beam)
+        b = beam if k_beam == 1 else jax.tree_util.tree_map(lambda x: x[parent], beam)
         jj = jnp.clip(choice, 0, m - 1)
         kk = jnp.where(is_stop, 0, k[parent, jj])
         th = theta[parent, jj]
@@ -176,12 +185,15 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         tan_new = jax.vmap(new_tangent)(b, jj, a1[parent], u1[parent])
         new_slot = b.slot + kk
         rows = jnp.arange(k_beam)
-        visited = b.visited.at[rows, jj].set(b.visited[rows, jj] | ext_ok)
-        order = b.order.at[rows, jnp.where(ext_ok, new_slot, n)].set(
-            jj.astype(jnp.int32), mode="drop")
+        # one-hot updates: scatters under vmap are slow on CPU
+        hit = ext_ok[:, None] & (jnp.arange(m)[None, :] == jj[:, None])
+        visited = b.visited | hit
+        at = ext_ok[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
+        order = jnp.where(at, jj[:, None].astype(jnp.int32), b.order)
         arc_new = arcl[jnp.clip(new_slot, 0, n - 1)] - arcl[jnp.clip(b.slot, 0, n - 1)]
         hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
-        head = b.head.at[rows, hpos].set(jj.astype(jnp.int32), mode="drop")
+        head = jnp.where(jnp.arange(4)[None, :] == hpos[:, None], jj[:, None].astype(jnp.int32),
+                         b.head)
         out = _Beam(
             score=top,
             bend=jnp.where(ext_ok, b.bend + th * th, b.bend),
@@ -227,7 +239,7 @@ def _rescore_first(pts, b: _Beam, arcl, params, tangent):
     theta = F.cone_theta(safe_div(chord, cn), a1, d, rho)
     if tangent != "chord":
         tb = F.circle_tangent(p3, p2, p1)
-        th_c = jnp.arccos(jnp.clip(safe_div(jnp.dot(d, tb), rho), -1.0 + 1e-7, 1.0 - 1e-7))
+        th_c = jnp.arccos(jnp.clip(safe_div(jnp.sum(d * tb), rho), -1.0 + 1e-7, 1.0 - 1e-7))
         theta = jnp.where(b.npts >= 4, th_c, theta)
     g = (F.log_likelihood(rho / arc, theta, params, k0) - F.bend_weight(params) * theta**2
          - F.occlusion_penalty(params) * (k0 - 1) + F.outlier_penalty(params))
@@ -271,7 +283,7 @@ def end_scores(pts, valid, spacing):
     rho = safe_norm(d)
     u = safe_div(d, rho[..., None])
     near = valid[None, :] & valid[:, None] & (rho > 0.3 * spacing) & (rho < 1.3 * spacing)
-    c = jnp.einsum("ijc,ikc->ijk", u, u)
+    c = jnp.sum(u[:, :, None, :] * u[:, None, :, :], -1)
     pair = near[:, :, None] & near[:, None, :]
     worst = jnp.min(jnp.where(pair, c, 1.0), axis=(1, 2))
     return jnp.where(valid, worst, -jnp.inf)

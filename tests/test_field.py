@@ -1,0 +1,136 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from dlojax import field as F
+from dlojax.geometry import sinc_arc
+from dlojax.spec import DLOSpec
+
+
+@pytest.fixture(scope="module")
+def params():
+    return F.default_params(DLOSpec(16, 1.0 / 15))
+
+
+def test_defaults_positive_definite_and_relative(params):
+    cov = np.asarray(F.covariance(params))
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    for f in (F.slack, F.occlusion_penalty, F.outlier_penalty, F.bend_weight):
+        assert float(f(params)) > 0
+    # dimensionless: the noise share grows as the spacing shrinks, and the model-only
+    # defaults are the limit of a large spacing
+    small = F.covariance(F.default_params(DLOSpec(64, 1.0 / 63)))
+    big = F.covariance(F.default_params(DLOSpec(4, 10.0)))
+    none = F.covariance(F.default_params(None))
+    assert small[0, 0] > big[0, 0]
+    np.testing.assert_allclose(big, none, rtol=1e-3)
+
+
+def test_any_cholesky_leaf_gives_positive_definite():
+    rng = np.random.default_rng(0)
+    p = F.default_params()
+    for _ in range(20):
+        q = p._replace(sigma_chol=jnp.asarray(rng.normal(size=3) * 3, jnp.float32))
+        assert np.all(np.linalg.eigvalsh(np.asarray(F.covariance(q), float)) > 0)
+
+
+def test_inv_sinc_inverts_sinc():
+    th = jnp.linspace(0.0, math.pi - 1e-3, 200)
+    np.testing.assert_allclose(F.inv_sinc(sinc_arc(th)), th, atol=2e-3)
+
+
+def test_field_peaks_on_locus_and_matches_grid_max(params):
+    th = jnp.linspace(0.05, 2.5, 9)
+    on = F.log_likelihood(sinc_arc(th), th, params)
+    peak = -math.log(2 * math.pi) - 0.5 * float(jnp.linalg.slogdet(F.covariance(params))[1])
+    np.testing.assert_allclose(on, peak, atol=1e-4)
+    # near the locus, the closed form equals a brute-force max over mu on a fine grid
+    cov = np.asarray(F.covariance(params), float)
+    inv = np.linalg.inv(cov)
+    mu = np.linspace(0, math.pi, 200001)
+    loc = np.stack([np.sinc(mu / math.pi), mu], -1)
+    for t, dr in [(0.3, 0.02), (1.0, -0.03), (2.0, 0.01)]:
+        x = np.array([np.sinc(t / math.pi) + dr, t])
+        e = x - loc
+        d2 = np.min(np.einsum("ni,ij,nj->n", e, inv, e))
+        ref = -0.5 * d2 - math.log(2 * math.pi) - 0.5 * np.log(np.linalg.det(cov))
+        assert abs(float(F.log_likelihood(x[0], x[1], params)) - ref) < 0.05 * abs(ref) + 0.05
+
+
+def test_circle_tangent_on_analytic_circle_and_line():
+    r = 0.3
+    a, b, c = (np.array([r * np.cos(t), r * np.sin(t), 0.0]) for t in (0.0, 0.2, 0.5))
+    t = np.asarray(F.circle_tangent(a, b, c))
+    np.testing.assert_allclose(t, [-np.sin(0.5), np.cos(0.5), 0.0], atol=1e-5)
+    line = [np.array([0.0, 0, 0]), np.array([0.1, 0.1, 0]), np.array([0.3, 0.3, 0])]
+    np.testing.assert_allclose(F.circle_tangent(*line), [2**-0.5, 2**-0.5, 0], atol=1e-6)
+    # the paper's rule: the start tangent reflected across the chord is the end tangent
+    t0 = np.array([0.0, 1.0, 0.0])
+    u = (b - a) / np.linalg.norm(b - a)
+    np.testing.assert_allclose(F.reflect(t0, u), [-np.sin(0.2), np.cos(0.2), 0], atol=1e-5)
+
+
+def test_matrix_shape_and_vmap(params):
+    rng = np.random.default_rng(1)
+    p = jnp.asarray(rng.normal(size=(3, 5, 3)) * 0.1, jnp.float32)
+    t = jnp.asarray(rng.normal(size=(3, 5, 3)), jnp.float32)
+    t = t / jnp.linalg.norm(t, axis=-1, keepdims=True)
+    mats = jax.vmap(F.log_likelihood_matrix, (0, 0, None, None))(p, t, 0.1, params)
+    assert mats.shape == (3, 5, 5)
+    np.testing.assert_allclose(mats[1], F.log_likelihood_matrix(p[1], t[1], 0.1, params),
+                               rtol=1e-6)
+
+
+def test_fast_gain_equals_candidate_gain(params):
+    rng = np.random.default_rng(2)
+    arcl = jnp.asarray(np.arange(16) / 15.0, jnp.float32)
+    rho = jnp.asarray(rng.uniform(0, 0.2, 50), jnp.float32)
+    theta = jnp.asarray(rng.uniform(0, 3.0, 50), jnp.float32)
+    mask = jnp.ones(50, bool)
+    g1, k1 = F.candidate_gain(rho, theta, mask, 3, arcl, params, 4)
+    arc_k = arcl[4:8] - arcl[3]
+    g2, k2 = F.fast_gain(rho, jnp.cos(theta), jnp.sin(theta), theta, mask, arc_k, arc_k[0], 4,
+                         params)
+    np.testing.assert_array_equal(k1, k2)
+    fin = np.isfinite(np.asarray(g1))
+    assert fin.sum() > 5
+    np.testing.assert_array_equal(fin, np.isfinite(np.asarray(g2)))
+    np.testing.assert_allclose(np.asarray(g1)[fin], np.asarray(g2)[fin], rtol=1e-4, atol=1e-3)
+
+
+def test_gradients_finite_including_degenerate(params):
+    def f(p, r, th):
+        return jnp.sum(F.log_likelihood(r, th, p))
+
+    r = jnp.array([1.0, 0.9, 0.5, 0.0])
+    th = jnp.array([0.0, 0.4, 1.5, math.pi])
+    check_grads(lambda p: f(p, r, th), (params,), order=1, modes=["rev"], atol=1e-2, rtol=1e-2)
+    g = jax.grad(f, argnums=(0, 1, 2))(params, r, th)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+
+
+def test_step_logits_teacher_forcing_and_degenerate_geometry(params):
+    spec = DLOSpec(8, 0.1)
+    s = np.arange(4) * 0.1
+    prev = jnp.asarray(np.stack([s, 0 * s, 0 * s], -1)[:3], jnp.float32)  # collinear
+    cands = jnp.asarray([[0.3, 0, 0], [0.2, 0.0, 0.0], [0.25, 0.05, 0], [0.5, 0, 0]],
+                        jnp.float32)  # includes the current point itself
+    mask = jnp.array([True, False, True, True])
+    lg, k = F.step_logits(prev, cands, mask, spec, params, slot=2)
+    assert int(jnp.argmax(lg)) == 0 and int(k[0]) == 1 and int(k[3]) == 3
+    assert not np.isfinite(float(lg[1]))
+
+    def loss(p, x):
+        lg, _ = F.step_logits(x, cands, mask, spec, p, slot=2)
+        full = jnp.concatenate([lg, F.null_logit(p, 5)[None]])
+        return -jax.nn.log_softmax(full)[0]
+
+    g = jax.grad(loss, argnums=(0, 1))(params, prev)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+    # coincident previous points: still finite
+    g = jax.grad(loss, argnums=(0, 1))(params, jnp.zeros((3, 3)))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))

@@ -1,0 +1,161 @@
+"""Labeling on analytic and random cables; every case of one shape shares a compile."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import _synth as S
+from dlojax.baselines import label_naive, label_none
+from dlojax.labeling import label, trace_count
+from dlojax.spec import DLOSpec, FrameStatus
+
+N = 8
+M = 11
+SPACING = 1.0 / (N - 1)
+SPEC = DLOSpec(N, SPACING)
+
+
+def _cases():
+    rng = np.random.default_rng(7)
+    shapes = {
+        "line": S.line(N, SPACING),
+        "arc": S.arc(N, SPACING, 4.0),
+        "helix": S.helix(N, SPACING, 0.15, 0.3),
+    }
+    for i in range(6):
+        shapes[f"smooth{i}"] = S.smooth(rng, N)
+    cases = {}
+    for name, mk in shapes.items():
+        cases[name] = (S.observe(rng, mk, m_rows=M), mk)
+    mk = S.smooth(rng, N)
+    cases["hidden_ends"] = (S.observe(rng, mk, m_rows=M, hide=(0, 4, 7)), mk)
+    mk = S.arc(N, SPACING, 3.0)
+    cases["hidden_pair"] = (S.observe(rng, mk, m_rows=M, hide=(3, 4)), mk)
+    mk = S.smooth(rng, N)
+    off = np.array([0.0, 0.0, 0.04])
+    g = [mk[2] + off, (mk[5] + mk[6]) / 2 + np.array([0.03, -0.02, 0.0])]
+    cases["outliers"] = (S.observe(rng, mk, m_rows=M, ghosts=g), mk)
+    mk = S.helix(N, SPACING, 0.2, 0.2)
+    cases["outlier_hidden"] = (S.observe(rng, mk, m_rows=M, hide=(7,), ghosts=g[:1]), mk)
+    return cases
+
+
+@pytest.fixture(scope="module")
+def batch():
+    cases = _cases()
+    names = list(cases)
+    pts = np.stack([cases[k][0][0] for k in names])
+    labels = np.stack([cases[k][0][1] for k in names])
+    anchors = np.stack([cases[k][1][0] for k in names])
+    res = label(pts, SPEC, anchor=anchors)
+    return names, pts, labels, anchors, res
+
+
+def test_exact_on_analytic_and_random_curves(batch):
+    names, _, labels, _, res = batch
+    got = np.asarray(res.labels)
+    assert res.labels.dtype == jnp.int32 and res.order.shape == (len(names), N)
+    for i, name in enumerate(names):
+        assert res.ok[i], name
+        np.testing.assert_array_equal(got[i], labels[i], err_msg=name)
+    # order and labels are inverse of each other
+    o = np.asarray(res.order)
+    for i in range(len(names)):
+        for slot, row in enumerate(o[i]):
+            if row >= 0:
+                assert got[i, row] == slot
+
+
+def test_permutation_and_rigid_motion_change_nothing(batch):
+    names, pts, labels, anchors, res = batch
+    rng = np.random.default_rng(3)
+    perm = rng.permutation(M)
+    r2 = label(pts[:, perm], SPEC, anchor=anchors)
+    np.testing.assert_array_equal(np.asarray(r2.labels), np.asarray(res.labels)[:, perm])
+    R = S.random_rotation(rng)
+    t = np.array([0.3, -1.0, 2.0])
+    r3 = label(pts @ R.T + t, SPEC, anchor=anchors @ R.T + t)
+    np.testing.assert_array_equal(np.asarray(r3.labels), np.asarray(res.labels))
+    np.testing.assert_allclose(np.asarray(r3.score), np.asarray(res.score), atol=1e-2)
+
+
+def test_no_recompilation_on_same_shape(batch):
+    _, pts, _, anchors, _ = batch
+    n0 = trace_count()
+    label(pts[::-1], SPEC, anchor=anchors[::-1])
+    assert trace_count() == n0
+
+
+def test_single_frame_matches_batch_row(batch):
+    names, pts, _, anchors, res = batch
+    i = names.index("outliers")
+    one = label(pts[i], SPEC, anchor=anchors[i])
+    assert one.labels.shape == (1, M)
+    np.testing.assert_array_equal(one.labels[0], res.labels[i])
+    np.testing.assert_allclose(one.score[0], res.score[i], rtol=1e-5)
+
+
+def test_bad_frames_flagged_without_disturbing_others(batch):
+    names, pts, _, anchors, res = batch
+    bad = pts[:4].copy()
+    bad[0] = np.nan  # empty frame
+    bad[1, :] = np.nan
+    bad[1, 0] = pts[1, 0] if np.all(np.isfinite(pts[1, 0])) else pts[1, 1]  # one detection
+    bad[2, np.where(np.isfinite(bad[2, :, 0]))[0][0], 1] = np.inf  # a non-finite value
+    r = label(np.concatenate([bad, pts[4:]]), SPEC, anchor=anchors)
+    st = np.asarray(r.status)
+    assert st[0] == FrameStatus.TOO_FEW and st[1] == FrameStatus.TOO_FEW
+    assert st[2] == FrameStatus.NON_FINITE
+    assert not np.any(np.asarray(r.ok)[:3])
+    assert np.all(np.asarray(r.labels)[:3] == -1) and np.all(np.asarray(r.order)[:3] == -1)
+    np.testing.assert_array_equal(np.asarray(r.labels)[3:], np.asarray(res.labels)[3:])
+
+
+def test_no_anchor_rule_slot0_nearer_origin(batch):
+    names, pts, labels, anchors, _ = batch
+    i = names.index("line")
+    r = label(pts[i], SPEC)
+    o = np.asarray(r.order[0])
+    assert np.linalg.norm(pts[i][o[0]]) < np.linalg.norm(pts[i][o[-1]])
+    # the line starts at the origin, so this is also the true orientation
+    np.testing.assert_array_equal(r.labels[0], labels[i])
+
+
+def test_beam_and_tangent_modes_on_line():
+    rng = np.random.default_rng(5)
+    pts, lab, _ = S.observe(rng, S.arc(N, SPACING, 2.0), m_rows=M)
+    for kw in (dict(beam=1, tangent="reflect"), dict(beam=2, tangent="chord"),
+               dict(beam=1, n_starts=3)):
+        r = label(pts, SPEC, anchor=np.zeros(3), **kw)
+        np.testing.assert_array_equal(r.labels[0], lab, err_msg=str(kw))
+
+
+def test_input_validation():
+    with pytest.raises(ValueError, match="shape"):
+        label(np.zeros((4, 2)), SPEC)
+    with pytest.raises(ValueError, match="shape"):
+        label(np.zeros((2, 3, 4, 3)), SPEC)
+    with pytest.raises(ValueError, match="anchor"):
+        label(np.zeros((2, 4, 3)), SPEC, anchor=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="DLOSpec"):
+        label(np.zeros((4, 3)), 8)
+    with pytest.raises(ValueError, match="float"):
+        label(np.zeros((4, 3), bool), SPEC)
+    with pytest.raises(ValueError, match="tangent"):
+        label(np.zeros((4, 3)), SPEC, tangent="spline")
+    with pytest.raises(ValueError, match="beam"):
+        label(np.zeros((4, 3)), SPEC, beam=0)
+
+
+def test_baselines_same_api(batch):
+    names, pts, labels, anchors, _ = batch
+    i = names.index("line")
+    r = label_naive(pts, SPEC, anchor=anchors)
+    assert r.labels.shape == (len(names), M) and r.order.shape == (len(names), N)
+    np.testing.assert_array_equal(r.labels[i], labels[i])
+    # naive labelling has no skips: a hidden interior pair breaks it
+    j = names.index("hidden_pair")
+    assert not np.array_equal(np.asarray(r.labels[j]), labels[j])
+    r0 = label_none(pts, SPEC)
+    rows = np.where(np.isfinite(pts[0, :, 0]))[0][:N]
+    np.testing.assert_array_equal(np.asarray(r0.order[0])[: len(rows)], rows)

@@ -1,0 +1,43 @@
+"""The jitted labeling agrees with the plain numpy reference, frame by frame."""
+
+import numpy as np
+import pytest
+
+import _synth as S
+from dlojax.labeling import label
+from dlojax.reference import label_reference
+from dlojax.spec import DLOSpec
+
+N, M = 8, 11
+SPEC = DLOSpec(N, 1.0 / (N - 1))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    rng = np.random.default_rng(11)
+    pts, anchors = [], []
+    for i in range(8):
+        mk = S.smooth(rng, N, max_curv=12.0)
+        hide = tuple(rng.choice(N, size=i % 3, replace=False))
+        ghosts = [mk[rng.integers(N)] + rng.normal(scale=0.03, size=3)] if i % 2 else []
+        p, _, _ = S.observe(rng, mk, m_rows=M, hide=hide, ghosts=ghosts)
+        pts.append(p)
+        anchors.append(mk[0])
+    pts = np.stack(pts)
+    pts[3] = np.nan  # an empty frame
+    return pts, np.stack(anchors)
+
+
+@pytest.mark.parametrize("kw", [dict(beam=1), dict(beam=3), dict(beam=2, tangent="reflect"),
+                                dict(beam=1, tangent="chord", anchor=False)])
+def test_agrees_with_numpy_reference(frames, kw):
+    pts, anchors = frames
+    kw = dict(kw)
+    a = None if kw.pop("anchor", True) is False else anchors
+    got = label(pts, SPEC, anchor=a, **kw)
+    ref = label_reference(pts, SPEC, anchor=a, **kw)
+    np.testing.assert_array_equal(np.asarray(got.status), ref.status)
+    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
+    np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
+    ok = ref.ok
+    np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4, atol=1e-3)
