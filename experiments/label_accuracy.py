@@ -1,0 +1,116 @@
+"""Label accuracy of PCLG beside the naive nearest-neighbour chain (Ge et al.).
+
+1 m cables, 0.25 mm tracker noise, N in {8, 16, 32}; the scenarios of issue 2:
+
+- clean: random smooth curves and hanging cables, every marker seen;
+- hidden: ~10 % of the markers hidden in bursts (mean run 2 slots, ends included);
+- ghosts: exactly 2 spurious reflections within 5 cm of the cable;
+- merges: in every frame two markers on nearly the same camera ray seen as one
+  detection at their mean (it must get -1, both markers count as hidden);
+- loops: cables lying on a table in spirals and serpentines whose non-neighbouring
+  parts run 0.2-0.6 spacings apart.
+
+A frame counts when every detection row has its true label (-1 for ghosts, merged and
+empty rows). Also prints accuracy and time against the beam width K at N = 16.
+
+    PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 4]
+
+Prints markdown and writes experiments/results/label_accuracy.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlojax import sensor, shapes
+from dlojax.baselines import label_naive
+from dlojax.labeling import label
+from dlojax.metrics import label_accuracy
+from dlojax.spec import DLOSpec
+
+SCENARIOS = {
+    "clean": sensor.TrackerModel(),
+    "hidden 10% (bursts)": sensor.TrackerModel(hide_fraction=0.1, burst_length=2.0),
+    "2 ghosts within 5 cm": sensor.TrackerModel(n_ghosts=2, exact_ghosts=True,
+                                                ghost_radius=0.05),
+    "line-of-sight merge": sensor.TrackerModel(merge_fraction=1.0),
+    "loops on a table": sensor.TrackerModel(),
+}
+BARS = {"clean": 99.5, "hidden 10% (bursts)": 99.0, "2 ghosts within 5 cm": 99.0,
+        "line-of-sight merge": 95.0, "loops on a table": 90.0}
+
+
+def frames(key, n, scenario, batch):
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    k1, k2, k3 = jax.random.split(key, 3)
+    if scenario == "loops on a table":
+        curve = shapes.loops(k1, batch, spacing=1.0 / (n - 1))
+    else:
+        curve = jnp.concatenate([shapes.smooth(k1, batch // 2),
+                                 shapes.hanging(k3, batch - batch // 2)])
+    markers = shapes.markers_on(curve, spec.arclengths)
+    obs = sensor.observe(k2, markers, SCENARIOS[scenario], curve=curve)
+    return spec, obs, markers[:, 0]
+
+
+def exact(res, obs):
+    return 100.0 * float(np.mean(np.asarray(label_accuracy(res.labels, obs.labels).frame_exact)))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=500)
+    ap.add_argument("--beam", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
+                                                  "label_accuracy.md"))
+    args = ap.parse_args()
+    lines = [f"## Label accuracy: frames with every detection right (%), {args.frames} "
+             f"frames per cell, PCLG beam K = {args.beam}", "",
+             "| scenario | N | PCLG | naive | PCLG - naive | bar |",
+             "|---|---|---|---|---|---|"]
+    print("\n".join(lines), flush=True)
+    for si, scen in enumerate(SCENARIOS):
+        for n in (8, 16, 32):
+            key = jax.random.PRNGKey(1000 * args.seed + 10 * si + n)
+            spec, obs, anchor = frames(key, n, scen, args.frames)
+            p = exact(label(obs.points, spec, anchor=anchor, beam=args.beam), obs)
+            q = exact(label_naive(obs.points, spec, anchor=anchor), obs)
+            row = (f"| {scen} | {n} | {p:.1f} | {q:.1f} | {p - q:+.1f} | "
+                   f"{'>=' if p >= BARS[scen] else '<'} {BARS[scen]} |")
+            lines.append(row)
+            print(row, flush=True)
+    sweep = ["", "## Against the beam width K (N = 16; time per frame at this batch, "
+             "after compiling, shared 2-core CPU: provisional)", "",
+             "| K | " + " | ".join(SCENARIOS) + " | ms/frame |",
+             "|---|" + "---|" * (len(SCENARIOS) + 1)]
+    print("\n".join(sweep), flush=True)
+    data = [frames(jax.random.PRNGKey(1000 * args.seed + 10 * si + 16), 16, s, args.frames)
+            for si, s in enumerate(SCENARIOS)]
+    for k in (1, 2, 4, 8):
+        accs, ts = [], []
+        for spec, obs, anchor in data:
+            label(obs.points, spec, anchor=anchor, beam=k).labels.block_until_ready()
+            t = time.perf_counter()
+            res = label(obs.points, spec, anchor=anchor, beam=k)
+            res.labels.block_until_ready()
+            ts.append((time.perf_counter() - t) / args.frames)
+            accs.append(exact(res, obs))
+        row = f"| {k} | " + " | ".join(f"{a:.1f}" for a in accs) + \
+            f" | {1e3 * np.mean(ts):.2f} |"
+        sweep.append(row)
+        print(row, flush=True)
+    lines += sweep
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
