@@ -70,6 +70,19 @@ def _sanitize(points):
     return pts, finite, bad
 
 
+def _pick(x, i):
+    """``x[i]`` for a (possibly traced, batched) index as a one-hot sum over axis 0.
+
+    Under ``vmap`` over frames ``x[i]`` is a gather on a batched operand, which XLA on
+    CPU runs slowly; the masked sum fuses with the elementwise work around it.
+    """
+    hot = jnp.arange(x.shape[0]) == i
+    hot = hot.reshape(hot.shape + (1,) * (x.ndim - 1))
+    if x.dtype == jnp.bool_:
+        return jnp.any(hot & x, axis=0)
+    return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=0).astype(x.dtype)
+
+
 def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
     """Beam walk from one start row. Returns the final beam (K entries)."""
     m = pts.shape[0]
@@ -118,10 +131,10 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
 
     def entry_gains(b: _Beam):
         """Gains (M,) of every candidate for one beam entry, and their skips, thetas."""
-        pc = pts[b.cur]
+        pc = _pick(pts, b.cur)
         d = pts - pc
         rho = safe_norm(d)
-        chord = pc - pts[b.prev]
+        chord = pc - _pick(pts, b.prev)
         cn = safe_norm(chord)
         a1 = F.inv_sinc(safe_div(cn, b.arc_last))
         u1 = safe_div(chord, cn)
@@ -137,19 +150,20 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
         sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
         mask = valid & ~b.visited & b.alive
-        s0 = arcl[jnp.clip(b.slot, 0, n - 1)]
+        s0 = _pick(arcl, b.slot)
         ks = b.slot + jnp.arange(1, max_skip + 1)
-        arc_k = jnp.where(ks <= n - 1, arcl[jnp.clip(ks, 0, n - 1)] - s0, 0.0)
+        hot = (ks[:, None] == jnp.arange(n)[None, :])
+        arc_k = jnp.where(ks <= n - 1, jnp.sum(jnp.where(hot, arcl, 0.0), -1) - s0, 0.0)
         kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
         g, k = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, arc_k[0], kmax, params)
         return g, k, theta, a1, u1
 
     def new_tangent(b: _Beam, j, a1, u1):
         """Tangent at the new point j, reached from b.cur (npts after the step >= 3)."""
-        pc = pts[b.cur]
-        q = pts[j]
+        pc = _pick(pts, b.cur)
+        q = _pick(pts, j)
         if tangent == "circle":
-            return F.circle_tangent(pts[b.prev], pc, q)
+            return F.circle_tangent(_pick(pts, b.prev), pc, q)
         if tangent == "reflect":
             d = q - pc
             u2 = safe_div(d, safe_norm(d))
@@ -171,18 +185,23 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         opts = jnp.concatenate([ext, stay], axis=1).reshape(-1)
         if k_beam == 1:
             idx = jnp.argmax(opts)[None]
-            top = opts[idx]
+            top = jnp.max(opts)[None]
         else:
             top, idx = jax.lax.top_k(opts, k_beam)
         parent = idx // (m + 1)
         choice = idx % (m + 1)
         is_stop = choice == m
-        b = beam if k_beam == 1 else jax.tree_util.tree_map(lambda x: x[parent], beam)
+        if k_beam == 1:
+            b, kp, thp, a1p, u1p = beam, k, theta, a1, u1
+        else:
+            sel = jax.vmap(_pick, (None, 0))
+            b = jax.tree_util.tree_map(lambda x: sel(x, parent), beam)
+            kp, thp, a1p, u1p = sel(k, parent), sel(theta, parent), sel(a1, parent), sel(u1, parent)
         jj = jnp.clip(choice, 0, m - 1)
-        kk = jnp.where(is_stop, 0, k[parent, jj])
-        th = theta[parent, jj]
+        kk = jnp.where(is_stop, 0, jax.vmap(_pick)(kp, jj))
+        th = jax.vmap(_pick)(thp, jj)
         ext_ok = ~is_stop
-        tan_new = jax.vmap(new_tangent)(b, jj, a1[parent], u1[parent])
+        tan_new = jax.vmap(new_tangent)(b, jj, a1p, u1p)
         new_slot = b.slot + kk
         rows = jnp.arange(k_beam)
         # one-hot updates: scatters under vmap are slow on CPU
@@ -190,7 +209,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         visited = b.visited | hit
         at = ext_ok[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
         order = jnp.where(at, jj[:, None].astype(jnp.int32), b.order)
-        arc_new = arcl[jnp.clip(new_slot, 0, n - 1)] - arcl[jnp.clip(b.slot, 0, n - 1)]
+        arc_new = jax.vmap(_pick, (None, 0))(arcl, new_slot) - jax.vmap(_pick, (None, 0))(
+            arcl, b.slot)
         hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
         head = jnp.where(jnp.arange(4)[None, :] == hpos[:, None], jj[:, None].astype(jnp.int32),
                          b.head)
@@ -354,7 +374,24 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
                            max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                            tie_margin=tie_margin)
 
-    return jax.vmap(one)(points, anchor)
+    b = points.shape[0]
+    c = CHUNK
+    if b <= c:
+        return jax.vmap(one)(points, anchor)
+    # Frames in chunks (see CHUNK): a chunk's intermediates stay in cache.
+    nb = -(-b // c)
+    pad = nb * c - b
+    pp = jnp.concatenate([points, jnp.full((pad,) + points.shape[1:], jnp.nan, points.dtype)])
+    aa = jnp.concatenate([anchor, jnp.zeros((pad, 3), anchor.dtype)])
+    res = jax.lax.map(lambda x: jax.vmap(one)(*x),
+                      (pp.reshape((nb, c) + points.shape[1:]), aa.reshape(nb, c, 3)))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[:b], res)
+
+
+# Frames per vmapped chunk of the batched core. Measured on a 2-core CPU: one frame at a
+# time under lax.map (the starts and beam vmapped inside) runs 3-4x faster than a vmap
+# over all frames, whose batched gathers and big intermediates dominate.
+CHUNK = 1
 
 
 def _check_inputs(points, spec, anchor):
