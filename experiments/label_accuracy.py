@@ -66,7 +66,7 @@ def exact(res, obs):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=500)
-    ap.add_argument("--beam", type=int, default=4)
+    ap.add_argument("--beam", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
