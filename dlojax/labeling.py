@@ -424,7 +424,7 @@ def _check_inputs(points, spec, anchor):
 
 
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
-          beam: int = 2, max_skip: int = 8, tangent: str = "circle",
+          beam: int = 1, max_skip: int = 8, tangent: str = "circle",
           n_starts: int | None = None, tie_margin: float = 1.0) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 

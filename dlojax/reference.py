@@ -300,7 +300,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     return Labeling(order, labels, score, True, FrameStatus.OK)
 
 
-def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=2, max_skip=8,
+def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=8,
                     tangent="circle", n_starts=None, tie_margin=1.0) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 

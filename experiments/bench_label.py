@@ -47,7 +47,7 @@ def timed(f, repeat=1):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--beam", type=int, default=2)
+    ap.add_argument("--beam", type=int, default=1)
     ap.add_argument("--sizes", default="1,1000,10000")
     ap.add_argument("--ref-frames", type=int, default=4)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",

@@ -13,7 +13,7 @@
 A frame counts when every detection row has its true label (-1 for ghosts, merged and
 empty rows). Also prints accuracy and time against the beam width K at N = 16.
 
-    PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 4]
+    PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 1] [--starts 8]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
 """
@@ -66,8 +66,9 @@ def exact(res, obs):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=500)
-    ap.add_argument("--beam", type=int, default=2)
+    ap.add_argument("--beam", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--starts", type=int, default=None, help="n_starts (default: all)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
     args = ap.parse_args()
@@ -80,7 +81,8 @@ def main():
         for n in (8, 16, 32):
             key = jax.random.PRNGKey(1000 * args.seed + 10 * si + n)
             spec, obs, anchor = frames(key, n, scen, args.frames)
-            p = exact(label(obs.points, spec, anchor=anchor, beam=args.beam), obs)
+            p = exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
+                            n_starts=args.starts), obs)
             q = exact(label_naive(obs.points, spec, anchor=anchor), obs)
             row = (f"| {scen} | {n} | {p:.1f} | {q:.1f} | {p - q:+.1f} | "
                    f"{'>=' if p >= BARS[scen] else '<'} {BARS[scen]} |")
