@@ -327,8 +327,8 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
 
     Returns:
         (gain, skip): gain = field log-likelihood - occlusion penalty (k - 1)
-        - w theta^2 + outlier penalty (``-inf`` where masked, out of reach or past the last slot), and
-        the skip k in slots, int32; both of the shape of ``rho``.
+        - w theta^2 + outlier penalty (``-inf`` where masked, out of reach or past the
+        last slot), and the skip k in slots, int32; both of the shape of ``rho``.
     """
     n = arclengths.shape[0]
     slot = jnp.asarray(slot)

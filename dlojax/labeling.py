@@ -30,7 +30,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from dlojax import field as F
 from dlojax.geometry import safe_div, safe_norm
@@ -203,7 +202,6 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         ext_ok = ~is_stop
         tan_new = jax.vmap(new_tangent)(b, jj, a1p, u1p)
         new_slot = b.slot + kk
-        rows = jnp.arange(k_beam)
         # one-hot updates: scatters under vmap are slow on CPU
         hit = ext_ok[:, None] & (jnp.arange(m)[None, :] == jj[:, None])
         visited = b.visited | hit
@@ -475,5 +473,3 @@ def trace_count() -> int:
     """How often the batched core has been traced (compiled) so far in this process."""
     return _TRACES["n"]
 
-
-_ = np  # numpy is used by callers' doctest examples only

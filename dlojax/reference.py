@@ -130,7 +130,7 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
     opts = np.concatenate([g0, [-p["occ"] * (n - 1)]])
     top, idx = _top(opts, k_beam)
     beam = []
-    for sc, i in zip(top, idx):
+    for sc, i in zip(top, idx, strict=True):
         e = dict(score=sc, alive=True, cur=start, prev=start, npts=1, slot=0, arc_last=1.0,
                  tan=np.zeros(3), visited=np.zeros(m, bool), order=-np.ones(n, int),
                  head=[start], gain0=0.0, bend=0.0)
@@ -147,7 +147,7 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
 
     for _ in range(max(n - 2, 0)):
         cands = []
-        for bi, e in enumerate(beam):
+        for e in beam:
             pc = pts[e["cur"]]
             d = pts - pc
             rho = _norm(d)
@@ -171,7 +171,7 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
         else:
             top, idx = _top(opts, k_beam)
         new = []
-        for sc, i in zip(top, idx):
+        for sc, i in zip(top, idx, strict=True):
             par, j = divmod(int(i), m + 1)
             e = beam[par]
             e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),

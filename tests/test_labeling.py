@@ -1,10 +1,10 @@
 """Labeling on analytic and random cables; every case of one shape shares a compile."""
 
+import _synth as S
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import _synth as S
 from dlojax.baselines import label_naive, label_none
 from dlojax.labeling import label, trace_count
 from dlojax.spec import DLOSpec, FrameStatus

@@ -1,9 +1,9 @@
 """The jitted labeling agrees with the plain numpy reference, frame by frame."""
 
+import _synth as S
 import numpy as np
 import pytest
 
-import _synth as S
 from dlojax.labeling import label
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
