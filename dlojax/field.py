@@ -267,7 +267,7 @@ def step_logits(
     slot=0,
     prev_arcs=None,
     tangent="circle",
-    max_skip: int = 4,
+    max_skip: int = 8,
 ):
     """Log-likelihood gain of each candidate as the next chain point (differentiable).
 
