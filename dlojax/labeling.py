@@ -1,0 +1,475 @@
+"""PCLG labeling: order unordered marker detections along the cable.
+
+One frame at a time (:func:`label_frame`), batched with ``vmap`` at the public edge
+(:func:`label`). For every start (all detections, or the most end-like ones) a beam of the
+K best partial chains walks ``N - 1`` steps under ``lax.scan``; each step scores every
+detection with the PCC field (:mod:`dlojax.field`) given a local tangent, may skip over
+hidden markers, or stops. A chain's score is
+
+    sum over steps [field log-likelihood - w theta^2]
+        - occlusion penalty * (hidden markers) - outlier penalty * (detections left out),
+
+(the hidden markers charged as soon as a step skips them or the chain stops, so that
+partial chains compare fairly in the beam)
+
+and the chain of highest score wins; among chains within ``tie_margin`` nats of the best
+the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
+label -1; hidden markers get order -1.
+
+Orientation: with an ``anchor`` the chain end nearer the anchor is slot 0's side, and the
+number of hidden slots before the first detection is the slot whose arc length is nearest
+the anchor's distance to it (the anchor is where slot 0 sits, e.g. the clamp). Without an
+anchor, slot 0 is the chain end nearer the coordinate origin and the chain starts at slot
+0 (hidden markers at the ends are all put after the last detection).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dlojax import field as F
+from dlojax.geometry import safe_div, safe_norm
+from dlojax.spec import DLOSpec, FrameStatus, Labeling
+
+__all__ = ["label", "label_frame", "TANGENTS"]
+
+TANGENTS = ("circle", "chord", "reflect")
+
+# Counts traces of the batched core (a test checks a second call does not retrace).
+_TRACES = {"n": 0}
+
+
+class _Beam(NamedTuple):
+    score: jax.Array  # (K,) nats
+    bend: jax.Array  # (K,) sum of theta^2
+    alive: jax.Array  # (K,) bool: may still extend
+    cur: jax.Array  # (K,) row of the current point
+    prev: jax.Array  # (K,) row of the previous point
+    prev2: jax.Array  # (K,) row of the one before
+    npts: jax.Array  # (K,) points on the chain
+    slot: jax.Array  # (K,) relative slot of the current point
+    arc_last: jax.Array  # (K,) arc length of the last step, metres
+    tan: jax.Array  # (K, 3) tangent at the current point (where npts >= 3)
+    visited: jax.Array  # (K, M) bool
+    order: jax.Array  # (K, N) row at each relative slot, -1 where none
+    head: jax.Array  # (K, 4) rows of the first four chain points (-1 where none yet)
+    gain0: jax.Array  # (K,) gain of the first step (theta free), re-scored at the end
+
+
+def _sanitize(points):
+    """Rows, a validity mask and whether a row is partly or wholly non-finite (not NaN)."""
+    empty = jnp.all(jnp.isnan(points), axis=-1)
+    finite = jnp.all(jnp.isfinite(points), axis=-1)
+    bad = ~finite & ~empty
+    pts = jnp.where(finite[:, None], points, 0.0)
+    return pts, finite, bad
+
+
+def _pick(x, i):
+    """``x[i]`` for a (possibly traced, batched) index as a one-hot sum over axis 0.
+
+    Under ``vmap`` over frames ``x[i]`` is a gather on a batched operand, which XLA on
+    CPU runs slowly; the masked sum fuses with the elementwise work around it.
+    """
+    hot = jnp.arange(x.shape[0]) == i
+    hot = hot.reshape(hot.shape + (1,) * (x.ndim - 1))
+    if x.dtype == jnp.bool_:
+        return jnp.any(hot & x, axis=0)
+    return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=0).astype(x.dtype)
+
+
+def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
+    """Beam walk from one start row. Returns the final beam (K entries)."""
+    m = pts.shape[0]
+    n = spec.n_markers
+    arcl = spec.arclengths.astype(pts.dtype)
+    dt = pts.dtype
+
+    # First step: no tangent; theta is the angle that puts the candidate on the locus.
+    p0 = pts[start]
+    rho0 = safe_norm(pts - p0)
+    mask0 = valid & (jnp.arange(m) != start)
+    gain0, k0 = F.candidate_gain(rho0, None, mask0, 0, arcl, params, max_skip)
+    theta0 = F.inv_sinc(rho0 / jnp.where(arcl[jnp.clip(k0, 0, n - 1)] > 0,
+                                         arcl[jnp.clip(k0, 0, n - 1)], 1.0))
+    # Options: K extensions or stop right away (a lone detection: score 0).
+    opts = jnp.concatenate([gain0, F.null_logit(params, n - 1)[None].astype(dt)])
+    top, idx = jax.lax.top_k(opts, k_beam)
+    is_stop = idx == m
+    j = jnp.where(is_stop, start, idx)
+    kk = jnp.where(is_stop, 0, k0[jnp.clip(idx, 0, m - 1)])
+    # A second "stop" option would duplicate the first: only the first stop lives.
+    first_stop = jnp.cumsum(is_stop) <= 1
+    score = jnp.where(is_stop & ~first_stop, -jnp.inf, top)
+    visited = jnp.zeros((k_beam, m), bool).at[:, start].set(True)
+    visited = visited.at[jnp.arange(k_beam), j].set(True)
+    order = jnp.full((k_beam, n), -1, jnp.int32).at[:, 0].set(start)
+    order = order.at[jnp.arange(k_beam), kk].set(j.astype(jnp.int32))
+    arc_last = jnp.where(is_stop, 1.0, arcl[jnp.clip(kk, 0, n - 1)])
+    beam = _Beam(
+        score=score,
+        bend=jnp.where(is_stop, 0.0, theta0[jnp.clip(idx, 0, m - 1)] ** 2),
+        alive=~is_stop,
+        cur=j.astype(jnp.int32),
+        prev=jnp.full((k_beam,), start, jnp.int32),
+        prev2=jnp.full((k_beam,), start, jnp.int32),
+        npts=jnp.where(is_stop, 1, 2).astype(jnp.int32),
+        slot=kk.astype(jnp.int32),
+        arc_last=arc_last.astype(dt),
+        tan=jnp.zeros((k_beam, 3), dt),
+        visited=visited,
+        order=order,
+        head=jnp.full((k_beam, 4), -1, jnp.int32).at[:, 0].set(start).at[:, 1].set(
+            jnp.where(is_stop, -1, j).astype(jnp.int32)),
+        gain0=jnp.where(is_stop, 0.0, gain0[jnp.clip(idx, 0, m - 1)]),
+    )
+
+    def entry_gains(b: _Beam):
+        """Gains (M,) of every candidate for one beam entry, and their skips, thetas."""
+        pc = _pick(pts, b.cur)
+        d = pts - pc
+        rho = safe_norm(d)
+        chord = pc - _pick(pts, b.prev)
+        cn = safe_norm(chord)
+        a1 = F.inv_sinc(safe_div(cn, b.arc_last))
+        u1 = safe_div(chord, cn)
+        # One arccos per candidate: against the tangent, or (cone rule) against the last
+        # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
+        use_cone = (b.npts < 3) if tangent != "chord" else jnp.array(True)
+        t = jnp.where(use_cone, u1, b.tan)
+        c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
+        sn = jnp.sqrt(1.0 - c * c)
+        phi = jnp.arccos(c)
+        ca, sa = jnp.cos(a1), jnp.sin(a1)
+        theta = jnp.where(use_cone, jnp.abs(phi - a1), phi)
+        cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
+        sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
+        mask = valid & ~b.visited & b.alive
+        s0 = _pick(arcl, b.slot)
+        ks = b.slot + jnp.arange(1, max_skip + 1)
+        hot = (ks[:, None] == jnp.arange(n)[None, :])
+        arc_k = jnp.where(ks <= n - 1, jnp.sum(jnp.where(hot, arcl, 0.0), -1) - s0, 0.0)
+        kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
+        g, k = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, arc_k[0], kmax, params)
+        return g, k, theta, a1, u1
+
+    def new_tangent(b: _Beam, j, a1, u1):
+        """Tangent at the new point j, reached from b.cur (npts after the step >= 3)."""
+        pc = _pick(pts, b.cur)
+        q = _pick(pts, j)
+        if tangent == "circle":
+            return F.circle_tangent(_pick(pts, b.prev), pc, q)
+        if tangent == "reflect":
+            d = q - pc
+            u2 = safe_div(d, safe_norm(d))
+            # At the third point the tangent at the current one comes from the cone,
+            # in the plane of the two chords; afterwards it is carried by reflection.
+            w = u2 - jnp.sum(u2 * u1) * u1
+            wn = safe_norm(w)
+            w = jnp.where(wn > 1e-9, safe_div(w, wn), 0.0)
+            t_cone = jnp.cos(a1) * u1 + jnp.sin(a1) * w
+            t_cur = jnp.where(b.npts >= 3, b.tan, t_cone)
+            return F.reflect(t_cur, u2)
+        return b.tan
+
+    def step(beam: _Beam, _):
+        g, k, theta, a1, u1 = jax.vmap(entry_gains)(beam)  # (K, M)
+        ext = beam.score[:, None] + g
+        stay = beam.score[:, None] + jnp.where(
+            beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
+        opts = jnp.concatenate([ext, stay], axis=1).reshape(-1)
+        if k_beam == 1:
+            idx = jnp.argmax(opts)[None]
+            top = jnp.max(opts)[None]
+        else:
+            top, idx = jax.lax.top_k(opts, k_beam)
+        parent = idx // (m + 1)
+        choice = idx % (m + 1)
+        is_stop = choice == m
+        if k_beam == 1:
+            b, kp, thp, a1p, u1p = beam, k, theta, a1, u1
+        else:
+            sel = jax.vmap(_pick, (None, 0))
+            b = jax.tree_util.tree_map(lambda x: sel(x, parent), beam)
+            kp, thp, a1p, u1p = sel(k, parent), sel(theta, parent), sel(a1, parent), sel(u1, parent)
+        jj = jnp.clip(choice, 0, m - 1)
+        kk = jnp.where(is_stop, 0, jax.vmap(_pick)(kp, jj))
+        th = jax.vmap(_pick)(thp, jj)
+        ext_ok = ~is_stop
+        tan_new = jax.vmap(new_tangent)(b, jj, a1p, u1p)
+        new_slot = b.slot + kk
+        # one-hot updates: scatters under vmap are slow on CPU
+        hit = ext_ok[:, None] & (jnp.arange(m)[None, :] == jj[:, None])
+        visited = b.visited | hit
+        at = ext_ok[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
+        order = jnp.where(at, jj[:, None].astype(jnp.int32), b.order)
+        arc_new = jax.vmap(_pick, (None, 0))(arcl, new_slot) - jax.vmap(_pick, (None, 0))(
+            arcl, b.slot)
+        hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
+        head = jnp.where(jnp.arange(4)[None, :] == hpos[:, None], jj[:, None].astype(jnp.int32),
+                         b.head)
+        out = _Beam(
+            score=top,
+            bend=jnp.where(ext_ok, b.bend + th * th, b.bend),
+            alive=b.alive & ext_ok,
+            cur=jnp.where(ext_ok, jj, b.cur).astype(jnp.int32),
+            prev=jnp.where(ext_ok, b.cur, b.prev),
+            prev2=jnp.where(ext_ok, b.prev, b.prev2),
+            npts=b.npts + ext_ok.astype(jnp.int32),
+            slot=new_slot.astype(jnp.int32),
+            arc_last=jnp.where(ext_ok, arc_new, b.arc_last),
+            tan=jnp.where(ext_ok[:, None], tan_new, b.tan),
+            visited=visited,
+            order=order,
+            head=head,
+            gain0=b.gain0,
+        )
+        return out, None
+
+    if n > 2:
+        beam, _ = jax.lax.scan(step, beam, None, length=n - 2)
+    return beam._replace(score=beam.score + jax.vmap(
+        lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam))
+
+
+def _rescore_first(pts, b: _Beam, arcl, params, tangent):
+    """Score change when the first step is judged like every other one (one entry).
+
+    The first step had no tangent, so any detection within an arc's reach fitted the
+    locus. Once the chain has more points, the tangent at its second point is known
+    looking backwards (circle through points 3, 2, 1, or the cone of chord 2 -> 1), and
+    the first point is scored with it, as a walk from the other end would.
+    """
+    h = jnp.clip(b.head, 0, pts.shape[0] - 1)
+    p0, p1, p2, p3 = pts[h[0]], pts[h[1]], pts[h[2]], pts[h[3]]
+    k0 = jnp.argmax(b.order == b.head[1]).astype(jnp.int32)  # slot of the second point
+    d = p0 - p1
+    rho = safe_norm(d)
+    arc = jnp.where(k0 > 0, arcl[jnp.clip(k0, 0, arcl.shape[0] - 1)], 1.0)
+    chord = p1 - p2
+    cn = safe_norm(chord)
+    s2 = jnp.argmax(b.order == b.head[2])
+    a1 = F.inv_sinc(safe_div(cn, arcl[jnp.clip(s2, 0, arcl.shape[0] - 1)] - arc))
+    theta = F.cone_theta(safe_div(chord, cn), a1, d, rho)
+    if tangent != "chord":
+        tb = F.circle_tangent(p3, p2, p1)
+        th_c = jnp.arccos(jnp.clip(safe_div(jnp.sum(d * tb), rho), -1.0 + 1e-7, 1.0 - 1e-7))
+        theta = jnp.where(b.npts >= 4, th_c, theta)
+    g = (F.log_likelihood(rho / arc, theta, params, k0) - F.bend_weight(params) * theta**2
+         - F.occlusion_penalty(params) * (k0 - 1) + F.outlier_penalty(params))
+    return jnp.where(b.npts >= 3, g - b.gain0, 0.0)
+
+
+def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
+    """Final (N,) order from relative slots 0..last_slot, oriented and shifted."""
+    n = order_rel.shape[0]
+    first = pts[order_rel[0]]
+    last = pts[order_rel[jnp.clip(last_slot, 0, n - 1)]]
+    if has_anchor:
+        d0 = safe_norm(first - anchor)
+        d1 = safe_norm(last - anchor)
+        rev = d1 < d0
+        dnear = jnp.minimum(d0, d1)
+        spare = n - 1 - last_slot
+        h = jnp.arange(n)
+        # A chord is never longer than its arc: the first slot whose arc length reaches
+        # the anchor distance (less the slack) counts the hidden slots before the chain.
+        reach = (arcl >= dnear - tol) & (h <= spare)
+        h0 = jnp.where(jnp.any(reach), jnp.argmax(reach), spare)
+    else:
+        rev = safe_norm(last) < safe_norm(first)
+        h0 = 0
+    i = jnp.arange(n) - h0
+    src = jnp.where(rev, last_slot - i, i)
+    ok = (i >= 0) & (i <= last_slot)
+    return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
+
+
+def end_scores(pts, valid, spacing):
+    """How end-like each detection is (M,), higher = more end-like.
+
+    An interior marker has detections at about one spacing on both sides; an end has
+    them on one side only. The score is minus the best "opposite pair": the most negative
+    cosine between the directions to two detections within 1.3 spacings. Used to restrict
+    the starts of the walk.
+    """
+    d = pts[None, :, :] - pts[:, None, :]
+    rho = safe_norm(d)
+    u = safe_div(d, rho[..., None])
+    near = valid[None, :] & valid[:, None] & (rho > 0.3 * spacing) & (rho < 1.3 * spacing)
+    c = jnp.sum(u[:, :, None, :] * u[:, None, :, :], -1)
+    pair = near[:, :, None] & near[:, None, :]
+    worst = jnp.min(jnp.where(pair, c, 1.0), axis=(1, 2))
+    return jnp.where(valid, worst, -jnp.inf)
+
+
+def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
+                max_skip=8, tangent="circle", n_starts=None, tie_margin=1.0):
+    """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
+
+    Returns a :class:`dlojax.spec.Labeling` without the batch axis:
+    order (N,), labels (M,), score (), ok (), status ().
+    """
+    m = points.shape[0]
+    n = spec.n_markers
+    pts, valid, bad = _sanitize(points)
+    arcl = spec.arclengths.astype(pts.dtype)
+    n_valid = jnp.sum(valid)
+    k_beam = int(min(beam, m + 1))
+
+    if n_starts is None or n_starts >= m:
+        starts = jnp.arange(m)
+        start_ok = valid
+    else:
+        es = end_scores(pts, valid, spec.mean_spacing.astype(pts.dtype))
+        _, starts = jax.lax.top_k(es, n_starts)
+        start_ok = valid[starts]
+
+    walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
+                             k_beam=k_beam, max_skip=max_skip, tangent=tangent)
+    beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
+    score = jnp.where(start_ok[:, None], beams.score, -jnp.inf).reshape(-1)
+    bend = beams.bend.reshape(-1)
+    best = jnp.max(score)
+    near = score >= best - tie_margin
+    pick = jnp.argmin(jnp.where(near, bend, jnp.inf))
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
+    order_rel = flat.order[pick]
+    last_slot = flat.slot[pick]
+    npts = flat.npts[pick]
+    chain_score = score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
+
+    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
+    tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
+    order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
+    labels = jnp.full((m,), -1, jnp.int32).at[jnp.where(order >= 0, order, m)].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop")
+
+    status = jnp.where(
+        jnp.any(bad), FrameStatus.NON_FINITE,
+        jnp.where(n_valid < 2, FrameStatus.TOO_FEW,
+                  jnp.where(~jnp.isfinite(best) | (npts < 2), FrameStatus.NO_CHAIN,
+                            FrameStatus.OK))).astype(jnp.int32)
+    ok = status == FrameStatus.OK
+    order = jnp.where(ok, order, -1).astype(jnp.int32)
+    labels = jnp.where(ok, labels, -1)
+    chain_score = jnp.where(ok, chain_score, -jnp.inf)
+    return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status)
+
+
+@functools.partial(jax.jit, static_argnames=("beam", "max_skip", "tangent", "n_starts",
+                                             "has_anchor", "tie_margin"))
+def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
+                 has_anchor, tie_margin):
+    _TRACES["n"] += 1
+
+    def one(p, a):
+        return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
+                           max_skip=max_skip, tangent=tangent, n_starts=n_starts,
+                           tie_margin=tie_margin)
+
+    b = points.shape[0]
+    c = CHUNK
+    if b <= c:
+        return jax.vmap(one)(points, anchor)
+    # Frames in chunks (see CHUNK): a chunk's intermediates stay in cache.
+    nb = -(-b // c)
+    pad = nb * c - b
+    pp = jnp.concatenate([points, jnp.full((pad,) + points.shape[1:], jnp.nan, points.dtype)])
+    aa = jnp.concatenate([anchor, jnp.zeros((pad, 3), anchor.dtype)])
+    res = jax.lax.map(lambda x: jax.vmap(one)(*x),
+                      (pp.reshape((nb, c) + points.shape[1:]), aa.reshape(nb, c, 3)))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[:b], res)
+
+
+# Frames per vmapped chunk of the batched core. Measured on a 2-core CPU: one frame at a
+# time under lax.map (the starts and beam vmapped inside) runs 3-4x faster than a vmap
+# over all frames, whose batched gathers and big intermediates dominate.
+CHUNK = 1
+
+
+def _check_inputs(points, spec, anchor):
+    if not isinstance(spec, DLOSpec):
+        raise ValueError(f"spec must be a DLOSpec, got {type(spec).__name__}")
+    pts = jnp.asarray(points)
+    if not jnp.issubdtype(pts.dtype, jnp.floating):
+        if jnp.issubdtype(pts.dtype, jnp.integer):
+            pts = pts.astype(jnp.float32)
+        else:
+            raise ValueError(f"points must be a float array, got dtype {pts.dtype}")
+    single = pts.ndim == 2
+    if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
+        raise ValueError(f"points must have shape (M, 3) or (B, M, 3), got {pts.shape}")
+    if single:
+        pts = pts[None]
+    b, m = pts.shape[0], pts.shape[1]
+    if m < 1:
+        raise ValueError("points must have at least one row (M >= 1)")
+    has_anchor = anchor is not None
+    if has_anchor:
+        a = jnp.asarray(anchor, pts.dtype)
+        if a.shape == (3,):
+            a = jnp.broadcast_to(a, (b, 3))
+        elif a.shape != (b, 3):
+            raise ValueError(f"anchor must have shape (3,) or ({b}, 3), got {a.shape}")
+    else:
+        a = jnp.zeros((b, 3), pts.dtype)
+    return pts, a, has_anchor, single
+
+
+def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
+          beam: int = 1, max_skip: int = 8, tangent: str = "circle",
+          n_starts: int | None = None, tie_margin: float = 1.0) -> Labeling:
+    """Order unordered detections along the cable (PCLG), batched and jitted.
+
+    Args:
+        points: (M, 3) or (B, M, 3) float, metres; NaN rows are empty slots.
+        spec: the cable's :class:`dlojax.spec.DLOSpec` (N markers, spacing).
+        params: :class:`dlojax.field.FieldParams`; default
+            ``dlojax.field.default_params(spec)``.
+        anchor: None, (3,) or (B, 3) metres: where slot 0 sits (e.g. the clamp).
+        beam: K, partial chains kept per start and step (1 = the paper's greedy walk).
+        max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
+        tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
+            the last chord) or ``"reflect"`` (the paper's reflection rule).
+        n_starts: None walks from every detection; an int walks from that many of the
+            most end-like detections (faster, see :func:`end_scores`).
+        tie_margin: nats within which the least-bending chain wins.
+
+    Returns:
+        :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
+        (M, 3): B = 1 then). ``ok`` is False (and ``status`` says why) for frames with
+        non-finite coordinates, fewer than 2 detections, or no plausible chain.
+
+    Example:
+        >>> import numpy as np
+        >>> from dlojax.spec import DLOSpec
+        >>> spec = DLOSpec(4, 0.1)
+        >>> pts = np.array([[0.2, 0, 0], [0, 0, 0], [0.3, 0, 0], [0.1, 0, 0]])
+        >>> label(pts, spec, anchor=[0, 0, 0]).order.tolist()
+        [[1, 3, 0, 2]]
+    """
+    pts, a, has_anchor, _ = _check_inputs(points, spec, anchor)
+    if tangent not in TANGENTS:
+        raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
+    if int(beam) < 1:
+        raise ValueError(f"beam must be >= 1, got {beam}")
+    if int(max_skip) < 1:
+        raise ValueError(f"max_skip must be >= 1, got {max_skip}")
+    if n_starts is not None and int(n_starts) < 1:
+        raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
+    if params is None:
+        params = F.default_params(spec)
+    return _label_batch(pts, a, spec, params, beam=int(beam), max_skip=int(max_skip),
+                        tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
+                        has_anchor=has_anchor, tie_margin=float(tie_margin))
+
+
+def trace_count() -> int:
+    """How often the batched core has been traced (compiled) so far in this process."""
+    return _TRACES["n"]
+
