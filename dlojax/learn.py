@@ -1,0 +1,552 @@
+"""Learning the field's parameters from frames, with or without labels.
+
+The walk of :func:`dlojax.labeling.label` scores each step by the gains of
+:func:`dlojax.field.candidate_gain`. Given the true chain of a frame (its ``order``), every
+step's context (the last chain points, the slot, the visited rows) is known, so all steps
+of all frames are independent: the loss is a ``vmap`` over steps and frames, no greedy
+argmax in the gradient path (teacher forcing).
+
+The negative log-likelihood of the true chain has two parts, per step ``t`` from the chain
+point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
+
+- selection: ``-log softmax([gains of the unvisited detections, 0])[true]``, the walk's
+  own logits against "stop here" (the null logit 0); the last step's target is "stop",
+  against every remaining detection. Before that the competitors are the detections the
+  walk would reach with the true step's skip ``k = s_{t+1} - s_t`` (the labels fix which
+  markers are hidden): a detection two slots ahead scores nearly as well as the next one
+  on its own (only ``k Sigma`` tells them apart) and the walk rejects it through the
+  chain's score (the skipped detection would be left unexplained), which a local softmax
+  cannot see; letting it compete would only teach the fit to distort the bending weight.
+  Ghosts, merged detections and non-neighbours of looped cables compete with the true
+  candidate, and with "stop" at the end of the chain. This term fits the penalties and
+  the bending weight; it saturates once the true candidate wins clearly, so alone it
+  does not fix the scale of Sigma.
+- density: ``-log N(e; 0, k n^T Sigma n)`` of the true next detection, its residual ``e =
+  r - sinc(theta)`` from the PCC locus (the field's Sampson distance) with the proper
+  one-dimensional normaliser; ``k`` the true skip. This is the maximum-likelihood term for
+  Sigma. The first step of a chain has no tangent (the candidate is put on the locus,
+  ``e = 0``), so it has no density term.
+
+``sigma_L`` (the connectivity slack) is a hard gate of the walk: its gradient is zero, so
+it is not optimised but set after each fit from the fitted Sigma by the rule of
+:func:`dlojax.field.default_params` (4 standard deviations of ``r``). The occlusion and
+outlier penalties enter every gain as a sum, so the data fix only their sum; the fit moves
+both logs by the same relative step.
+
+Reading the noise off Sigma: on a nearly straight step ``n^T Sigma n ~ Sigma_rr`` and a
+chord between two points with noise ``sigma`` per coordinate has length variance
+``2 sigma^2``, so ``sigma ~ delta sqrt(Sigma_rr / 2)`` (:func:`noise_from_params`) where the
+cable follows the PCC model exactly (arcs); elsewhere ``Sigma_rr`` also holds the model's
+error and the relation gives an upper bound.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from dlojax import field as F
+from dlojax.geometry import safe_arccos, safe_div, safe_norm, sinc_arc
+from dlojax.spec import DLOSpec
+
+__all__ = [
+    "FitResult",
+    "EMResult",
+    "chain_loss",
+    "frame_loss_terms",
+    "fit_supervised",
+    "fit_em",
+    "scale_params",
+    "set_slack",
+    "noise_from_params",
+    "fitted_noise",
+    "save_params",
+    "load_params",
+    "load_fit",
+]
+
+_FORMAT = "dlojax.FieldParams"
+_VERSION = 1
+
+
+class FitResult(NamedTuple):
+    """Result of :func:`fit_supervised`.
+
+    Attributes:
+        params: the fitted :class:`dlojax.field.FieldParams` (slack set from Sigma).
+        loss: (steps,) minibatch loss per optimisation step (nats per step of the chain).
+        select: (steps,) its selection part; density: (steps,) its density part.
+        final_loss: loss of the fitted params on all frames (float).
+    """
+
+    params: F.FieldParams
+    loss: np.ndarray
+    select: np.ndarray
+    density: np.ndarray
+    final_loss: float
+
+
+class EMResult(NamedTuple):
+    """Result of :func:`fit_em`.
+
+    Attributes:
+        params: the fitted parameters.
+        history: one dict per round: ``round``, ``loss`` (final loss of the round's fit on
+            its labels), ``changed`` (fraction of frames whose order changed against the
+            previous round), ``ok`` (fraction of frames labelled), ``losses`` (the round's
+            per-step minibatch losses).
+        stopped: why it stopped: ``"labels unchanged"``, ``"relative loss change"`` or
+            ``"max rounds"``.
+    """
+
+    params: F.FieldParams
+    history: list
+    stopped: str
+
+
+# ---------------------------------------------------------------------------------------
+# The loss
+
+
+def _dsinc(theta):
+    """d/dtheta of sin(theta)/theta, finite (-theta/3) near 0 (as the field's)."""
+    small = jnp.abs(theta) < 1e-3
+    t = jnp.where(small, 1.0, theta)
+    return jnp.where(small, -theta / 3.0, (t * jnp.cos(t) - jnp.sin(t)) / (t * t))
+
+
+def _locus_variance(theta, params: F.FieldParams):
+    """``n^T Sigma n`` of the field's Sampson distance (the field's own sign convention)."""
+    s = F.covariance(params)
+    ds = _dsinc(theta)
+    return s[0, 0] + 2.0 * s[0, 1] * ds + s[1, 1] * ds * ds
+
+
+def _chain(order):
+    """Visible slots in slot order (N,), their rows (N,), and their count.
+
+    Entries past the count are padding (hidden slots)."""
+    n = order.shape[0]
+    vis = order >= 0
+    cslot = jnp.argsort(jnp.where(vis, jnp.arange(n), n + jnp.arange(n)))
+    return cslot.astype(jnp.int32), order[cslot], jnp.sum(vis)
+
+
+def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_skip: int = 8):
+    """Per-step terms of the true chain's negative log-likelihood, one frame.
+
+    Args:
+        points: (M, 3) metres, NaN rows empty.
+        order: (N,) int, row of each slot's detection, -1 where hidden.
+        spec: the cable's :class:`DLOSpec`.
+        params: :class:`dlojax.field.FieldParams`.
+        max_skip: largest step in slots, as the walk's.
+
+    Returns:
+        ``(sel, sel_w, dens, dens_w)``, each (N,): selection NLL and its weight (1 where
+        step t exists and its true target is within the walk's reach), density NLL and its
+        weight (1 where step t has a successor and a tangent). Weighted sums over frames,
+        divided by the summed weights, give :func:`chain_loss`'s two parts.
+    """
+    m = points.shape[0]
+    n = spec.n_markers
+    valid = jnp.all(jnp.isfinite(points), axis=-1)
+    pts = jnp.where(valid[:, None], points, 0.0)
+    arcl = spec.arclengths.astype(pts.dtype)
+    cslot, crow, v = _chain(order)
+    crow_safe = jnp.clip(crow, 0, m - 1)
+    in_chain = jnp.arange(n) < v
+    rank = jnp.full((m,), n, jnp.int32).at[jnp.where(in_chain, crow_safe, m)].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop")
+    rel = cslot - cslot[0]
+
+    def step(t):
+        tm1 = jnp.maximum(t - 1, 0)
+        tm2 = jnp.maximum(t - 2, 0)
+        tp1 = jnp.minimum(t + 1, n - 1)
+        cur, prev, prev2 = crow_safe[t], crow_safe[tm1], crow_safe[tm2]
+        p0 = pts[cur]
+        d = pts - p0
+        rho = safe_norm(d)
+        # The walk's two tangent rules: cone of the last chord (2 points), circle (3+).
+        chord = p0 - pts[prev]
+        cn = safe_norm(chord)
+        prev_arc = arcl[rel[t]] - arcl[rel[tm1]]
+        a1 = F.inv_sinc(safe_div(cn, jnp.where(prev_arc > 0, prev_arc, 1.0)))
+        cone = F.cone_theta(safe_div(chord, cn), a1, d, rho)
+        tan = F.circle_tangent(pts[prev2], pts[prev], p0)
+        circ = safe_arccos(safe_div(d @ tan, rho))
+        theta = jnp.where(t >= 2, circ, cone)
+        mask = valid & (rank > t)
+        g1, k1 = F.candidate_gain(rho, theta, mask, rel[t], arcl, params, max_skip)
+        g0, k0 = F.candidate_gain(rho, None, mask, 0, arcl, params, max_skip)
+        g = jnp.where(t == 0, g0, g1)
+        kc = jnp.where(t == 0, k0, k1)
+        has_next = t + 1 < v
+        k_true = jnp.maximum(cslot[tp1] - cslot[t], 1)
+        # Given the (known) skip, which detection is next: candidates of another skip
+        # are judged by the walk's chain score, not locally (see the module docstring).
+        g = jnp.where(has_next & (kc != k_true), -jnp.inf, g)
+        logits = jnp.concatenate([g, jnp.zeros((1,), g.dtype)])
+        target = jnp.where(has_next, crow_safe[tp1], m)
+        logp = jax.nn.log_softmax(logits)[target]
+        sel_w = (t < v) & jnp.isfinite(logp)
+        sel = jnp.where(sel_w, -jnp.where(jnp.isfinite(logp), logp, 0.0), 0.0)
+        # Density of the true next detection at its true skip.
+        j = crow_safe[tp1]
+        k = k_true
+        arc = arcl[cslot[tp1]] - arcl[cslot[t]]
+        r = rho[j] / jnp.where(arc > 0, arc, 1.0)
+        th = theta[j]
+        e = r - sinc_arc(th)
+        var = k.astype(pts.dtype) * _locus_variance(th, params)
+        # Where the noise model is calibrated: a one-slot step with a circle tangent
+        # through three consecutive markers (a tangent across a gap holds model error).
+        dens_w = has_next & (t >= 2) & (cslot[tp1] - cslot[tm2] == 3)
+        dens = jnp.where(dens_w, 0.5 * e * e / var + 0.5 * jnp.log(2.0 * math.pi * var), 0.0)
+        return sel, sel_w.astype(pts.dtype), dens, dens_w.astype(pts.dtype)
+
+    return jax.vmap(step)(jnp.arange(n))
+
+
+def _batch_terms(points, order, spec, params, max_skip):
+    sel, sw, dens, dw = jax.vmap(
+        lambda p, o: frame_loss_terms(p, o, spec, params, max_skip))(points, order)
+    s = jnp.sum(sel) / jnp.maximum(jnp.sum(sw), 1.0)
+    d = jnp.sum(dens) / jnp.maximum(jnp.sum(dw), 1.0)
+    return s, d
+
+
+def chain_loss(params: F.FieldParams, points, order, spec: DLOSpec, *, max_skip: int = 8,
+               select_weight: float = 1.0, density_weight: float = 1.0):
+    """Negative log-likelihood of the true chains, nats per step (differentiable).
+
+    Args:
+        params: :class:`dlojax.field.FieldParams` (the argument to differentiate).
+        points: (B, M, 3) metres, NaN rows empty.
+        order: (B, N) int, the true row of each slot, -1 where hidden.
+        spec: :class:`DLOSpec`.
+        max_skip: largest step in slots (as :func:`dlojax.labeling.label`).
+        select_weight, density_weight: weights of the two parts.
+
+    Returns:
+        Scalar ``select_weight * select + density_weight * density`` (each a mean over
+        its steps).
+    """
+    s, d = _batch_terms(points, order, spec, params, max_skip)
+    return select_weight * s + density_weight * d
+
+
+# ---------------------------------------------------------------------------------------
+# Parameter helpers
+
+
+def set_slack(params: F.FieldParams, n_sigma: float = 4.0) -> F.FieldParams:
+    """``sigma_L`` set to ``n_sigma`` standard deviations of ``r`` of the fitted Sigma."""
+    s_r = jnp.exp(params.sigma_chol[0])
+    return params._replace(log_slack=jnp.log(n_sigma * s_r).astype(params.log_slack.dtype))
+
+
+def scale_params(params: F.FieldParams, factor: float) -> F.FieldParams:
+    """Every positive quantity scaled by ``factor``: the standard deviations of Sigma
+    (so Sigma by ``factor^2``), the slack, the penalties and the bending weight."""
+    lf = math.log(factor)
+    c = params.sigma_chol
+    return F.FieldParams(
+        sigma_chol=jnp.array([c[0] + lf, c[1], c[2] + lf], c.dtype),
+        log_slack=params.log_slack + lf,
+        log_occlusion=params.log_occlusion + lf,
+        log_outlier=params.log_outlier + lf,
+        log_bend=params.log_bend + lf,
+    )
+
+
+@jax.jit
+def _mean_locus_var(params, points, order, spec):
+    th, w = jax.vmap(lambda p, o: _density_thetas(p, o, spec))(points, order)
+    v = _locus_variance(th, params)
+    return jnp.sum(jnp.where(w, v, 0.0)) / jnp.maximum(jnp.sum(w), 1)
+
+
+def _density_thetas(points, order, spec):
+    """theta (N,) of each density step of the true chain and its weight (N,) bool."""
+    m = points.shape[0]
+    n = spec.n_markers
+    valid = jnp.all(jnp.isfinite(points), axis=-1)
+    pts = jnp.where(valid[:, None], points, 0.0)
+    cslot, crow, v = _chain(order)
+    crow = jnp.clip(crow, 0, m - 1)
+
+    def step(t):
+        tm1, tm2, tp1 = jnp.maximum(t - 1, 0), jnp.maximum(t - 2, 0), jnp.minimum(t + 1, n - 1)
+        p0 = pts[crow[t]]
+        d = pts[crow[tp1]] - p0
+        tan = F.circle_tangent(pts[crow[tm2]], pts[crow[tm1]], p0)
+        th = safe_arccos(safe_div(d @ tan, safe_norm(d)))
+        w = (t + 1 < v) & (t >= 2) & (cslot[tp1] - cslot[tm2] == 3)
+        return th, w
+
+    return jax.vmap(step)(jnp.arange(n))
+
+
+def fitted_noise(params: F.FieldParams, points, order, spec: DLOSpec) -> float:
+    """Tracker noise per coordinate (metres) that the fitted field implies on these frames.
+
+    The field's variance of the residual from the locus, ``n^T Sigma n`` at each step's
+    theta, averaged over the calibrated steps of the true chains (one-slot steps with a
+    tangent from three consecutive markers, as in the density term), against the chord
+    noise ``2 sigma^2 / delta^2``: ``sigma = delta sqrt(mean(n^T Sigma n) / 2)``. Unlike
+    Sigma_rr alone (:func:`noise_from_params`) it does not depend on how the fit splits
+    the variance between Sigma's entries, which one-dimensional residuals fix only
+    loosely. Exact to first order on piecewise circular cables; elsewhere it also holds
+    the model's error.
+    """
+    pts, o = _check_data(points, order, spec)
+    v = float(_mean_locus_var(params, pts, o, spec))
+    return float(spec.mean_spacing) * math.sqrt(v / 2.0)
+
+
+def noise_from_params(params: F.FieldParams, spec: DLOSpec) -> float:
+    """Tracker noise per coordinate (metres) implied by Sigma: ``delta sqrt(Sigma_rr / 2)``.
+
+    Exact to first order where the cable is piecewise circular between markers (the
+    residual from the locus is then the noise of the chord length, variance
+    ``2 sigma^2 / delta^2``); on other shapes Sigma_rr also holds the model's error, and
+    this is an upper bound.
+    """
+    s_rr = float(F.covariance(params)[0, 0])
+    return float(spec.mean_spacing) * math.sqrt(s_rr / 2.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Fitting
+
+
+def _check_data(points, order, spec):
+    if not isinstance(spec, DLOSpec):
+        raise ValueError(f"spec must be a DLOSpec, got {type(spec).__name__}")
+    pts = jnp.asarray(points)
+    if pts.ndim != 3 or pts.shape[-1] != 3:
+        raise ValueError(f"points must have shape (B, M, 3), got {pts.shape}")
+    if not jnp.issubdtype(pts.dtype, jnp.floating):
+        pts = pts.astype(jnp.float32)
+    o = jnp.asarray(order)
+    if o.shape != (pts.shape[0], spec.n_markers):
+        raise ValueError(
+            f"order must have shape ({pts.shape[0]}, {spec.n_markers}), got {o.shape}")
+    if not jnp.issubdtype(o.dtype, jnp.integer):
+        raise ValueError(f"order must be integer, got dtype {o.dtype}")
+    o = o.astype(jnp.int32)
+    if pts.shape[0] == 0:
+        raise ValueError("need at least one frame")
+    if int(jnp.max(o)) >= pts.shape[1]:
+        raise ValueError("order holds a row index >= M")
+    return pts, o
+
+
+@functools.partial(jax.jit, static_argnames=("max_skip", "fixed_slack"))
+def _fit_scan(params, points, order, idx, lr, weights, spec, max_skip, fixed_slack):
+    opt = optax.adam(lr)
+    state = opt.init(params)
+
+    def loss_fn(p, pts, o):
+        s, d = _batch_terms(pts, o, spec, p, max_skip)
+        return weights[0] * s + weights[1] * d, (s, d)
+
+    def body(carry, ib):
+        p, st = carry
+        (loss, (s, d)), g = jax.value_and_grad(loss_fn, has_aux=True)(
+            p, points[ib], order[ib])
+        # The slack is a hard gate (zero gradient); keep it out of Adam's state.
+        g = g._replace(log_slack=jnp.zeros_like(g.log_slack))
+        upd, st = opt.update(g, st, p)
+        p = optax.apply_updates(p, upd)
+        if not fixed_slack:
+            p = set_slack(p)
+        return (p, st), (loss, s, d)
+
+    (params, _), hist = jax.lax.scan(body, (params, state), idx)
+    return params, hist
+
+
+@functools.partial(jax.jit, static_argnames=("max_skip",))
+def _full_loss(params, points, order, spec, weights, max_skip):
+    s, d = _batch_terms(points, order, spec, params, max_skip)
+    return weights[0] * s + weights[1] * d
+
+
+def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = None, *,
+                   steps: int = 200, batch_size: int = 256, learning_rate: float = 0.05,
+                   seed: int = 0, max_skip: int = 8, select_weight: float = 1.0,
+                   density_weight: float = 1.0, fixed_slack: bool = False) -> FitResult:
+    """Fit the field's parameters to frames of known order with Adam (jitted ``lax.scan``).
+
+    Args:
+        points: (B, M, 3) metres, NaN rows empty.
+        order: (B, N) int: the true row of each slot, -1 where hidden (e.g.
+            :class:`dlojax.sensor.Observation` ``.order``).
+        spec: :class:`DLOSpec`.
+        params: start; default ``dlojax.field.default_params(spec)``.
+        steps: optimisation steps; each takes a minibatch of ``batch_size`` frames
+            (epochs of random permutations, drawn from ``seed``).
+        learning_rate: Adam's step on the log-parameters.
+        max_skip: as :func:`dlojax.labeling.label` (use the same value when labelling).
+        density_weight: weight of the density part of the loss.
+        fixed_slack: keep ``sigma_L`` as given instead of 4 std of ``r`` of the fitted Sigma.
+
+    Returns:
+        :class:`FitResult`.
+    """
+    pts, o = _check_data(points, order, spec)
+    if int(steps) < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if int(batch_size) < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if params is None:
+        params = F.default_params(spec)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, pts.dtype), params)
+    b = pts.shape[0]
+    bs = min(int(batch_size), b)
+    rng = np.random.default_rng(seed)
+    per_epoch = b // bs
+    n_epochs = -(-int(steps) // per_epoch)
+    idx = np.concatenate([rng.permutation(b)[: per_epoch * bs].reshape(per_epoch, bs)
+                          for _ in range(n_epochs)])[: int(steps)]
+    w = jnp.asarray([select_weight, density_weight], pts.dtype)
+    new, (loss, s, d) = _fit_scan(params, pts, o, jnp.asarray(idx, jnp.int32),
+                                  jnp.asarray(learning_rate, pts.dtype),
+                                  w, spec,
+                                  max_skip=int(max_skip), fixed_slack=bool(fixed_slack))
+    final = float(_full_loss(new, pts, o, spec, w, max_skip=int(max_skip)))
+    return FitResult(new, np.asarray(loss), np.asarray(s), np.asarray(d), final)
+
+
+def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds: int = 8,
+           rtol: float = 1e-3, steps: int = 200, batch_size: int = 256,
+           learning_rate: float = 0.05, seed: int = 0, max_skip: int = 8,
+           density_weight: float = 1.0, label_kwargs: dict | None = None) -> EMResult:
+    """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
+
+    Each round labels every frame with :func:`dlojax.labeling.label` (frames it cannot
+    label are left out of the refit), then runs :func:`fit_supervised` from the current
+    parameters on those orders. Stops when no frame's order changed (a fixed point), when
+    the round's loss changed by less than ``rtol`` relative to the previous round's, or
+    after ``rounds`` rounds.
+
+    Args:
+        points: (B, M, 3) metres, NaN rows empty.
+        spec, params, steps, batch_size, learning_rate, seed, max_skip, density_weight:
+            as :func:`fit_supervised` (per round).
+        label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
+
+    Returns:
+        :class:`EMResult`.
+    """
+    from dlojax.labeling import label
+
+    pts = jnp.asarray(points)
+    if pts.ndim != 3 or pts.shape[-1] != 3:
+        raise ValueError(f"points must have shape (B, M, 3), got {pts.shape}")
+    if int(rounds) < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
+    if params is None:
+        params = F.default_params(spec)
+    kw = dict(label_kwargs or {})
+    kw.setdefault("max_skip", max_skip)
+    history = []
+    prev_order = None
+    prev_loss = None
+    stopped = "max rounds"
+    for r in range(int(rounds)):
+        lab = label(pts, spec, params, **kw)
+        order = jnp.where(lab.ok[:, None], lab.order, -1)
+        changed = 1.0 if prev_order is None else float(jnp.mean(
+            jnp.any(order != prev_order, axis=1)))
+        if prev_order is not None and changed == 0.0:
+            history.append(dict(round=r, loss=prev_loss, changed=0.0,
+                                ok=float(jnp.mean(lab.ok)), losses=np.zeros(0)))
+            stopped = "labels unchanged"
+            break
+        res = fit_supervised(pts, order, spec, params, steps=steps, batch_size=batch_size,
+                             learning_rate=learning_rate, seed=seed + r, max_skip=max_skip,
+                             density_weight=density_weight)
+        params = res.params
+        history.append(dict(round=r, loss=res.final_loss, changed=changed,
+                            ok=float(jnp.mean(lab.ok)), losses=res.loss))
+        if prev_loss is not None and abs(res.final_loss - prev_loss) <= rtol * max(
+                abs(prev_loss), 1e-12):
+            stopped = "relative loss change"
+            break
+        prev_loss = res.final_loss
+        prev_order = order
+    return EMResult(params, history, stopped)
+
+
+# ---------------------------------------------------------------------------------------
+# Files
+
+
+def save_params(path, params: F.FieldParams, spec: DLOSpec | None = None,
+                meta: dict | None = None) -> None:
+    """Write parameters to an ``.npz``: one array per leaf (``param_<name>``), the format
+    name and version, the spec it was fitted for (``n_markers``, ``spacing``) if given,
+    and ``meta`` as JSON (e.g. how it was fitted)."""
+    if not isinstance(params, F.FieldParams):
+        raise ValueError(f"params must be a FieldParams, got {type(params).__name__}")
+    out = {f"param_{k}": np.asarray(v, np.float64) for k, v in params._asdict().items()}
+    out["format"] = np.array(_FORMAT)
+    out["version"] = np.array(_VERSION)
+    if spec is not None:
+        out["n_markers"] = np.array(int(spec.n_markers))
+        out["spacing"] = np.asarray(spec.spacing, np.float64)
+    out["meta"] = np.array(json.dumps(meta or {}))
+    with open(path, "wb") as f:
+        np.savez(f, **out)
+
+
+def load_fit(path):
+    """Read a file written by :func:`save_params`.
+
+    Returns:
+        ``(params, spec, meta)``: :class:`dlojax.field.FieldParams` of float32 leaves, the
+        :class:`DLOSpec` it was fitted for (or None) and the meta dict.
+
+    Raises:
+        ValueError: the file is not a parameter file of a known version or lacks a leaf.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        keys = set(z.files)
+        if "format" not in keys or str(z["format"]) != _FORMAT:
+            raise ValueError(f"{path}: not a dlojax parameter file (no format {_FORMAT!r})")
+        if int(z["version"]) > _VERSION:
+            raise ValueError(f"{path}: parameter file version {int(z['version'])} is newer "
+                             f"than this dlojax reads ({_VERSION})")
+        leaves = {}
+        for name in F.FieldParams._fields:
+            k = f"param_{name}"
+            if k not in keys:
+                raise ValueError(f"{path}: missing parameter {name!r}")
+            leaves[name] = jnp.asarray(z[k], jnp.float32)
+        ref = F.default_params()
+        for name in F.FieldParams._fields:
+            if leaves[name].shape != getattr(ref, name).shape:
+                raise ValueError(f"{path}: parameter {name!r} has shape "
+                                 f"{leaves[name].shape}, expected {getattr(ref, name).shape}")
+        spec = None
+        if "n_markers" in keys:
+            sp = np.asarray(z["spacing"], float)
+            spec = DLOSpec(int(z["n_markers"]), float(sp) if sp.ndim == 0 else sp)
+        meta = json.loads(str(z["meta"])) if "meta" in keys else {}
+    return F.FieldParams(**leaves), spec, meta
+
+
+def load_params(path) -> F.FieldParams:
+    """The :class:`dlojax.field.FieldParams` of a file written by :func:`save_params`."""
+    return load_fit(path)[0]
