@@ -1,0 +1,153 @@
+"""``dlojax fit``: learn the field's parameters from a recording.
+
+    dlojax fit IN.npz --markers N --spacing D [--supervised | --unsupervised]
+               [--steps 300] [--batch 256] [--lr 0.05] [--rounds 6]
+               [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
+
+``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
+supervised fit, the ground truth as ``order`` (T, N) (row of each slot, -1 hidden) or
+``labels`` (T, M) (slot of each row, -1 for none). Without ground truth (or with
+``--unsupervised``) the fit is hard EM. ``PARAMS.npz`` is read back by
+:func:`dlojax.learn.load_params` (``dlojax label --params PARAMS.npz``).
+
+The command line hooks in through :func:`add_fit_arguments` (fills a parser or
+subparser) and :func:`fit_main` (runs on the parsed arguments, returns an exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+__all__ = ["add_fit_arguments", "build_parser", "fit_main", "order_from_labels"]
+
+
+def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the arguments of ``dlojax fit`` to ``p`` (a parser or a subparser)."""
+    p.add_argument("input", help="recording .npz with 'points' (T, M, 3) metres, "
+                   "optionally 'order' (T, N) or 'labels' (T, M) ground truth")
+    p.add_argument("--markers", type=int, required=True, help="N, markers on the cable")
+    p.add_argument("--spacing", type=float, required=True,
+                   help="arc length between neighbouring markers, metres")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--supervised", action="store_true",
+                      help="require ground truth in the input (default: use it if present)")
+    mode.add_argument("--unsupervised", action="store_true",
+                      help="ignore any ground truth: hard EM on the points alone")
+    p.add_argument("--steps", type=int, default=300, help="Adam steps (per EM round)")
+    p.add_argument("--batch", type=int, default=256, help="frames per minibatch")
+    p.add_argument("--lr", type=float, default=0.05, help="Adam step size (log-parameters)")
+    p.add_argument("--rounds", type=int, default=6, help="most hard-EM rounds")
+    p.add_argument("--rtol", type=float, default=1e-3,
+                   help="hard EM stops when the loss changes by less than this, relative")
+    p.add_argument("--density-weight", type=float, default=0.0,
+                   help="weight of the density term (1: the full likelihood, which fits "
+                   "Sigma to the residuals' variance; 0: the labeling's selection term)")
+    p.add_argument("--noise", type=float, default=None,
+                   help="tracker noise (m) for the starting parameters (default 0.25 mm)")
+    p.add_argument("--init", default=None, help="start from this parameter file")
+    anc = p.add_mutually_exclusive_group()
+    anc.add_argument("--anchor", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                     help="where slot 0 sits (unsupervised labeling)")
+    anc.add_argument("--anchor-track", help=".npy (T, 3): the anchor in every frame")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="parameter file to write (.npz)")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A stand-alone parser for ``dlojax fit``."""
+    return add_fit_arguments(argparse.ArgumentParser(
+        prog="dlojax fit", description="learn the labeling field's parameters"))
+
+
+def order_from_labels(labels, n_markers: int) -> np.ndarray:
+    """(T, N) row of each slot from (T, M) slot of each row (-1: none); -1 where absent."""
+    labels = np.asarray(labels)
+    t, m = labels.shape
+    order = np.full((t, n_markers + 1), -1, np.int64)
+    rows = np.broadcast_to(np.arange(m), (t, m))
+    slot = np.where((labels >= 0) & (labels < n_markers), labels, n_markers)
+    order[np.arange(t)[:, None], slot] = rows
+    return order[:, :n_markers].astype(np.int32)
+
+
+def fit_main(args) -> int:
+    """Run ``dlojax fit`` on parsed arguments; prints a summary, returns 0 on success."""
+    from dlojax import field as F
+    from dlojax import learn as L
+    from dlojax.spec import DLOSpec
+
+    try:
+        spec = DLOSpec(int(args.markers), float(args.spacing))
+        with np.load(args.input, allow_pickle=False) as z:
+            if "points" not in z.files:
+                raise ValueError(f"{args.input}: no 'points' array")
+            points = np.asarray(z["points"], np.float32)
+            order = None
+            if "order" in z.files:
+                order = np.asarray(z["order"]).astype(np.int32)
+            elif "labels" in z.files:
+                order = order_from_labels(z["labels"], spec.n_markers)
+        if points.ndim == 2:
+            points = points[None]
+        if points.ndim != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (T, M, 3), got {points.shape}")
+        if args.supervised and order is None:
+            raise ValueError(f"{args.input}: --supervised needs 'order' or 'labels'")
+        if args.init:
+            start = L.load_params(args.init)
+        else:
+            noise = F.NOISE_STD if args.noise is None else float(args.noise)
+            start = F.default_params(spec, noise_std=noise)
+        anchor = None
+        if args.anchor is not None:
+            anchor = np.asarray(args.anchor, np.float32)
+        elif args.anchor_track:
+            anchor = np.asarray(np.load(args.anchor_track), np.float32)
+            if anchor.shape != (points.shape[0], 3):
+                raise ValueError(f"anchor track must have shape ({points.shape[0]}, 3), "
+                                 f"got {anchor.shape}")
+        common = dict(steps=args.steps, batch_size=args.batch, learning_rate=args.lr,
+                      seed=args.seed, density_weight=args.density_weight)
+        if order is not None and not args.unsupervised:
+            res = L.fit_supervised(points, order, spec, start, **common)
+            params = res.params
+            meta = dict(mode="supervised", frames=int(points.shape[0]), steps=args.steps,
+                        final_loss=res.final_loss, density_weight=args.density_weight)
+            print(f"supervised fit on {points.shape[0]} frames: loss {res.loss[0]:.4f} -> "
+                  f"{res.final_loss:.4f} nats/step")
+        else:
+            kw = {} if anchor is None else dict(anchor=anchor)
+            res = L.fit_em(points, spec, start, rounds=args.rounds, rtol=args.rtol,
+                           label_kwargs=kw, **common)
+            params = res.params
+            meta = dict(mode="unsupervised", frames=int(points.shape[0]), steps=args.steps,
+                        rounds=len(res.history), stopped=res.stopped,
+                        final_loss=res.history[-1]["loss"],
+                        density_weight=args.density_weight)
+            for h in res.history:
+                print(f"round {h['round']}: loss {h['loss']:.4f}, "
+                      f"orders changed {h['changed']:.1%}, labelled {h['ok']:.1%}")
+            print(f"hard EM stopped: {res.stopped}")
+        L.save_params(args.out, params, spec, meta)
+    except (ValueError, OSError) as e:
+        print(f"dlojax fit: error: {e}", file=sys.stderr)
+        return 2
+    c = np.asarray(F.covariance(params))
+    print(f"Sigma: sqrt(rr) {np.sqrt(c[0, 0]):.4f}, sqrt(tt) {np.sqrt(c[1, 1]):.4f} rad; "
+          f"slack {float(F.slack(params)):.4f}; occlusion {float(F.occlusion_penalty(params)):.3f}"
+          f"; outlier {float(F.outlier_penalty(params)):.3f}; "
+          f"bend {float(F.bend_weight(params)):.3f}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    return fit_main(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
