@@ -9,35 +9,40 @@ argmax in the gradient path (teacher forcing).
 The negative log-likelihood of the true chain has two parts, per step ``t`` from the chain
 point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
 
-- selection: ``-log softmax([gains of the unvisited detections, 0])[true]``, the walk's
-  own logits against "stop here" (the null logit 0); the last step's target is "stop",
-  against every remaining detection. Before that the competitors are the detections the
-  walk would reach with the true step's skip ``k = s_{t+1} - s_t`` (the labels fix which
-  markers are hidden): a detection two slots ahead scores nearly as well as the next one
-  on its own (only ``k Sigma`` tells them apart) and the walk rejects it through the
-  chain's score (the skipped detection would be left unexplained), which a local softmax
-  cannot see; letting it compete would only teach the fit to distort the bending weight.
-  Ghosts, merged detections and non-neighbours of looped cables compete with the true
-  candidate, and with "stop" at the end of the chain. This term fits the penalties and
-  the bending weight; it saturates once the true candidate wins clearly, so alone it
-  does not fix the scale of Sigma.
-- density: ``-log N(e; 0, k n^T Sigma n)`` of the true next detection, its residual ``e =
+- selection: ``-log softmax([gains of the unvisited detections, null])[true]``, the walk's
+  own logits (:func:`dlojax.field.candidate_gain`: field log-likelihood, bending prior,
+  the occlusion penalty of the markers a step skips, the outlier penalty it saves)
+  against "stop here" (:func:`dlojax.field.null_logit`, the occlusion penalty of the
+  slots left); the last step's target is "stop". Hidden markers enter through the skips,
+  ghosts, merged detections and the non-neighbours of looped cables as competitors of the
+  true candidate (and of "stop" at the end of the chain). With ``same_skip`` only the
+  detections the walk would reach with the true step's skip compete (the labels fix
+  which markers are hidden): a local softmax cannot see that skipping a detected marker
+  leaves it unexplained, which the walk's chain score charges. This term fits the
+  penalties and the bending weight; it saturates once the true candidate wins clearly,
+  so alone it does not fix the scale of Sigma.
+- density: ``-log N(e; 0, n^T Sigma n)`` of the true next detection, its residual ``e =
   r - sinc(theta)`` from the PCC locus (the field's Sampson distance) with the proper
-  one-dimensional normaliser; ``k`` the true skip. This is the maximum-likelihood term for
-  Sigma. The first step of a chain has no tangent (the candidate is put on the locus,
-  ``e = 0``), so it has no density term.
+  one-dimensional normaliser: the maximum-likelihood term for Sigma. It counts the steps
+  where the Gaussian is a calibrated model of the sensor noise: one-slot steps with a
+  circle tangent through three consecutive markers (the first step of a chain has no
+  tangent, the candidate is put on the locus and ``e = 0``; a tangent or step across a
+  hidden gap carries model error that ``k Sigma`` does not describe). ``density_weight``
+  defaults to 0 in the fits: on cables that are not piecewise circular the model's error
+  is heavy-tailed, and the maximum-likelihood Sigma then makes the walk break chains at
+  long gaps (measured in ``experiments/learn_noise.py``); use 1 to fit the noise model.
 
 ``sigma_L`` (the connectivity slack) is a hard gate of the walk: its gradient is zero, so
 it is not optimised but set after each fit from the fitted Sigma by the rule of
-:func:`dlojax.field.default_params` (4 standard deviations of ``r``). The occlusion and
-outlier penalties enter every gain as a sum, so the data fix only their sum; the fit moves
-both logs by the same relative step.
+:func:`dlojax.field.default_params` (4 standard deviations of ``r``).
 
-Reading the noise off Sigma: on a nearly straight step ``n^T Sigma n ~ Sigma_rr`` and a
-chord between two points with noise ``sigma`` per coordinate has length variance
-``2 sigma^2``, so ``sigma ~ delta sqrt(Sigma_rr / 2)`` (:func:`noise_from_params`) where the
-cable follows the PCC model exactly (arcs); elsewhere ``Sigma_rr`` also holds the model's
-error and the relation gives an upper bound.
+Reading the noise off Sigma: a chord between two points with noise ``sigma`` per
+coordinate has length variance ``2 sigma^2``, so ``sigma = delta sqrt(v / 2)`` with ``v``
+the field's residual variance ``n^T Sigma n``: at theta = 0 (``Sigma_rr``,
+:func:`noise_from_params`) or averaged over the steps of some frames
+(:func:`fitted_noise`, robust to how the fit splits ``v`` among Sigma's entries). It is
+exact to first order where the cable is piecewise circular (arcs); elsewhere ``v`` also
+holds the model's error and the relation gives an upper bound.
 """
 
 from __future__ import annotations
@@ -139,7 +144,8 @@ def _chain(order):
     return cslot.astype(jnp.int32), order[cslot], jnp.sum(vis)
 
 
-def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_skip: int = 8):
+def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_skip: int = 8,
+                     same_skip: bool = False):
     """Per-step terms of the true chain's negative log-likelihood, one frame.
 
     Args:
@@ -148,6 +154,8 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         spec: the cable's :class:`DLOSpec`.
         params: :class:`dlojax.field.FieldParams`.
         max_skip: largest step in slots, as the walk's.
+        same_skip: only detections at the true step's skip compete (see the module
+            docstring); default all detections.
 
     Returns:
         ``(sel, sel_w, dens, dens_w)``, each (N,): selection NLL and its weight (1 where
@@ -193,8 +201,10 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         k_true = jnp.maximum(cslot[tp1] - cslot[t], 1)
         # Given the (known) skip, which detection is next: candidates of another skip
         # are judged by the walk's chain score, not locally (see the module docstring).
-        g = jnp.where(has_next & (kc != k_true), -jnp.inf, g)
-        logits = jnp.concatenate([g, jnp.zeros((1,), g.dtype)])
+        if same_skip:
+            g = jnp.where(has_next & (kc != k_true), -jnp.inf, g)
+        null = F.null_logit(params, n - 1 - rel[t]).astype(g.dtype)
+        logits = jnp.concatenate([g, null[None]])
         target = jnp.where(has_next, crow_safe[tp1], m)
         logp = jax.nn.log_softmax(logits)[target]
         sel_w = (t < v) & jnp.isfinite(logp)
@@ -216,16 +226,17 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
     return jax.vmap(step)(jnp.arange(n))
 
 
-def _batch_terms(points, order, spec, params, max_skip):
+def _batch_terms(points, order, spec, params, max_skip, same_skip=False):
     sel, sw, dens, dw = jax.vmap(
-        lambda p, o: frame_loss_terms(p, o, spec, params, max_skip))(points, order)
+        lambda p, o: frame_loss_terms(p, o, spec, params, max_skip, same_skip))(points, order)
     s = jnp.sum(sel) / jnp.maximum(jnp.sum(sw), 1.0)
     d = jnp.sum(dens) / jnp.maximum(jnp.sum(dw), 1.0)
     return s, d
 
 
 def chain_loss(params: F.FieldParams, points, order, spec: DLOSpec, *, max_skip: int = 8,
-               select_weight: float = 1.0, density_weight: float = 1.0):
+               select_weight: float = 1.0, density_weight: float = 1.0,
+               same_skip: bool = False):
     """Negative log-likelihood of the true chains, nats per step (differentiable).
 
     Args:
@@ -240,7 +251,7 @@ def chain_loss(params: F.FieldParams, points, order, spec: DLOSpec, *, max_skip:
         Scalar ``select_weight * select + density_weight * density`` (each a mean over
         its steps).
     """
-    s, d = _batch_terms(points, order, spec, params, max_skip)
+    s, d = _batch_terms(points, order, spec, params, max_skip, same_skip)
     return select_weight * s + density_weight * d
 
 
@@ -351,13 +362,14 @@ def _check_data(points, order, spec):
     return pts, o
 
 
-@functools.partial(jax.jit, static_argnames=("max_skip", "fixed_slack"))
-def _fit_scan(params, points, order, idx, lr, weights, spec, max_skip, fixed_slack):
+@functools.partial(jax.jit, static_argnames=("max_skip", "fixed_slack", "same_skip"))
+def _fit_scan(params, points, order, idx, lr, weights, spec, max_skip, fixed_slack,
+              same_skip=False):
     opt = optax.adam(lr)
     state = opt.init(params)
 
     def loss_fn(p, pts, o):
-        s, d = _batch_terms(pts, o, spec, p, max_skip)
+        s, d = _batch_terms(pts, o, spec, p, max_skip, same_skip)
         return weights[0] * s + weights[1] * d, (s, d)
 
     def body(carry, ib):
@@ -376,16 +388,17 @@ def _fit_scan(params, points, order, idx, lr, weights, spec, max_skip, fixed_sla
     return params, hist
 
 
-@functools.partial(jax.jit, static_argnames=("max_skip",))
-def _full_loss(params, points, order, spec, weights, max_skip):
-    s, d = _batch_terms(points, order, spec, params, max_skip)
+@functools.partial(jax.jit, static_argnames=("max_skip", "same_skip"))
+def _full_loss(params, points, order, spec, weights, max_skip, same_skip=False):
+    s, d = _batch_terms(points, order, spec, params, max_skip, same_skip)
     return weights[0] * s + weights[1] * d
 
 
 def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = None, *,
                    steps: int = 200, batch_size: int = 256, learning_rate: float = 0.05,
                    seed: int = 0, max_skip: int = 8, select_weight: float = 1.0,
-                   density_weight: float = 1.0, fixed_slack: bool = False) -> FitResult:
+                   density_weight: float = 0.0, fixed_slack: bool = False,
+                   same_skip: bool = False) -> FitResult:
     """Fit the field's parameters to frames of known order with Adam (jitted ``lax.scan``).
 
     Args:
@@ -398,7 +411,9 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
             (epochs of random permutations, drawn from ``seed``).
         learning_rate: Adam's step on the log-parameters.
         max_skip: as :func:`dlojax.labeling.label` (use the same value when labelling).
-        density_weight: weight of the density part of the loss.
+        select_weight, density_weight: weights of the two parts of the loss (see the
+            module docstring: 0 for the density fits the labeling, 1 the noise model).
+        same_skip: see :func:`frame_loss_terms`.
         fixed_slack: keep ``sigma_L`` as given instead of 4 std of ``r`` of the fitted Sigma.
 
     Returns:
@@ -423,15 +438,17 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
     new, (loss, s, d) = _fit_scan(params, pts, o, jnp.asarray(idx, jnp.int32),
                                   jnp.asarray(learning_rate, pts.dtype),
                                   w, spec,
-                                  max_skip=int(max_skip), fixed_slack=bool(fixed_slack))
-    final = float(_full_loss(new, pts, o, spec, w, max_skip=int(max_skip)))
+                                  max_skip=int(max_skip), fixed_slack=bool(fixed_slack),
+                                  same_skip=bool(same_skip))
+    final = float(_full_loss(new, pts, o, spec, w, max_skip=int(max_skip),
+                             same_skip=bool(same_skip)))
     return FitResult(new, np.asarray(loss), np.asarray(s), np.asarray(d), final)
 
 
 def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds: int = 8,
            rtol: float = 1e-3, steps: int = 200, batch_size: int = 256,
            learning_rate: float = 0.05, seed: int = 0, max_skip: int = 8,
-           density_weight: float = 1.0, label_kwargs: dict | None = None) -> EMResult:
+           density_weight: float = 0.0, label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
     Each round labels every frame with :func:`dlojax.labeling.label` (frames it cannot
