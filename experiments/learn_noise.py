@@ -15,7 +15,8 @@ Prints markdown tables and writes ``experiments/results/learn_noise.md`` and
 2. Labeling accuracy on held-out frames (clean, occluded, looped cables), side by side:
    hand-set defaults, parameters 5x off, the supervised fit from 5x off (the selection
    term: teacher-forced per-step softmax), the supervised fit of the full NLL, and hard EM
-   on the same frames without their labels, from 5x off.
+   on the same frames without their labels, each from 5x off in both directions (x5: a
+   field too wide, penalties too high; x0.2: too narrow, penalties too low).
 3. Time per optimisation step on 10 000 frames.
 """
 
@@ -112,25 +113,28 @@ def labeling(key):
     points, order = cat("points"), cat("order")
     anchors = jnp.concatenate([train[k][1] for k in train])[:N_TRAIN]
     default = F.default_params(SPEC)
-    off = L.scale_params(default, 5.0)
-    t0 = time.perf_counter()
-    sup = L.fit_supervised(points, order, SPEC, off, steps=STEPS, batch_size=BATCH,
-                           learning_rate=LR, density_weight=0.0)
-    t_sup = time.perf_counter() - t0
-    full = L.fit_supervised(points, order, SPEC, off, steps=STEPS, batch_size=BATCH,
-                            learning_rate=LR, density_weight=1.0)
-    t0 = time.perf_counter()
-    em = L.fit_em(points, SPEC, off, rounds=4, rtol=1e-3, steps=STEPS // 2, batch_size=BATCH,
-                  learning_rate=LR, density_weight=0.0, label_kwargs=dict(anchor=anchors))
-    t_em = time.perf_counter() - t0
-    table = {
-        "hand-set defaults": accuracy(default, test),
-        "5x off (start)": accuracy(off, test),
-        "supervised, selection NLL": accuracy(sup.params, test),
-        "supervised, full NLL": accuracy(full.params, test),
-        "unsupervised hard EM": accuracy(em.params, test),
-    }
-    return table, sup, em, t_sup, t_em
+    table = {"hand-set defaults": accuracy(default, test)}
+    fits = {}
+    for factor in (5.0, 0.2):
+        off = L.scale_params(default, factor)
+        t0 = time.perf_counter()
+        sup = L.fit_supervised(points, order, SPEC, off, steps=STEPS, batch_size=BATCH,
+                               learning_rate=LR, density_weight=0.0)
+        t_sup = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        em = L.fit_em(points, SPEC, off, rounds=4, rtol=1e-3, steps=STEPS // 2,
+                      batch_size=BATCH, learning_rate=LR, density_weight=0.0,
+                      label_kwargs=dict(anchor=anchors))
+        t_em = time.perf_counter() - t0
+        table[f"x{factor:g} off (start)"] = accuracy(off, test)
+        table[f"x{factor:g} -> supervised, selection NLL"] = accuracy(sup.params, test)
+        if factor == 5.0:
+            full = L.fit_supervised(points, order, SPEC, off, steps=STEPS, batch_size=BATCH,
+                                    learning_rate=LR, density_weight=1.0)
+            table[f"x{factor:g} -> supervised, full NLL"] = accuracy(full.params, test)
+        table[f"x{factor:g} -> unsupervised hard EM"] = accuracy(em.params, test)
+        fits[factor] = (sup, em, t_sup, t_em)
+    return table, fits
 
 
 def step_time(key, b=10_000):
@@ -170,7 +174,7 @@ def plot(curves, em, path):
             x0 += len(h["losses"])
     ax[1].set_xlabel("Adam step")
     ax[1].set_ylabel("selection NLL on the round's labels")
-    ax[1].set_title("hard EM from 5x off (%s)" % em.stopped)
+    ax[1].set_title("hard EM from x0.2 (%s)" % em.stopped)
     ax[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -194,7 +198,7 @@ def main():
     for r in rows:
         lines.append(f"| {r[0]} | {r[1]:.2f} | x{r[2]:g} | {r[3]:.3f} | {r[4]:.3f} | "
                      f"{r[5]:.3f} | {r[6]:.3f} | {r[7]:.3f} | {r[8]:.3f} | {r[9]:.1f} |")
-    table, sup, em, t_sup, t_em = labeling(jax.random.fold_in(key, 2))
+    table, fits = labeling(jax.random.fold_in(key, 2))
     lines += ["", f"## Labeling accuracy, frames exactly right, {N_TEST} held-out frames each "
               f"(fits on {N_TRAIN} training frames of the three kinds, anchor at slot 0, "
               "beam 4)", "",
@@ -203,24 +207,25 @@ def main():
     for name, acc in table.items():
         lines.append(f"| {name} | {acc['clean']:.3f} | {acc['occluded']:.3f} | "
                      f"{acc['looped']:.3f} | {acc['all']:.3f} |")
-    base = table["5x off (start)"]["all"]
-    g_sup = table["supervised, selection NLL"]["all"] - base
-    g_em = table["unsupervised hard EM"]["all"] - base
-    ratio = g_em / g_sup if abs(g_sup) > 1e-12 else float("nan")
-    lines += ["", f"Accuracy gain over the 5x-off start (mean of the three kinds): supervised "
-              f"{g_sup:+.3f}, unsupervised {g_em:+.3f}, ratio {ratio:.2f}.", "",
-              f"Supervised fit: {t_sup:.1f} s. Hard EM: {len(em.history)} rounds, stopped by "
-              f"'{em.stopped}', {t_em:.1f} s; per round (loss, fraction of frames whose "
-              "order changed): " + ", ".join(
-                  f"{h['loss']:.4f} / {h['changed']:.3f}" for h in em.history) + ".", "",
-              "Fitted parameters (supervised, selection NLL): " + fmt_params(sup.params), "",
-              "Fitted parameters (hard EM): " + fmt_params(em.params), "",
-              "Hand-set defaults: " + fmt_params(F.default_params(SPEC))]
+    for factor, (sup, em, t_sup, t_em) in fits.items():
+        base = table[f"x{factor:g} off (start)"]["all"]
+        g_sup = table[f"x{factor:g} -> supervised, selection NLL"]["all"] - base
+        g_em = table[f"x{factor:g} -> unsupervised hard EM"]["all"] - base
+        ratio = g_em / g_sup if abs(g_sup) > 1e-12 else float("nan")
+        lines += ["", f"From x{factor:g}: accuracy gain over the start (mean of the three "
+                  f"kinds): supervised {g_sup:+.3f}, unsupervised {g_em:+.3f}, ratio "
+                  f"{ratio:.2f}. Supervised fit {t_sup:.1f} s; hard EM {len(em.history)} "
+                  f"rounds, stopped by '{em.stopped}', {t_em:.1f} s; per round (loss / "
+                  "fraction of frames whose order changed): " + ", ".join(
+                      f"{h['loss']:.4f} / {h['changed']:.3f}" for h in em.history) + ".", "",
+                  f"Fitted from x{factor:g}, supervised: " + fmt_params(sup.params), "",
+                  f"Fitted from x{factor:g}, hard EM: " + fmt_params(em.params)]
+    lines += ["", "Hand-set defaults: " + fmt_params(F.default_params(SPEC))]
     ts = step_time(jax.random.fold_in(key, 3))
     lines += ["", f"## Speed: one optimisation step (loss, gradient, Adam) on 10 000 frames, "
               f"N = {N}, M = {N + 3}: {ts:.2f} s ({10_000 / ts:.0f} frames/s), on this CPU."]
     os.makedirs(OUT, exist_ok=True)
-    plot(curves, em, os.path.join(OUT, "learn_noise.png"))
+    plot(curves, fits[0.2][1], os.path.join(OUT, "learn_noise.png"))
     text = "\n".join(lines) + "\n\n![loss](learn_noise.png)\n"
     with open(os.path.join(OUT, "learn_noise.md"), "w") as f:
         f.write(text)

@@ -187,6 +187,12 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     assert meta["mode"] == "supervised" and spec.n_markers == N
     assert np.all(np.isfinite(np.asarray(p.sigma_chol)))
     np.savez(rec, points=np.asarray(data.points[:64]))
+    rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
+                       "--steps", "20", "--batch", "64", "--rounds", "2", "--noise",
+                       str(NOISE), "--out", str(out)])
+    assert rc == 0
+    _, _, meta = L.load_fit(out)
+    assert meta["mode"] == "unsupervised" and 1 <= meta["rounds"] <= 2
     assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", "0.1", "--supervised",
                          "--out", str(out)]) == 2
     assert "needs" in capsys.readouterr().err
