@@ -63,21 +63,27 @@ def misfit(log_spacing, points, order):
 def main():
     obs, curve = data(jax.random.PRNGKey(7))
     points = jnp.nan_to_num(obs.points)  # labelled rows are finite; others are not used
-    lab = label(obs.points, DLOSpec(N, BELIEVED), anchor=curve[:, 0])
-    acc = float(jnp.mean(metrics.label_accuracy(lab.labels, obs.labels).frame_exact))
-    order = jnp.where(lab.ok[:, None], lab.order, -1)
-
     vg = jax.jit(jax.value_and_grad(misfit))
-    opt = optax.adam(0.01)
     x = jnp.log(jnp.float32(BELIEVED))
-    state = opt.init(x)
-    hist = []
+    hist, rounds = [], []
     t0 = time.perf_counter()
-    for i in range(STEPS):
-        v, g = vg(x, points, order)
-        hist.append((i, float(jnp.exp(x)), float(v), float(g)))
-        upd, state = opt.update(g, state, x)
-        x = optax.apply_updates(x, upd)
+    # Label with the current spacing, hold the labels, descend; then relabel once with
+    # the spacing found and descend again from there.
+    for r, steps in enumerate((STEPS, STEPS // 2)):
+        spacing = float(jnp.exp(x))
+        lab = label(obs.points, DLOSpec(N, spacing), anchor=curve[:, 0])
+        acc = metrics.label_accuracy(lab.labels, obs.labels)
+        order = jnp.where(lab.ok[:, None], lab.order, -1)
+        opt = optax.adam(optax.cosine_decay_schedule(0.02 if r == 0 else 0.005, steps,
+                                                     alpha=0.05))
+        state = opt.init(x)
+        for i in range(steps):
+            v, g = vg(x, points, order)
+            hist.append((len(hist), float(jnp.exp(x)), float(v), float(g)))
+            upd, state = opt.update(g, state, x)
+            x = optax.apply_updates(x, upd)
+        rounds.append((spacing, float(jnp.mean(acc.frame_exact)), float(jnp.mean(acc.per_marker)),
+                       float(jnp.exp(x))))
     t_fit = time.perf_counter() - t0
     final = float(jnp.exp(x))
     grid = np.linspace(0.85, 1.1, 11) * TRUE_SPACING
@@ -87,21 +93,25 @@ def main():
     lines = [
         "# Recovering a misspecified marker spacing through the reconstruction", "",
         f"{B} random smooth 1 m cables, N = {N}, {NOISE * 1e3:.2f} mm noise, 10 % of markers "
-        f"hidden; labels by PCLG with the believed spacing ({acc:.1%} of frames exactly "
-        "right), then held fixed. Loss: mean squared distance between each detection and "
-        "its refined marker (mm^2), gradient through the spline and the "
-        f"unrolled refinement; Adam (step 0.01 on log spacing), {STEPS} steps, "
-        f"{t_fit:.1f} s.", "",
-        "| | spacing (mm) | error vs truth |",
-        "|---|---|---|",
-        f"| true | {TRUE_SPACING * 1e3:.3f} | |",
-        f"| believed (start) | {BELIEVED * 1e3:.3f} | {BELIEVED / TRUE_SPACING - 1:+.2%} |",
-        f"| recovered | {final * 1e3:.3f} | {final / TRUE_SPACING - 1:+.2%} |", "",
+        "hidden. Each round labels the frames by PCLG with the current spacing, holds the "
+        "labels fixed and runs Adam (cosine-decayed step on log spacing) on the mean "
+        "squared distance between each detection and its refined marker (mm^2), the "
+        "gradient flowing through the spline and the unrolled refinement of "
+        f"`dlojax.reconstruct.reconstruct`. {len(hist)} steps in all, {t_fit:.1f} s.", "",
+        "| round | labelled with spacing (mm) | frames exactly labelled | markers labelled "
+        "right | spacing after the round (mm) | error vs truth |",
+        "|---|---|---|---|---|---|"]
+    for r, (sp0, fe, pm, sp1) in enumerate(rounds):
+        lines.append(f"| {r + 1} | {sp0 * 1e3:.3f} | {fe:.1%} | {pm:.1%} | {sp1 * 1e3:.3f} | "
+                     f"{sp1 / TRUE_SPACING - 1:+.2%} |")
+    lines += ["", f"True spacing {TRUE_SPACING * 1e3:.3f} mm; believed {BELIEVED * 1e3:.3f} mm "
+              f"({BELIEVED / TRUE_SPACING - 1:+.1%}); recovered {final * 1e3:.3f} mm "
+              f"({final / TRUE_SPACING - 1:+.2%}).", "",
         "| step | spacing (mm) | loss (mm^2) | d loss / d log spacing |",
         "|---|---|---|---|"]
-    for i, s, v, g in hist[:: max(1, STEPS // 8)] + [hist[-1]]:
+    for i, s, v, g in hist[:: max(1, len(hist) // 10)] + [hist[-1]]:
         lines.append(f"| {i} | {s * 1e3:.3f} | {v:.4f} | {g:+.3f} |")
-    lines += ["", "Loss over a grid of spacings (same labels): " + ", ".join(
+    lines += ["", "Loss over a grid of spacings (labels of the last round): " + ", ".join(
         f"{s * 1e3:.1f} mm: {v:.4f}" for s, v in zip(grid, grid_loss)) + ".",
         "", "![spacing](grad_calibration.png)"]
 
