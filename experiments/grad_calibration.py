@@ -77,7 +77,7 @@ def main():
         opt = optax.adam(optax.cosine_decay_schedule(0.02 if r == 0 else 0.005, steps,
                                                      alpha=0.05))
         state = opt.init(x)
-        for i in range(steps):
+        for _ in range(steps):
             v, g = vg(x, points, order)
             hist.append((len(hist), float(jnp.exp(x)), float(v), float(g)))
             upd, state = opt.update(g, state, x)
@@ -112,7 +112,7 @@ def main():
     for i, s, v, g in hist[:: max(1, len(hist) // 10)] + [hist[-1]]:
         lines.append(f"| {i} | {s * 1e3:.3f} | {v:.4f} | {g:+.3f} |")
     lines += ["", "Loss over a grid of spacings (labels of the last round): " + ", ".join(
-        f"{s * 1e3:.1f} mm: {v:.4f}" for s, v in zip(grid, grid_loss)) + ".",
+        f"{s * 1e3:.1f} mm: {v:.4f}" for s, v in zip(grid, grid_loss, strict=True)) + ".",
         "", "![spacing](grad_calibration.png)"]
 
     import matplotlib

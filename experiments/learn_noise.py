@@ -162,9 +162,9 @@ def plot(curves, em, path):
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     for name, loss in curves.items():
         ax[0].plot(loss, label=name, lw=1)
-    ax[0].set_xlabel("Adam step (minibatch of %d frames)" % BATCH)
+    ax[0].set_xlabel(f"Adam step (minibatch of {BATCH} frames)")
     ax[0].set_ylabel("chain NLL, nats per step")
-    ax[0].set_title("supervised fit from parameters 5x off")
+    ax[0].set_title("supervised fit from parameters 5x off (x5 or x0.2)")
     ax[0].legend(fontsize=7)
     x0 = 0
     for h in em.history:
@@ -174,7 +174,7 @@ def plot(curves, em, path):
             x0 += len(h["losses"])
     ax[1].set_xlabel("Adam step")
     ax[1].set_ylabel("selection NLL on the round's labels")
-    ax[1].set_title("hard EM from x0.2 (%s)" % em.stopped)
+    ax[1].set_title(f"hard EM from x0.2 ({em.stopped})")
     ax[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -201,7 +201,7 @@ def main():
     table, fits = labeling(jax.random.fold_in(key, 2))
     lines += ["", f"## Labeling accuracy, frames exactly right, {N_TEST} held-out frames each "
               f"(fits on {N_TRAIN} training frames of the three kinds, anchor at slot 0, "
-              "beam 4)", "",
+              "the labeling's default beam)", "",
               "| parameters | clean | occluded (10 % hidden) | looped | mean |",
               "|---|---|---|---|---|"]
     for name, acc in table.items():

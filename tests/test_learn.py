@@ -133,7 +133,7 @@ def test_save_load_round_trip(tmp_path):
     path = tmp_path / "params.npz"
     L.save_params(path, p, SPEC, meta={"frames": 12})
     q = L.load_params(path)
-    for a, b in zip(p, q):
+    for a, b in zip(p, q, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     q2, spec, meta = L.load_fit(path)
     assert spec.n_markers == N and math.isclose(float(spec.spacing), float(SPEC.spacing))
