@@ -171,7 +171,9 @@ def inv_sinc(x, iters: int = 4):
     x = jnp.clip(x, 0.0, 1.0)
     th = jnp.minimum(jnp.sqrt(6.0 * (1.0 - x) + 1e-12), math.pi)
     # A better start far from 0: the guess above overshoots for small x.
-    th = jnp.where(x < 0.5, math.pi * (1.0 - x) ** 0.72, th)
+    # The unused branch is fed x <= 0.5: (1 - x) ** 0.72 has an infinite slope at x = 1,
+    # which would poison the gradient through the where.
+    th = jnp.where(x < 0.5, math.pi * (1.0 - jnp.minimum(x, 0.5)) ** 0.72, th)
     for _ in range(iters):
         d = _dsinc(th)
         th = th - safe_div(sinc_arc(th) - x, jnp.where(jnp.abs(d) > 1e-6, d, -1e-6))

@@ -43,6 +43,13 @@ def test_inv_sinc_inverts_sinc():
     np.testing.assert_allclose(F.inv_sinc(sinc_arc(th)), th, atol=2e-3)
 
 
+def test_inv_sinc_gradient_finite_where_chord_exceeds_arc():
+    # Noise makes chords longer than their arcs (x >= 1): the clip's flat side must not
+    # leak a NaN from the unused small-x branch.
+    g = jax.vmap(jax.grad(F.inv_sinc))(jnp.array([0.3, 0.9, 1.0, 1.02]))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
 def test_field_peaks_on_locus_and_matches_grid_max(params):
     th = jnp.linspace(0.05, 2.5, 9)
     on = F.log_likelihood(sinc_arc(th), th, params)
