@@ -43,6 +43,8 @@ __all__ = [
     "outlier_penalty",
     "bend_weight",
     "inv_sinc",
+    "dsinc",
+    "locus_variance",
     "log_likelihood",
     "log_likelihood_matrix",
     "polar",
@@ -156,7 +158,7 @@ def bend_weight(params: FieldParams) -> jax.Array:
     return jnp.exp(params.log_bend)
 
 
-def _dsinc(theta):
+def dsinc(theta):
     """d/dtheta of sin(theta)/theta, finite (-theta/3) near 0."""
     small = jnp.abs(theta) < 1e-3
     t = jnp.where(small, 1.0, theta)
@@ -175,10 +177,22 @@ def inv_sinc(x, iters: int = 4):
     # which would poison the gradient through the where.
     th = jnp.where(x < 0.5, math.pi * (1.0 - jnp.minimum(x, 0.5)) ** 0.72, th)
     for _ in range(iters):
-        d = _dsinc(th)
+        d = dsinc(th)
         th = th - safe_div(sinc_arc(th) - x, jnp.where(jnp.abs(d) > 1e-6, d, -1e-6))
         th = jnp.clip(th, 0.0, math.pi)
     return th
+
+
+def locus_variance(dsinc_theta, params: FieldParams):
+    """``n^T Sigma n`` with ``n = (1, -sinc'(theta))``: the variance of the residual
+    ``r - sinc(theta)`` from the PCC locus, to first order in the measurement noise.
+
+    Args:
+        dsinc_theta: ``dsinc(theta)`` (any shape).
+    """
+    l11, l21, l22 = _chol(params)
+    s11, s12, s22 = l11 * l11, l11 * l21, l21 * l21 + l22 * l22
+    return s11 - 2.0 * s12 * dsinc_theta + s22 * dsinc_theta * dsinc_theta
 
 
 def log_likelihood(r, theta, params: FieldParams, skip=1):
@@ -195,13 +209,9 @@ def log_likelihood(r, theta, params: FieldParams, skip=1):
         ``log N`` at the nearest point of the PCC locus (closed-form max over mu_theta),
         including the Gaussian's normaliser; same shape as ``r``.
     """
-    l11, l21, l22 = _chol(params)
-    s11 = l11 * l11
-    s12 = l11 * l21
-    s22 = l21 * l21 + l22 * l22
-    ds = _dsinc(theta)
+    ds = dsinc(theta)
     kf = jnp.asarray(skip, ds.dtype)
-    var = kf * (s11 + 2.0 * s12 * ds + s22 * ds * ds)  # n^T (k Sigma) n, n = (1, -sinc')
+    var = kf * locus_variance(ds, params)
     e = r - sinc_arc(theta)
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2]) + 2.0 * jnp.log(kf)
     return -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * logdet
@@ -406,9 +416,7 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
     arc_ok = arc > 0
     arc = jnp.where(arc_ok, arc, 1.0)
     r = rho / arc
-    l11, l21, l22 = _chol(params)
-    s11, s12, s22 = l11 * l11, l11 * l21, l21 * l21 + l22 * l22
-    var = kk * (s11 + 2.0 * s12 * dsinc + s22 * dsinc * dsinc)
+    var = kk * locus_variance(dsinc, params)
     e = r - sinc
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
     ll = -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * logdet - logk

@@ -120,18 +120,9 @@ class EMResult(NamedTuple):
 # The loss
 
 
-def _dsinc(theta):
-    """d/dtheta of sin(theta)/theta, finite (-theta/3) near 0 (as the field's)."""
-    small = jnp.abs(theta) < 1e-3
-    t = jnp.where(small, 1.0, theta)
-    return jnp.where(small, -theta / 3.0, (t * jnp.cos(t) - jnp.sin(t)) / (t * t))
-
-
 def _locus_variance(theta, params: F.FieldParams):
-    """``n^T Sigma n`` of the field's Sampson distance (the field's own sign convention)."""
-    s = F.covariance(params)
-    ds = _dsinc(theta)
-    return s[0, 0] + 2.0 * s[0, 1] * ds + s[1, 1] * ds * ds
+    """``n^T Sigma n`` of the field's Sampson distance, as the walk uses it."""
+    return F.locus_variance(F.dsinc(theta), params)
 
 
 def _chain(order):

@@ -67,7 +67,7 @@ def _inv_sinc(x):
 
 def _ll(r, theta, k, p):
     ds = _dsinc(theta)
-    var = k * (p["s11"] + 2.0 * p["s12"] * ds + p["s22"] * ds * ds)
+    var = k * (p["s11"] - 2.0 * p["s12"] * ds + p["s22"] * ds * ds)
     e = r - _sinc(theta)
     return -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * (p["logdet"] + 2.0 * np.log(k))
 
