@@ -1,0 +1,7 @@
+"""``python -m dlojax``: the command line."""
+
+import sys
+
+from dlojax.cli import main
+
+sys.exit(main())

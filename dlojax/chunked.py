@@ -1,0 +1,111 @@
+"""Estimating a recording longer than memory allows, K frames at a time.
+
+The estimator is compiled once for the chunk shape (K, M, 3); the last, shorter chunk is
+padded to K with empty frames and the padding sliced off, so every chunk reuses the same
+compiled code and a frame's result does not depend on where the chunk boundaries fall.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+__all__ = ["estimate_chunks", "DEFAULT_CHUNK"]
+
+DEFAULT_CHUNK = 4096
+"""Frames per chunk by default: large enough to amortise dispatch, small enough that the
+estimator's intermediates (a few kB a frame) stay well under a gigabyte."""
+
+
+def _pad(a: np.ndarray, k: int, fill) -> np.ndarray:
+    if a.shape[0] == k:
+        return a
+    pad = np.empty((k - a.shape[0],) + a.shape[1:], dtype=a.dtype)
+    pad[...] = fill if fill is not None else a[-1]
+    return np.concatenate([a, pad])
+
+
+def _run(points, anchor, params, spec, estimate, samples, refine):
+    return estimate(points, spec, params=params, anchor=anchor, samples=samples, refine=refine)
+
+
+@functools.lru_cache(maxsize=1)
+def _jit():
+    import jax
+
+    # One compiled function per (estimator, S, refine, chunk shape, spec structure): a
+    # second recording of the same shapes in the same process compiles nothing.
+    return jax.jit(_run, static_argnames=("estimate", "samples", "refine"))
+
+
+def _jitted_run(points, anchor, params, spec, estimate, samples, refine):
+    return _jit()(points, anchor, params, spec, estimate=estimate, samples=samples, refine=refine)
+
+
+def estimate_chunks(
+    estimate: Callable,
+    get_points: Callable[[int, int], np.ndarray],
+    n_frames: int,
+    spec,
+    chunk: int = DEFAULT_CHUNK,
+    anchor=None,
+    params=None,
+    samples: int = 128,
+    refine: bool = True,
+    jit: bool = True,
+) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
+    """Runs ``estimate`` over frames ``0..n_frames-1`` in chunks, in order.
+
+    Args:
+        estimate: ``estimate(points (K,M,3), spec, params=, anchor=, samples=, refine=)``
+            returning an :class:`dlojax.spec.Estimate` (normally :func:`dlojax.estimate`).
+        get_points: ``get_points(a, b)`` -> float (b-a, M, 3) detections of frames a..b-1,
+            metres, NaN rows where nothing was seen.
+        n_frames: T.
+        spec: the :class:`dlojax.spec.DLOSpec`.
+        chunk: K, frames per call (capped at T).
+        anchor: None, a point (3,), or ``get_anchor(a, b)`` -> (b-a, 3), metres.
+        params, samples, refine: passed on to ``estimate``.
+        jit: compile ``estimate`` once for the chunk shape (set False for a function that
+            cannot be traced).
+
+    Yields:
+        ``(a, b, est)`` with ``est`` a dict of numpy arrays (the Estimate's fields) for
+        frames a..b-1.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1 frame, got {chunk}")
+    k = min(int(chunk), int(n_frames))
+    anchor_fn = anchor if callable(anchor) else None
+    fixed_anchor = None if anchor_fn is not None or anchor is None else np.asarray(anchor)
+
+    if jit:
+        def call(pts, anc, prm):
+            return _jitted_run(pts, anc, prm, spec, estimate=estimate, samples=samples,
+                               refine=refine)
+    else:
+        def call(pts, anc, prm):
+            return _run(pts, anc, prm, spec, estimate, samples, refine)
+
+    def submit(a):
+        b = min(a + k, n_frames)
+        pts = _pad(np.asarray(get_points(a, b)), k, np.nan)  # empty frames: flagged, sliced off
+        anc = fixed_anchor if anchor_fn is None else _pad(np.asarray(anchor_fn(a, b)), k, None)
+        return a, b, call(pts, anc, params)
+
+    def finish(job):
+        a, b, out = job
+        fields = out._asdict() if hasattr(out, "_asdict") else dict(out)
+        return a, b, {name: np.asarray(v)[: b - a] for name, v in fields.items()}
+
+    # One chunk in flight while the previous one is written: JAX dispatches asynchronously.
+    pending = None
+    for a in range(0, n_frames, k):
+        job = submit(a)
+        if pending is not None:
+            yield finish(pending)
+        pending = job
+    if pending is not None:
+        yield finish(pending)

@@ -1,0 +1,674 @@
+"""Reading recordings and writing estimates: ``.npz``/``.npy``, CSV and C3D.
+
+Formats (the data contract of the project's design notes):
+
+- Recording in: ``.npz`` with ``points`` float (T, M, 3), NaN rows where nothing was seen
+  (optionally ``frame`` (T,) int frame numbers and ``rate`` in Hz); ``.npy`` of the same
+  (T, M, 3) array; CSV in long form, one detection a row, a header naming at least the
+  columns ``frame,x,y,z`` (any order, other columns ignored), any number of rows a frame;
+  C3D (the unlabelled points of a motion-capture file; needs the optional ``ezc3d``).
+- Estimate out: ``.npz`` with ``order`` (T, N), ``labels`` (T, M), ``markers`` (T, N, 3),
+  ``curve`` (T, S, 3), ``score`` (T,), ``ok`` (T,), ``status`` (T,), ``frame`` (T,) and
+  ``units``; CSV with one row per frame and slot, ``frame,slot,x,y,z,observed``; C3D with
+  the markers as points named ``slot_00``, ``slot_01``, ... in millimetres.
+
+Units: positions inside dlojax are metres. Plain files (npz, npy, CSV) carry no unit, so
+the caller names it (``units="m"`` or ``"mm"``); C3D files declare theirs
+(``POINT:UNITS``) and are converted from it. Writers take metres and write plain files in
+the unit asked for, C3D always in millimetres (declared in the file).
+
+Long recordings: ``.npz`` (stored uncompressed, as ``numpy.savez`` does) and ``.npy``
+inputs are read chunk by chunk from disk, and :func:`open_estimate_writer` appends an
+estimate chunk by chunk, so memory stays bounded by the chunk, not the recording. CSV
+input and C3D in/out are held in memory (their readers need the whole file).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import struct
+import tempfile
+import warnings
+import zipfile
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "UNITS",
+    "Recording",
+    "read_points",
+    "write_points",
+    "open_estimate_writer",
+    "write_estimate",
+    "read_estimate",
+    "save_params",
+    "load_params",
+    "read_anchor_track",
+    "POINT_FORMATS",
+    "ESTIMATE_FORMATS",
+]
+
+UNITS = {"m": 1.0, "mm": 1e-3}
+"""Metres per unit of each unit name that plain files may be written in."""
+
+POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
+ESTIMATE_FORMATS = (".npz", ".csv", ".c3d")
+_C3D_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
+_ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status")
+_C3D_HINT = 'C3D files need the optional reader: pip install "dlojax[c3d]"'
+
+
+def _metres_per(units: str) -> float:
+    if units not in UNITS:
+        raise ValueError(f"unknown units {units!r}; use one of {', '.join(UNITS)}")
+    return UNITS[units]
+
+
+def _suffix(path, allowed, what) -> str:
+    ext = Path(path).suffix.lower()
+    if ext not in allowed:
+        shown = ext or "(none)"
+        raise ValueError(
+            f"unsupported {what} format {shown!r} for '{path}'; use one of {', '.join(allowed)}"
+        )
+    return ext
+
+
+def _ezc3d():
+    try:
+        import ezc3d
+    except ImportError:
+        raise ValueError(_C3D_HINT) from None
+    return ezc3d
+
+
+# --------------------------------------------------------------------------- on disk
+
+
+class OnDiskArray:
+    """A C-ordered array in a file, read in slices of its first axis without a memmap.
+
+    Plain reads rather than ``numpy.memmap`` keep the resident memory at one slice: the
+    pages of a memmap stay counted in the process's memory once touched.
+    """
+
+    def __init__(self, path, offset: int, dtype, shape: tuple[int, ...]):
+        self.path, self.offset = str(path), int(offset)
+        self.dtype, self.shape = np.dtype(dtype), tuple(int(s) for s in shape)
+        self.ndim = len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        if not isinstance(key, slice):
+            raise TypeError("OnDiskArray supports slices of the first axis only")
+        start, stop, step = key.indices(self.shape[0])
+        if step != 1:
+            raise TypeError("OnDiskArray supports contiguous slices only")
+        stop = max(stop, start)
+        row = int(np.prod(self.shape[1:], dtype=np.int64))
+        count = (stop - start) * row
+        with open(self.path, "rb") as f:
+            out = np.fromfile(
+                f, self.dtype, count=count, offset=self.offset + start * row * self.dtype.itemsize
+            )
+        if out.size != count:
+            raise ValueError(f"'{self.path}' is truncated")
+        return out.reshape((stop - start,) + self.shape[1:])
+
+    def __array__(self, dtype=None, copy=None):
+        a = self[:]
+        return a if dtype is None else a.astype(dtype)
+
+
+def _npy_header(f):
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    else:
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    return shape, fortran, dtype
+
+
+def _open_npy(path):
+    with open(path, "rb") as f:
+        shape, fortran, dtype = _npy_header(f)
+        offset = f.tell()
+    if fortran or dtype.hasobject:
+        return np.load(path, allow_pickle=False)
+    return OnDiskArray(path, offset, dtype, shape)
+
+
+def _npz_member(path, key):
+    """The member ``key`` of an ``.npz``: on disk if stored uncompressed, else loaded."""
+    with zipfile.ZipFile(path) as zf:
+        names = [n[:-4] for n in zf.namelist() if n.endswith(".npy")]
+        if key not in names:
+            return None, names
+        info = zf.getinfo(key + ".npy")
+    if info.compress_type == zipfile.ZIP_STORED:
+        with open(path, "rb") as f:
+            f.seek(info.header_offset)
+            local = f.read(30)
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            f.seek(info.header_offset + 30 + name_len + extra_len)
+            shape, fortran, dtype = _npy_header(f)
+            offset = f.tell()
+        if not fortran and not dtype.hasobject:
+            return OnDiskArray(path, offset, dtype, shape), names
+    with np.load(path, allow_pickle=False) as z:
+        return z[key], names
+
+
+# --------------------------------------------------------------------------- recordings
+
+
+class Recording(NamedTuple):
+    """A recording as read from a file.
+
+    Attributes:
+        points: (T, M, 3) detections in the file's unit, NaN rows where nothing was seen;
+            an ndarray or an :class:`OnDiskArray` (read a slice at a time).
+        frames: int64 (T,) frame numbers (consecutive; the file's own numbering).
+        to_metres: metres per unit of ``points``.
+        rate: frames per second where the file says, else None.
+    """
+
+    points: Any
+    frames: np.ndarray
+    to_metres: float
+    rate: float | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.points.shape[1])
+
+    def chunk(self, start: int, stop: int) -> np.ndarray:
+        """Frames ``start:stop`` as a float (K, M, 3) array in metres."""
+        p = np.asarray(self.points[start:stop])
+        p = p.astype(p.dtype if p.dtype.kind == "f" else np.float64, copy=False)
+        return p if self.to_metres == 1.0 else p * p.dtype.type(self.to_metres)
+
+
+def _check_points(points, path) -> None:
+    shape = tuple(points.shape)
+    if len(shape) != 3 or shape[2] != 3:
+        raise ValueError(f"'{path}': points must have shape (T, M, 3), got {shape}")
+    if np.dtype(points.dtype).kind not in "fiu":
+        raise ValueError(f"'{path}': points must be numbers, got dtype {points.dtype}")
+    if shape[0] == 0 or shape[1] == 0:
+        raise ValueError(f"'{path}': empty recording (points of shape {shape})")
+
+
+def read_points(path, units: str = "m") -> Recording:
+    """Reads a recording of unlabelled detections.
+
+    Args:
+        path: ``.npz``, ``.npy``, ``.csv`` or ``.c3d`` file.
+        units: unit of the numbers in npz/npy/CSV files, ``"m"`` or ``"mm"``; C3D files
+            declare their own.
+
+    Returns:
+        A :class:`Recording`; ``recording.chunk(a, b)`` gives frames a..b-1 in metres.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: anything wrong with its content.
+    """
+    ext = _suffix(path, POINT_FORMATS, "input")
+    to_m = _metres_per(units)
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"input file '{path}' does not exist")
+    rate = None
+    if ext == ".npz":
+        try:
+            points, names = _npz_member(path, "points")
+            frames, _ = _npz_member(path, "frame")
+            rate_arr, _ = _npz_member(path, "rate")
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+            raise ValueError(f"'{path}' is not a readable .npz file ({e})") from None
+        if points is None:
+            raise ValueError(f"'{path}' has no array 'points' (it has: {', '.join(names)})")
+        if rate_arr is not None:
+            rate = float(np.asarray(rate_arr))
+    elif ext == ".npy":
+        try:
+            points = _open_npy(path)
+        except (OSError, ValueError, EOFError) as e:
+            raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
+        frames = None
+    elif ext == ".csv":
+        points, frames = _read_points_csv(path)
+    else:
+        points, frames, to_m, rate = _read_points_c3d(path)
+    _check_points(points, path)
+    t = points.shape[0]
+    if frames is None:
+        frames = np.arange(t, dtype=np.int64)
+    frames = np.asarray(frames).astype(np.int64).reshape(-1)
+    if frames.shape != (t,):
+        raise ValueError(f"'{path}': 'frame' must have shape ({t},), got {frames.shape}")
+    return Recording(points, frames, to_m, rate)
+
+
+def _read_points_csv(path):
+    with open(path, newline="") as f:
+        header = next(csv.reader([f.readline()]), [])
+        cols = [c.strip().lower() for c in header]
+        missing = [c for c in ("frame", "x", "y", "z") if c not in cols]
+        if missing:
+            found = ",".join(cols) if any(cols) else "nothing"
+            raise ValueError(
+                f"'{path}': CSV header lacks column(s) {','.join(missing)} "
+                f"(needs frame,x,y,z; found {found})"
+            )
+        use = [cols.index(c) for c in ("frame", "x", "y", "z")]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+                data = np.loadtxt(f, delimiter=",", usecols=use, dtype=np.float64, ndmin=2)
+        except ValueError as e:
+            # numpy numbers rows from the start of what it read: line 2 of the file is its 1.
+            raise ValueError(f"'{path}': CSV has a value that is not a number ({e})") from None
+    if data.shape[0] == 0:
+        raise ValueError(f"'{path}': empty recording (a header and no detections)")
+    frame = data[:, 0]
+    if not np.all(np.isfinite(frame)) or np.any(frame != np.round(frame)):
+        raise ValueError(f"'{path}': CSV column 'frame' must hold whole numbers")
+    frame = frame.astype(np.int64)
+    first, last = int(frame.min()), int(frame.max())
+    t = last - first + 1
+    order = np.argsort(frame, kind="stable")  # keeps the file's row order within a frame
+    f_sorted = frame[order] - first
+    counts = np.bincount(f_sorted, minlength=t)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    row = np.arange(f_sorted.size) - starts[f_sorted]
+    points = np.full((t, int(counts.max()), 3), np.nan, dtype=np.float64)
+    points[f_sorted, row] = data[order, 1:4]
+    return points, np.arange(first, last + 1, dtype=np.int64)
+
+
+def _read_points_c3d(path):
+    ezc3d = _ezc3d()
+    try:
+        c = ezc3d.c3d(str(path))
+    except Exception as e:  # ezc3d raises bare RuntimeErrors on malformed files
+        raise ValueError(f"'{path}' is not a readable C3D file ({e})") from None
+    pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, M, T)
+    unit = _c3d_unit(c, path)
+    xyz = np.transpose(pts[:3], (2, 1, 0)).copy()  # (T, M, 3)
+    res = np.asarray(c["data"]["meta_points"]["residuals"])[0].T  # (T, M)
+    # C3D marks a missing point by a negative residual; many writers also zero it.
+    missing = (res < 0) | np.all(xyz == 0.0, axis=-1)
+    xyz[missing] = np.nan
+    first = int(c["header"]["points"]["first_frame"])
+    rate = float(c["header"]["points"]["frame_rate"]) or None
+    return xyz, np.arange(first, first + xyz.shape[0], dtype=np.int64), unit, rate
+
+
+def _c3d_unit(c, path) -> float:
+    val = c["parameters"]["POINT"].get("UNITS", {}).get("value", [])
+    name = (val[0] if len(val) else "mm").strip().lower()
+    if name not in _C3D_UNITS:
+        raise ValueError(f"'{path}': unknown C3D POINT:UNITS {name!r}")
+    return _C3D_UNITS[name]
+
+
+def write_points(path, points, frames=None, units: str = "m", rate: float | None = None):
+    """Writes a recording of detections (e.g. a simulated one).
+
+    Args:
+        path: ``.npz``, ``.npy``, ``.csv`` or ``.c3d``.
+        points: float (T, M, 3), metres, NaN rows where nothing was seen.
+        frames: int (T,) frame numbers; default 0..T-1 (C3D keeps only the first).
+        units: unit of npz/npy/CSV numbers; C3D is written in millimetres.
+        rate: frames per second (stored in npz and C3D).
+    """
+    ext = _suffix(path, POINT_FORMATS, "output")
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[2] != 3:
+        raise ValueError(f"points must have shape (T, M, 3), got {points.shape}")
+    t = points.shape[0]
+    frames = np.arange(t, dtype=np.int64) if frames is None else np.asarray(frames, np.int64)
+    scale = 1.0 / _metres_per(units)
+    if ext == ".npz":
+        extra = {} if rate is None else {"rate": np.float64(rate)}
+        np.savez(path, points=points * scale, frame=frames, **extra)
+    elif ext == ".npy":
+        np.save(path, points * scale)
+    elif ext == ".csv":
+        keep = ~np.all(np.isnan(points), axis=-1)  # all-NaN rows are "nothing there"
+        fi, ri = np.nonzero(keep)
+        rows = np.column_stack([frames[fi], points[fi, ri] * scale])
+        with open(path, "w", newline="") as f:
+            f.write("frame,x,y,z\n")
+            np.savetxt(f, rows, fmt=["%d", "%.17g", "%.17g", "%.17g"], delimiter=",")
+    else:
+        valid = np.all(np.isfinite(points), axis=-1)
+        labels = [f"point_{i:02d}" for i in range(points.shape[1])]
+        _write_c3d(path, points, valid, np.where(valid, 1.0, -1.0), labels, frames, rate)
+
+
+def _write_c3d(path, xyz_m, valid, residual, labels, frames, rate):
+    """C3D of (T, P, 3) metres -> mm points; residual (T, P): <0 missing, 0 filled in."""
+    ezc3d = _ezc3d()
+    t, p, _ = xyz_m.shape
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [float(rate or 100.0)]
+    c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    data = np.zeros((4, p, t))
+    data[:3] = np.transpose(np.where(valid[..., None], xyz_m * 1e3, 0.0), (2, 1, 0))
+    data[3] = 1.0
+    c["data"]["points"] = data
+    c["data"]["meta_points"] = {
+        "residuals": np.asarray(residual, dtype=np.float64).T[None],
+        "camera_masks": np.zeros((7, p, t), dtype=bool),
+    }
+    if len(frames):
+        c["header"]["points"]["first_frame"] = int(frames[0])
+    try:
+        c.write(str(path))
+    except Exception as e:
+        raise OSError(f"could not write C3D file '{path}' ({e})") from None
+
+
+# --------------------------------------------------------------------------- estimates
+
+
+class _NpzStreamWriter:
+    """Appends arrays chunk by chunk along their first axis, then zips them as ``.npz``.
+
+    Each key goes to its own ``.npy`` file next to the output (header first, then raw
+    chunks in order); ``close`` stores them uncompressed in the zip, streamed from disk,
+    so that neither writing nor zipping holds more than a chunk in memory, and the result
+    can be read back a slice at a time by :func:`read_points`-style readers.
+    """
+
+    def __init__(self, path, fields: dict[str, tuple[tuple[int, ...], Any]], extras=None):
+        self.path = Path(path)
+        self.fields = {k: (tuple(s), np.dtype(d)) for k, (s, d) in fields.items()}
+        self.extras = dict(extras or {})
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        self.files, self.written = {}, 0
+        for k, (shape, dtype) in self.fields.items():
+            f = open(self.tmp / f"{k}.npy", "wb")
+            np.lib.format.write_array_header_2_0(
+                f, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                    "shape": shape}
+            )
+            self.files[k] = f
+
+    def write(self, arrays: dict[str, np.ndarray]) -> None:
+        k0 = None
+        for k, (shape, dtype) in self.fields.items():
+            a = np.ascontiguousarray(arrays[k], dtype=dtype)
+            if a.shape[1:] != shape[1:] or (k0 is not None and a.shape[0] != k0):
+                raise ValueError(f"chunk of '{k}' has shape {a.shape}, expected (K,) + {shape[1:]}")
+            k0 = a.shape[0]
+            self.files[k].write(a.tobytes())
+        self.written += k0 or 0
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+        for k, (shape, _) in self.fields.items():
+            if self.written != shape[0]:
+                self.abort()
+                raise ValueError(f"wrote {self.written} frames of '{k}', expected {shape[0]}")
+        partial = self.tmp / "out.npz"
+        with zipfile.ZipFile(partial, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for k in self.fields:
+                zf.write(self.tmp / f"{k}.npy", arcname=f"{k}.npy")
+            for k, v in self.extras.items():
+                with zf.open(f"{k}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asarray(v), allow_pickle=False)
+        os.replace(partial, self.path)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def abort(self) -> None:
+        for f in self.files.values():
+            f.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+class EstimateWriter:
+    """Writes an estimate frame chunk by frame chunk; see :func:`open_estimate_writer`."""
+
+    def __init__(self, path, n_frames, n_markers, n_rows, samples, frames, units, rate,
+                 float_dtype=np.float32):
+        self.path, self.ext = Path(path), _suffix(path, ESTIMATE_FORMATS, "output")
+        if not self.path.parent.is_dir():
+            raise FileNotFoundError(f"output folder '{self.path.parent}' does not exist")
+        self.t, self.n, self.frames = int(n_frames), int(n_markers), np.asarray(frames, np.int64)
+        self.units, self.scale, self.rate = units, 1.0 / _metres_per(units), rate
+        self.pos = 0
+        if self.ext == ".npz":
+            f = np.dtype(float_dtype)
+            t, n = self.t, self.n
+            fields = {"order": ((t, n), np.int32), "labels": ((t, int(n_rows)), np.int32),
+                      "markers": ((t, n, 3), f), "curve": ((t, int(samples), 3), f),
+                      "score": ((t,), f), "ok": ((t,), np.bool_), "status": ((t,), np.int32)}
+            self._npz = _NpzStreamWriter(
+                path, fields, extras={"frame": self.frames, "units": np.array(units)}
+            )
+        elif self.ext == ".csv":
+            self._csv = open(path, "w", newline="")
+            self._csv.write("frame,slot,x,y,z,observed\n")
+        else:
+            _ezc3d()  # fail before any work is done
+            self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
+            self._res = np.full((self.t, self.n), -1.0, dtype=np.float32)
+
+    def write(self, est) -> None:
+        """Appends the next K frames; ``est`` has the :class:`dlojax.spec.Estimate` fields
+        (numpy or jax arrays with a leading K axis, positions in metres)."""
+        e = {k: np.asarray(getattr(est, k) if hasattr(est, k) else est[k]) for k in _ESTIMATE_KEYS}
+        k = e["ok"].shape[0]
+        if self.pos + k > self.t:
+            raise ValueError(f"more frames written than the {self.t} announced")
+        sl = slice(self.pos, self.pos + k)
+        if self.ext == ".npz":
+            e["markers"] = e["markers"] * self.scale
+            e["curve"] = e["curve"] * self.scale
+            self._npz.write(e)
+        elif self.ext == ".csv":
+            fr = np.repeat(self.frames[sl], self.n)
+            slot = np.tile(np.arange(self.n), k)
+            xyz = e["markers"].reshape(-1, 3).astype(np.float64) * self.scale
+            # A slot is observed where a detection was labelled with it in a good frame.
+            obs = ((e["order"] >= 0) & e["ok"][:, None]).reshape(-1).astype(np.int64)
+            rows = np.column_stack([fr, slot, xyz, obs])
+            np.savetxt(self._csv, rows, fmt=["%d", "%d", "%.9g", "%.9g", "%.9g", "%d"],
+                       delimiter=",")
+        else:
+            good = e["ok"][:, None] & np.all(np.isfinite(e["markers"]), axis=-1)
+            self._xyz[sl] = e["markers"]
+            # C3D residual: > 0 measured, 0 computed (a hidden marker filled in), < 0 none.
+            self._res[sl] = np.where(good, np.where(e["order"] >= 0, 1.0, 0.0), -1.0)
+        self.pos += k
+
+    def close(self) -> None:
+        if self.pos != self.t:
+            self.abort()
+            raise ValueError(f"wrote {self.pos} of {self.t} frames")
+        if self.ext == ".npz":
+            self._npz.close()
+        elif self.ext == ".csv":
+            self._csv.close()
+        else:
+            labels = [f"slot_{i:02d}" for i in range(self.n)]
+            _write_c3d(self.path, self._xyz.astype(np.float64), self._res >= 0, self._res,
+                       labels, self.frames, self.rate)
+
+    def abort(self) -> None:
+        if self.ext == ".npz":
+            self._npz.abort()
+        elif self.ext == ".csv":
+            self._csv.close()
+            self.path.unlink(missing_ok=True)
+
+
+def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None,
+                         units="m", rate=None, float_dtype=np.float32) -> EstimateWriter:
+    """Opens ``path`` (``.npz``, ``.csv`` or ``.c3d``) to receive an estimate in chunks.
+
+    Args:
+        path: output file; its extension picks the format.
+        n_frames, n_markers, n_rows, samples: T, N, M and S of the whole estimate.
+        frames: int (T,) frame numbers, default 0..T-1.
+        units: unit of positions in npz/CSV ("m" or "mm"); C3D is written in mm.
+        rate: frames per second for the C3D header (default 100).
+
+    Call ``write(est_chunk)`` with consecutive chunks, then ``close()``; ``abort()``
+    removes what was written.
+    """
+    frames = np.arange(n_frames, dtype=np.int64) if frames is None else frames
+    return EstimateWriter(path, n_frames, n_markers, n_rows, samples, frames, units, rate,
+                          float_dtype)
+
+
+def write_estimate(path, est, frames=None, units="m", rate=None) -> None:
+    """Writes a whole estimate (an :class:`dlojax.spec.Estimate`, positions in metres)."""
+    t, n = np.shape(est.order)
+    w = open_estimate_writer(path, t, n, np.shape(est.labels)[1], np.shape(est.curve)[1],
+                             frames, units, rate, np.asarray(est.markers).dtype)
+    w.write(est)
+    w.close()
+
+
+def read_estimate(path, units="m") -> dict[str, np.ndarray]:
+    """Reads an estimate written by dlojax (or a ground truth in the same layout).
+
+    Returns a dict of arrays with positions converted to metres: from ``.npz`` every array
+    in the file; from CSV and C3D ``frame`` (T,), ``markers`` (T, N, 3) and ``observed``
+    (T, N) (C3D: residual > 0), and ``ok`` (T,) where every slot has a position.
+    """
+    ext = _suffix(path, ESTIMATE_FORMATS, "estimate")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"file '{path}' does not exist")
+    to_m = _metres_per(units)
+    if ext == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+        if "units" in out:
+            to_m = _metres_per(str(out["units"]))
+        for k in ("markers", "curve", "points"):
+            if k in out:
+                out[k] = out[k] * to_m
+        return out
+    if ext == ".csv":
+        with open(path) as f:
+            cols = [c.strip() for c in f.readline().split(",")]
+            need = ["frame", "slot", "x", "y", "z", "observed"]
+            if any(c not in cols for c in need):
+                raise ValueError(f"'{path}': CSV header must name {','.join(need)}")
+            d = np.loadtxt(f, delimiter=",", usecols=[cols.index(c) for c in need], ndmin=2)
+        fr, slot = d[:, 0].astype(np.int64), d[:, 1].astype(np.int64)
+        uf, fi = np.unique(fr, return_inverse=True)
+        n = int(slot.max()) + 1
+        markers = np.full((uf.size, n, 3), np.nan)
+        observed = np.zeros((uf.size, n), bool)
+        markers[fi, slot] = d[:, 2:5] * to_m
+        observed[fi, slot] = d[:, 5] > 0
+        return {"frame": uf, "markers": markers, "observed": observed,
+                "ok": np.all(np.isfinite(markers), axis=(1, 2))}
+    ezc3d = _ezc3d()
+    c = ezc3d.c3d(str(path))
+    labels = list(c["parameters"]["POINT"]["LABELS"]["value"])
+    slots = [i for i, lab in enumerate(labels) if lab.startswith("slot_")]
+    slots.sort(key=lambda i: int(labels[i][5:]))
+    pts = np.asarray(c["data"]["points"], np.float64)[:3, slots]  # (3, N, T)
+    res = np.asarray(c["data"]["meta_points"]["residuals"])[0, slots].T
+    markers = np.transpose(pts, (2, 1, 0)) * _c3d_unit(c, path)
+    markers[res < 0] = np.nan
+    first = int(c["header"]["points"]["first_frame"])
+    return {"frame": np.arange(first, first + markers.shape[0]), "markers": markers,
+            "observed": res > 0, "ok": np.all(res >= 0, axis=1),
+            "slot_names": np.array([labels[i] for i in slots])}
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def _key_name(path) -> str:
+    parts = []
+    for k in path:
+        for attr in ("name", "key", "idx"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            parts.append(str(k))
+    return "/".join(parts) or "value"
+
+
+def save_params(path, params) -> None:
+    """Saves a parameter pytree's leaves to ``.npz``, each under its key path
+    (e.g. ``label/log_sigma``), so that :func:`load_params` can put them back."""
+    import jax
+
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    np.savez(path, **{_key_name(p): np.asarray(v) for p, v in leaves})
+
+
+def load_params(path, like=None):
+    """Loads parameters saved by :func:`save_params` (e.g. by a fit of the noise model).
+
+    Args:
+        path: the ``.npz`` file.
+        like: a parameter pytree of the wanted structure (e.g. the defaults); each of its
+            leaves is replaced by the array saved under the same key path, which must
+            exist and have the same shape. Without it, a flat dict name -> array.
+    """
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"parameter file '{path}' does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            saved = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError) as e:
+        raise ValueError(f"'{path}' is not a readable parameter file ({e})") from None
+    if like is None:
+        return saved
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
+    new = []
+    for p, v in leaves:
+        name = _key_name(p)
+        if name not in saved:
+            raise ValueError(f"'{path}' lacks parameter '{name}'")
+        if saved[name].shape != np.shape(v):
+            raise ValueError(
+                f"'{path}': parameter '{name}' has shape {saved[name].shape}, "
+                f"expected {np.shape(v)}"
+            )
+        new.append(saved[name].astype(np.asarray(v).dtype))
+    return jax.tree_util.tree_unflatten(treedef, new)
+
+
+def read_anchor_track(path, n_frames: int):
+    """Reads the anchor of every frame: a ``.npy`` of shape (T, 3) in the recording's unit.
+
+    Returns an array (or an on-disk array read a slice at a time) of shape (T, 3).
+    """
+    _suffix(path, (".npy",), "anchor track")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"anchor track '{path}' does not exist")
+    try:
+        track = _open_npy(path)
+    except (OSError, ValueError, EOFError) as e:
+        raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
+    if tuple(track.shape) != (int(n_frames), 3):
+        raise ValueError(
+            f"anchor track '{path}' must have shape ({n_frames}, 3), got {tuple(track.shape)}"
+        )
+    return track

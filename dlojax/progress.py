@@ -1,0 +1,95 @@
+"""A small progress bar for long recordings: frames done, frames per second, time left.
+
+It writes one self-overwriting line to a stream (stderr by default) and is silent when the
+stream is not a terminal, unless forced, so that logs and pipes stay clean.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+__all__ = ["Progress", "format_duration"]
+
+
+def format_duration(seconds: float) -> str:
+    """``h:mm:ss`` (or ``m:ss`` under an hour) of a non-negative duration."""
+    if seconds != seconds or seconds in (float("inf"), float("-inf")):
+        return "?"
+    s = int(round(max(seconds, 0.0)))
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+class Progress:
+    """Progress over ``total`` frames.
+
+    Args:
+        total: number of frames to do.
+        label: text in front of the bar.
+        stream: where to write; default ``sys.stderr``.
+        enabled: True to always draw, False never, None (default) only on a terminal.
+        min_interval: seconds between redraws (the last one is always drawn).
+        clock: a function returning seconds (replaceable in tests).
+
+    Example:
+        >>> with Progress(1000, enabled=False) as bar:
+        ...     for _ in range(10):
+        ...         bar.update(100)
+    """
+
+    width = 24
+
+    def __init__(self, total, label="frames", stream=None, enabled=None, min_interval=0.2,
+                 clock=time.monotonic):
+        self.total, self.label = int(total), label
+        self.stream = sys.stderr if stream is None else stream
+        if enabled is None:
+            isatty = getattr(self.stream, "isatty", None)
+            enabled = bool(isatty and isatty())
+        self.enabled, self.min_interval, self.clock = enabled, min_interval, clock
+        self.done, self.start = 0, clock()
+        self._last_draw = -float("inf")
+        self._drawn = False
+
+    @property
+    def rate(self) -> float:
+        """Frames per second so far."""
+        dt = self.clock() - self.start
+        return self.done / dt if dt > 0 else 0.0
+
+    def line(self) -> str:
+        """The text of the bar now, e.g. ``frames  42% |██████   | 420/1000 1.2e+03 f/s ETA 0:01``."""
+        frac = self.done / self.total if self.total else 1.0
+        fill = int(round(frac * self.width))
+        rate = self.rate
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        return (
+            f"{self.label} {frac:4.0%} |{'#' * fill}{'.' * (self.width - fill)}| "
+            f"{self.done}/{self.total} {rate:,.0f} frames/s ETA {format_duration(eta)}"
+        )
+
+    def update(self, n: int) -> None:
+        """Counts ``n`` more frames done and redraws if due."""
+        self.done = min(self.done + int(n), self.total)
+        now = self.clock()
+        if self.enabled and (now - self._last_draw >= self.min_interval or self.done == self.total):
+            self._last_draw = now
+            self.stream.write("\r" + self.line() + "\x1b[K")
+            self.stream.flush()
+            self._drawn = True
+
+    def close(self) -> None:
+        """Ends the line (with the final count and elapsed time) if anything was drawn."""
+        if self.enabled and self._drawn:
+            elapsed = format_duration(self.clock() - self.start)
+            self.stream.write(f"\r{self.line()[: self.line().rfind(' ETA')]} in {elapsed}\x1b[K\n")
+            self.stream.flush()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
