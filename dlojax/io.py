@@ -59,6 +59,8 @@ POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
 ESTIMATE_FORMATS = (".npz", ".csv", ".c3d")
 _C3D_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 _ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status")
+# Arrays of a saved estimate or truth that are lengths, converted by the file's unit.
+_LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length")
 _C3D_HINT = 'C3D files need the optional reader: pip install "dlojax[c3d]"'
 
 
@@ -561,7 +563,7 @@ def read_estimate(path, units="m") -> dict[str, np.ndarray]:
             out = {k: z[k] for k in z.files}
         if "units" in out:
             to_m = _metres_per(str(out["units"]))
-        for k in ("markers", "curve", "points"):
+        for k in _LENGTH_KEYS:
             if k in out:
                 out[k] = out[k] * to_m
         return out

@@ -1,0 +1,277 @@
+"""The ``dlojax`` command on files it writes: formats in and out, chunking, bad input.
+
+Subprocesses pay the JAX import and compilation each time, so there are few of them;
+the rest goes through ``main(argv)`` in this process.
+"""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dlojax import io
+from dlojax.cli import main
+from dlojax.spec import FrameStatus
+
+ROOT = Path(__file__).resolve().parents[1]
+N, T, M = 8, 12, 10
+SPACING = 0.1
+
+
+def _available(*modules):
+    return all(importlib.util.find_spec(m) is not None for m in modules)
+
+
+def _has_estimator():
+    import dlojax
+
+    return callable(getattr(dlojax, "estimate", None)) or _available("dlojax.estimate")
+
+
+needs_estimator = pytest.mark.skipif(not _has_estimator(), reason="needs dlojax.estimate")
+needs_simulator = pytest.mark.skipif(
+    not (_has_estimator() and _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics")),
+    reason="needs dlojax.estimate, shapes, sensor and metrics",
+)
+
+
+def _cli(*args, check=True):
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "dlojax", *map(str, args)], capture_output=True,
+                       text=True, env=env, timeout=600)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+def _arc_recording(seed=0):
+    """A bending arc of N markers, 0.25 mm noise, one marker hidden now and then, one
+    outlier, shuffled rows with NaN padding; frame 3 empty, frame 5 with an inf, frame 7
+    with a single detection."""
+    rng = np.random.default_rng(seed)
+    s = np.arange(N) * SPACING
+    pts = np.full((T, M, 3), np.nan)
+    for f in range(T):
+        k = 1.0 + 0.1 * f  # curvature, 1/m
+        p = np.stack([np.sin(k * s) / k, (1 - np.cos(k * s)) / k, 0.01 * f + 0 * s], -1)
+        p += rng.normal(scale=0.25e-3, size=p.shape)
+        rows = [p[i] for i in range(N) if not (f % 4 == 1 and i == 4)]
+        rows.append(p[2] + [0.0, 0.0, 0.05])
+        pts[f, rng.permutation(M)[: len(rows)]] = rows
+    pts[3] = np.nan
+    pts[5, np.flatnonzero(np.isfinite(pts[5, :, 0]))[0], 1] = np.inf
+    pts[7] = np.nan
+    pts[7, 0] = [0.0, 0.0, 0.0]
+    return pts
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bad")
+    np.savez(d / "good.npz", points=_arc_recording())
+    np.savez(d / "shape.npz", points=np.zeros((4, 5, 2)))
+    np.savez(d / "empty.npz", points=np.zeros((0, 5, 3)))
+    (d / "nocol.csv").write_text("frame,x,y\n0,1,2\n")
+    (d / "text.csv").write_text("frame,x,y,z\n0,1,2,3\n0,1,two,3\n")
+    (d / "header.csv").write_text("frame,x,y,z\n")
+    (d / "rec.txt").write_text("1 2 3\n")
+    np.save(d / "track.npy", np.zeros((T + 1, 3)))
+    return d
+
+
+BAD = [
+    (["label", "{d}/missing.npz"], "does not exist"),
+    (["label", "{d}/shape.npz"], "shape (T, M, 3)"),
+    (["label", "{d}/empty.npz"], "empty recording"),
+    (["label", "{d}/nocol.csv"], "lacks column(s) z"),
+    (["label", "{d}/text.csv"], "not a number"),
+    (["label", "{d}/header.csv"], "empty recording"),
+    (["label", "{d}/rec.txt"], "unsupported input format"),
+    (["label", "{d}/good.npz", "--spacing", "0"], "--spacing must be positive"),
+    (["label", "{d}/good.npz", "--spacing=-0.1"], "--spacing must be positive"),
+    (["label", "{d}/good.npz", "--markers", "1"], "--markers must be at least 2"),
+    (["label", "{d}/good.npz", "--out", "{d}/est.txt"], "unsupported output format"),
+    (["label", "{d}/good.npz", "--out", "{d}/no/est.npz"], "does not exist"),
+    (["label", "{d}/good.npz", "--anchor-track", "{d}/track.npy"], "must have shape (12, 3)"),
+    (["label", "{d}/good.npz", "--spacing", "abc"], "invalid float value"),
+    (["evaluate", "{d}/missing.npz", "{d}/good.npz"], "does not exist"),
+    (["simulate", "--out", "{d}/sim.npz", "--markers", "1"], "--markers must be at least 2"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD, ids=[m for _, m in BAD])
+def test_bad_input_is_one_line_and_nonzero(bad_files, capsys, argv, message):
+    argv = [a.format(d=bad_files) for a in argv]
+    if argv[0] == "label":
+        base = {"--markers": str(N), "--spacing": str(SPACING), "--out": f"{bad_files}/e.npz"}
+        for k, v in base.items():
+            if not any(a == k or a.startswith(k + "=") for a in argv):
+                argv += [k, v]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own usage errors
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert message in err
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if not ln.startswith("dlojax: warning")]
+    assert len(lines) == 1, err
+    assert not (bad_files / "e.npz").exists()
+
+
+@pytest.mark.parametrize("command", ["label", "simulate", "evaluate", "demo", None])
+def test_help_with_an_example(capsys, command):
+    with pytest.raises(SystemExit) as e:
+        main(([command] if command else []) + ["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "example" in out and "dlojax " in out
+
+
+def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
+    r = _cli("label", tmp_path / "none.csv", "--markers", 8, "--spacing", 0.1, "--out",
+             tmp_path / "e.npz", check=False)
+    assert r.returncode == 1
+    assert r.stderr.strip() == f"dlojax label: error: input file '{tmp_path / 'none.csv'}' does not exist"
+    assert r.stdout == ""
+
+
+# --------------------------------------------------------------------------- label runs
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """One recording in each input format, labelled by subprocesses (one per format,
+    each to a different output format, in chunks of 5 frames)."""
+    d = tmp_path_factory.mktemp("runs")
+    pts = _arc_recording()
+    io.write_points(d / "rec.npz", pts)
+    io.write_points(d / "rec.csv", pts)
+    io.write_points(d / "rec.c3d", pts)
+    args = ["--markers", N, "--chunk", 5, "--anchor", 0, 0, 0]
+    out = {
+        "npz": _cli("label", d / "rec.npz", "--spacing", SPACING, *args, "--out", d / "a.npz"),
+        "csv": _cli("label", d / "rec.csv", "--spacing", SPACING, *args, "--out", d / "b.csv"),
+        "c3d": _cli("label", d / "rec.c3d", "--spacing", SPACING * 1000, "--units", "mm",
+                    "--markers", N, "--chunk", 5, "--anchor", 0, 0, 0, "--out", d / "c.c3d"),
+    }
+    return d, pts, out
+
+
+@needs_estimator
+def test_label_npz_output_follows_the_contract(runs):
+    d, pts, out = runs
+    e = io.read_estimate(d / "a.npz")
+    assert e["order"].shape == (T, N) and e["labels"].shape == (T, M)
+    assert e["markers"].shape == (T, N, 3) and e["curve"].shape == (T, 128, 3)
+    assert e["score"].shape == e["ok"].shape == e["status"].shape == (T,)
+    assert e["ok"].dtype == bool
+    # Bad frames are flagged and kept, in place, with a reason.
+    assert not e["ok"][[3, 5, 7]].any()
+    assert e["status"][5] == FrameStatus.NON_FINITE
+    assert e["status"][3] == e["status"][7] == FrameStatus.TOO_FEW
+    np.testing.assert_array_equal(e["ok"], e["status"] == FrameStatus.OK)
+    assert "non-finite coordinates" in out["npz"].stdout and "too few detections" in out["npz"].stdout
+    assert f"{T} frames" in out["npz"].stdout
+
+
+@needs_estimator
+def test_chunked_and_unchunked_runs_agree(runs):
+    d, _, _ = runs
+    assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
+                 "--anchor", "0", "0", "0", "--out", str(d / "whole.npz")]) == 0
+    a, w = io.read_estimate(d / "a.npz"), io.read_estimate(d / "whole.npz")
+    for k in ("order", "labels", "ok", "status"):
+        np.testing.assert_array_equal(a[k], w[k])
+    for k in ("markers", "curve", "score"):
+        np.testing.assert_allclose(a[k], w[k], rtol=1e-5, atol=1e-7)
+
+
+@needs_estimator
+def test_each_output_format_holds_the_same_estimate(runs):
+    d, _, _ = runs
+    base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
+            "--chunk", "5", "--anchor", "0", "0", "0", "--out"]
+    a = io.read_estimate(d / "a.npz")
+    observed = (a["order"] >= 0) & a["ok"][:, None]
+    for ext, tol in ((".csv", 1e-7), (".c3d", 1e-6)):
+        assert main(base + [str(d / f"a{ext}")]) == 0
+        r = io.read_estimate(d / f"a{ext}")
+        np.testing.assert_array_equal(r["frame"], np.arange(T))
+        np.testing.assert_allclose(r["markers"][a["ok"]], a["markers"][a["ok"]], atol=tol)
+        np.testing.assert_array_equal(r["observed"], observed)
+        np.testing.assert_array_equal(r["ok"], a["ok"])
+
+
+@needs_estimator
+def test_each_input_format_gives_the_same_estimate(runs):
+    d, _, _ = runs
+    a = io.read_estimate(d / "a.npz")
+    b = io.read_estimate(d / "b.csv")  # CSV input, CSV output
+    c = io.read_estimate(d / "c.c3d")  # C3D input in mm, C3D output
+    # CSV cannot hold the inf of frame 5 as a detection and C3D drops it as invalid:
+    # compare the frames that every format could express.
+    same = np.ones(T, bool)
+    same[5] = False
+    for r, tol in ((b, 1e-6), (c, 1e-5)):
+        np.testing.assert_array_equal(r["ok"][same], a["ok"][same])
+        good = same & a["ok"]
+        np.testing.assert_allclose(r["markers"][good], a["markers"][good], atol=tol)
+        np.testing.assert_array_equal(r["observed"][good],
+                                      ((a["order"] >= 0) & a["ok"][:, None])[good])
+    assert list(c["slot_names"]) == [f"slot_{i:02d}" for i in range(N)]
+
+
+@needs_estimator
+def test_unit_mistake_is_warned_about(runs, capsys):
+    d, _, _ = runs
+    rc = main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", "100",
+               "--units", "mm", "--chunk", "5", "--out", str(d / "mm.npz")])
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert "warning" in err and "units" in err
+    e = io.read_estimate(d / "mm.npz")
+    assert e["markers"].shape == (T, N, 3)  # still labelled, every frame kept
+
+
+# --------------------------------------------------------------------------- simulate, evaluate
+
+
+@needs_simulator
+def test_simulate_label_evaluate_end_to_end(tmp_path, capsys):
+    rec = tmp_path / "sim.csv"
+    assert main(["simulate", "--frames", "20", "--markers", str(N), "--out", str(rec)]) == 0
+    truth = io.read_estimate(tmp_path / "sim_truth.npz")
+    pts = io.read_points(rec)
+    assert pts.n_frames == 20 and truth["markers"].shape == (20, N, 3)
+    spacing = float(truth["spacing"])
+    assert main(["label", str(tmp_path / "sim.csv"), "--markers", str(N), "--spacing",
+                 f"{spacing:.9g}", "--out", str(tmp_path / "est.npz")]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "est.npz"), str(tmp_path / "sim_truth.npz")]) == 0
+    table = capsys.readouterr().out
+    for col in ("match M", "length error %", "cross-section mm"):
+        assert col in table
+
+
+@pytest.mark.skipif(
+    not (_has_estimator() and _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics",
+                                         "dlojax.baselines")),
+    reason="needs the estimator, simulator pieces, metrics and the naive baseline",
+)
+def test_demo_prints_both_methods_and_writes_a_png(tmp_path, capsys):
+    from dlojax import demo
+
+    assert demo.run(out=str(tmp_path / "demo.png"), frames=20) == 0
+    out = capsys.readouterr().out
+    assert "naive sorting" in out and "dlojax (PCLG)" in out
+    if _available("matplotlib"):
+        assert (tmp_path / "demo.png").stat().st_size > 0
