@@ -50,13 +50,18 @@ class Progress:
             enabled = bool(isatty and isatty())
         self.enabled, self.min_interval, self.clock = enabled, min_interval, clock
         self.done, self.start = 0, clock()
+        self._first = None  # (time, frames) at the first update: excludes start-up
         self._last_draw = -float("inf")
         self._drawn = False
 
     @property
     def rate(self) -> float:
-        """Frames per second so far."""
-        dt = self.clock() - self.start
+        """Frames per second since the first update (so that start-up and compilation,
+        paid before the first frames are done, do not distort the time left)."""
+        now = self.clock()
+        if self._first is not None and now > self._first[0] and self.done > self._first[1]:
+            return (self.done - self._first[1]) / (now - self._first[0])
+        dt = now - self.start
         return self.done / dt if dt > 0 else 0.0
 
     def line(self) -> str:
@@ -74,6 +79,8 @@ class Progress:
         """Counts ``n`` more frames done and redraws if due."""
         self.done = min(self.done + int(n), self.total)
         now = self.clock()
+        if self._first is None:
+            self._first = (now, self.done)
         if self.enabled and (now - self._last_draw >= self.min_interval or self.done == self.total):
             self._last_draw = now
             self.stream.write("\r" + self.line() + "\x1b[K")

@@ -296,14 +296,17 @@ def test_progress_bar_rate_and_eta():
     out = pyio.StringIO()
     bar = Progress(1000, "label", stream=out, enabled=True, min_interval=0, clock=lambda: now[0])
     now[0] = 2.0
-    bar.update(250)
+    bar.update(250)  # the first update: start-up time, the rate is the overall one
     line = out.getvalue()
     assert "25%" in line and "250/1000" in line and "125 frames/s" in line
     assert "ETA 0:06" in line  # 750 frames left at 125 frames/s
-    now[0] = 8.0
-    bar.update(750)
+    now[0] = 3.0
+    bar.update(250)  # from now on the rate leaves the start-up out: 250 frames in 1 s
+    assert out.getvalue().endswith("500/1000 250 frames/s ETA 0:02\x1b[K")
+    now[0] = 5.0
+    bar.update(600)
     bar.close()
-    assert out.getvalue().endswith("in 0:08\x1b[K\n")
+    assert out.getvalue().endswith("1000/1000 250 frames/s in 0:05\x1b[K\n")
     assert format_duration(3725) == "1:02:05"
 
 
