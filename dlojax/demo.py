@@ -51,6 +51,8 @@ def _plot(path, rec, est, naive_markers, frame):
     nv = naive_markers[frame] if naive_markers is not None else None
     if nv is not None:
         ax.plot(*nv[np.isfinite(nv[:, 0])].T, color="C3", lw=0.8, ls="--", label="naive order")
+    span = np.ptp(rec.curve[frame], axis=0)
+    ax.set_box_aspect(np.maximum(span, 0.05 * span.max()))  # equal scale on every axis
     ax.set_title(f"frame {frame}")
     ax.legend(loc="upper left", fontsize=7)
     ax2 = fig.add_subplot(1, 2, 2)

@@ -139,7 +139,7 @@ def make_recording(
     markers = np.asarray(shapes.markers_on(curve, spec.arclengths))
     model = sensor.TrackerModel(noise_std=noise_std, hide_fraction=hide_fraction,
                                 n_ghosts=int(n_outliers))
-    obs = sensor.observe(key_obs, markers, model)
+    obs = sensor.observe(key_obs, markers, model, curve=curve)
     return SyntheticRecording(
         points=np.asarray(obs.points, dtype=np.float64),
         markers=markers,

@@ -387,3 +387,16 @@ def test_chunk_loop_compiles_once_for_all_chunks(rng):
     assert traces == [(3, 3, 3)]
     with pytest.raises(ValueError, match="at least 1"):
         list(estimate_chunks(counting, lambda a, b: pts[a:b], 10, DLOSpec(3, 0.1), chunk=0))
+
+
+def test_c3d_without_its_reader_says_how_to_install_it(tmp_path, rng, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ezc3d", None)  # makes `import ezc3d` fail
+    with pytest.raises(ValueError, match=r'pip install "dlojax\[c3d\]"'):
+        io.write_points(tmp_path / "a.c3d", rng.normal(size=(2, 3, 3)))
+    (tmp_path / "b.c3d").write_bytes(b"x")
+    with pytest.raises(ValueError, match=r'pip install "dlojax\[c3d\]"'):
+        io.read_points(tmp_path / "b.c3d")
+    with pytest.raises(ValueError, match=r'pip install "dlojax\[c3d\]"'):
+        io.open_estimate_writer(tmp_path / "e.c3d", 2, 3, 4, 5)
