@@ -57,13 +57,21 @@ def _estimator():
     return fn
 
 
-def _params_template():
-    """Default parameters of the estimator, whose structure a parameter file fills."""
-    try:
-        from dlojax.params import default_params
-    except ImportError:
-        return None
-    return default_params()
+def _params_template(spec):
+    """Default parameters of the estimator for ``spec``: the structure a parameter file
+    (e.g. written by a fit) fills. None where the estimator exposes no defaults."""
+    import importlib
+    import inspect
+
+    for name in ("dlojax.estimate", "dlojax.params"):
+        try:
+            module = importlib.import_module(name)
+        except ImportError:
+            continue
+        fn = getattr(module, "default_params", None)
+        if callable(fn):
+            return fn(spec) if inspect.signature(fn).parameters else fn()
+    return None
 
 
 def _median_neighbour_distance(rec: io.Recording, max_frames: int = 200) -> float:
@@ -155,7 +163,7 @@ def cmd_label(args) -> int:
 
     params = None
     if args.params is not None:
-        params = io.load_params(args.params, like=_params_template())
+        params = io.load_params(args.params, like=_params_template(spec))
 
     _check_scale(rec, args.spacing * to_m, args.units)
     estimate = _estimator()

@@ -124,7 +124,10 @@ class OnDiskArray:
         return out.reshape((stop - start,) + self.shape[1:])
 
     def __array__(self, dtype=None, copy=None):
-        a = self[:]
+        if self.ndim == 0:
+            a = np.fromfile(self.path, self.dtype, count=1, offset=self.offset).reshape(())
+        else:
+            a = self[:]
         return a if dtype is None else a.astype(dtype)
 
 

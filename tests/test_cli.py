@@ -101,6 +101,7 @@ BAD = [
     (["label", "{d}/good.npz", "--out", "{d}/no/est.npz"], "does not exist"),
     (["label", "{d}/good.npz", "--anchor-track", "{d}/track.npy"], "must have shape (12, 3)"),
     (["label", "{d}/good.npz", "--spacing", "abc"], "invalid float value"),
+    (["label", "{d}/good.npz", "--params", "{d}/none.npz"], "parameter file"),
     (["evaluate", "{d}/missing.npz", "{d}/good.npz"], "does not exist"),
     (["simulate", "--out", "{d}/sim.npz", "--markers", "1"], "--markers must be at least 2"),
 ]

@@ -48,13 +48,15 @@ def _fake_estimate(rng, t, n=4, m=6, s=9):
 def test_points_round_trip(tmp_path, rng, ext):
     p = _recording(rng)
     path = tmp_path / f"rec{ext}"
-    io.write_points(path, p)
+    io.write_points(path, p, frames=np.arange(6) + 5, rate=250.0)
     rec = io.read_points(path)
     q = rec.chunk(0, rec.n_frames)
     if ext == ".csv":
         p = p[:, :3]  # CSV holds detections only: padded to the most a frame has
     assert q.shape == p.shape and rec.n_frames == 6
-    np.testing.assert_array_equal(rec.frames, np.arange(6))
+    # npy holds the points only; CSV and C3D keep the numbering and (C3D) the rate.
+    np.testing.assert_array_equal(rec.frames, np.arange(6) + (0 if ext == ".npy" else 5))
+    assert rec.rate == (250.0 if ext in (".npz", ".c3d") else None)
     # C3D stores float32 millimetres.
     tol = 1e-6 if ext == ".c3d" else 0
     np.testing.assert_allclose(q, p, atol=tol, rtol=0)
