@@ -140,7 +140,13 @@ def cmd_label(args) -> int:
     from dlojax.spec import DLOSpec, status_summary
 
     _positive("--markers", args.markers, minimum=2)
-    _positive("--spacing", args.spacing)
+    for d in args.spacing:
+        _positive("--spacing", d)
+    if len(args.spacing) not in (1, args.markers - 1):
+        raise CLIError(
+            f"--spacing takes one arc length or one per gap ({args.markers - 1} for "
+            f"{args.markers} markers), got {len(args.spacing)}"
+        )
     _positive("--samples", args.samples, minimum=2)
     _positive("--chunk", args.chunk, minimum=1)
     _check_output(args.out, io.ESTIMATE_FORMATS)
@@ -148,7 +154,8 @@ def cmd_label(args) -> int:
 
     rec = io.read_points(args.input, units=args.units)
     t = rec.n_frames
-    spec = DLOSpec(n_markers=args.markers, spacing=args.spacing * to_m)
+    gaps = np.asarray(args.spacing, dtype=np.float64) * to_m
+    spec = DLOSpec(n_markers=args.markers, spacing=float(gaps[0]) if gaps.size == 1 else gaps)
 
     anchor = None
     if args.anchor is not None:
@@ -165,7 +172,7 @@ def cmd_label(args) -> int:
     if args.params is not None:
         params = io.load_params(args.params, like=_params_template(spec))
 
-    _check_scale(rec, args.spacing * to_m, args.units)
+    _check_scale(rec, float(gaps.mean()), args.units)
     estimate = _estimator()
     writer = io.open_estimate_writer(
         args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, args.units, rec.rate
@@ -297,8 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     lab.add_argument("input", help="recording: .npz, .npy, .csv or .c3d")
     lab.add_argument("--markers", type=int, required=True, help="N, markers on the cable")
-    lab.add_argument("--spacing", type=float, required=True,
-                     help="arc length between neighbouring markers (in --units)")
+    lab.add_argument("--spacing", type=float, nargs="+", required=True, metavar="D",
+                     help="arc length between neighbouring markers (in --units); one value, "
+                     "or one per gap (N-1 values) for uneven spacing")
     anc = lab.add_mutually_exclusive_group()
     anc.add_argument("--anchor", type=float, nargs=3, metavar=("X", "Y", "Z"),
                      help="fixed end of the cable (slot 0 is the end nearest it)")
@@ -310,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")
     lab.add_argument("--units", choices=sorted(io.UNITS), default="m",
-                     help="unit of the spacing, the anchor and of npz/npy/CSV files (m)")
+                     help="unit of the spacing, the anchor, npz/npy/CSV input and the npz/CSV "
+                     "output (m); C3D files declare their own unit")
     lab.add_argument("--params", metavar="P.npz", help="estimator parameters from a fit")
     lab.add_argument("--out", required=True, help="output: .npz, .csv or .c3d")
     prog = lab.add_mutually_exclusive_group()

@@ -97,6 +97,7 @@ BAD = [
     (["label", "{d}/good.npz", "--spacing", "0"], "--spacing must be positive"),
     (["label", "{d}/good.npz", "--spacing=-0.1"], "--spacing must be positive"),
     (["label", "{d}/good.npz", "--markers", "1"], "--markers must be at least 2"),
+    (["label", "{d}/good.npz", "--spacing", "0.1", "0.2"], "one per gap (7 for 8 markers)"),
     (["label", "{d}/good.npz", "--out", "{d}/est.txt"], "unsupported output format"),
     (["label", "{d}/good.npz", "--out", "{d}/no/est.npz"], "does not exist"),
     (["label", "{d}/good.npz", "--anchor-track", "{d}/track.npy"], "must have shape (12, 3)"),
