@@ -303,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
         "centerline.", epilog=_LABEL_EXAMPLE, **kw,
     )
     lab.add_argument("input", help="recording: .npz, .npy, .csv or .c3d")
-    lab.add_argument("--markers", type=int, required=True, help="N, markers on the cable")
+    lab.add_argument("--markers", type=int, required=True, metavar="N",
+                     help="markers on the cable")
     lab.add_argument("--spacing", type=float, nargs="+", required=True, metavar="D",
                      help="arc length between neighbouring markers (in --units); one value, "
                      "or one per gap (N-1 values) for uneven spacing")
@@ -312,7 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="fixed end of the cable (slot 0 is the end nearest it)")
     anc.add_argument("--anchor-track", metavar="A.npy",
                      help=".npy of shape (T, 3): the anchor in every frame")
-    lab.add_argument("--samples", type=int, default=128, help="centerline samples S (128)")
+    lab.add_argument("--samples", type=int, default=128, metavar="S",
+                     help="centerline samples (128)")
     lab.add_argument("--no-refine", action="store_true",
                      help="skip the refinement under length and bending (faster)")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
@@ -325,7 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     prog = lab.add_mutually_exclusive_group()
     prog.add_argument("--progress", dest="progress", action="store_true", default=None,
                       help="always show the progress bar (default: only on a terminal)")
-    prog.add_argument("--no-progress", dest="progress", action="store_false")
+    prog.add_argument("--no-progress", dest="progress", action="store_false",
+                      help="never show it")
     lab.set_defaults(func=cmd_label)
 
     sim = sub.add_parser(

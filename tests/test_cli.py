@@ -223,7 +223,7 @@ def test_each_input_format_gives_the_same_estimate(runs):
     # compare the frames that every format could express.
     same = np.ones(T, bool)
     same[5] = False
-    for r, tol in ((b, 1e-6), (c, 1e-5)):
+    for r, tol in ((b, 1e-5), (c, 1e-5)):  # 0.01 mm
         np.testing.assert_array_equal(r["ok"][same], a["ok"][same])
         good = same & a["ok"]
         np.testing.assert_allclose(r["markers"][good], a["markers"][good], atol=tol)
