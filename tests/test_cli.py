@@ -18,7 +18,7 @@ from dlojax.cli import main
 from dlojax.spec import FrameStatus
 
 ROOT = Path(__file__).resolve().parents[1]
-N, T, M = 8, 12, 10
+N, T, M = 8, 12, 11  # M as the sensor model pads N = 8 with one ghost
 SPACING = 0.1
 
 
@@ -249,18 +249,22 @@ def test_unit_mistake_is_warned_about(runs, capsys):
 
 @needs_simulator
 def test_simulate_label_evaluate_end_to_end(tmp_path, capsys):
-    rec = tmp_path / "sim.csv"
-    assert main(["simulate", "--frames", "20", "--markers", str(N), "--out", str(rec)]) == 0
+    rec = tmp_path / "sim.npz"
+    assert main(["simulate", "--frames", "20", "--markers", str(N), "--outliers", "1",
+                 "--out", str(rec)]) == 0
     truth = io.read_estimate(tmp_path / "sim_truth.npz")
     pts = io.read_points(rec)
     assert pts.n_frames == 20 and truth["markers"].shape == (20, N, 3)
-    spacing = float(truth["spacing"])
-    assert main(["label", str(tmp_path / "sim.csv"), "--markers", str(N), "--spacing",
-                 f"{spacing:.9g}", "--out", str(tmp_path / "est.npz")]) == 0
+    assert truth["labels"].shape == (20, pts.n_rows)
+    np.testing.assert_allclose(truth["length"], 1.0)
+    # The same chunk shape and anchor kind as the runs above: nothing new to compile.
+    assert main(["label", str(rec), "--markers", str(N), "--spacing",
+                 f"{float(truth['spacing']):.9g}", "--chunk", "5", "--anchor", "0", "0", "0",
+                 "--out", str(tmp_path / "est.npz")]) == 0
     capsys.readouterr()
     assert main(["evaluate", str(tmp_path / "est.npz"), str(tmp_path / "sim_truth.npz")]) == 0
     table = capsys.readouterr().out
-    for col in ("match M", "length error %", "cross-section mm"):
+    for col in ("markers right %", "match M", "length error %", "cross-section mm"):
         assert col in table
 
 
@@ -277,3 +281,21 @@ def test_demo_prints_both_methods_and_writes_a_png(tmp_path, capsys):
     assert "naive sorting" in out and "dlojax (PCLG)" in out
     if _available("matplotlib"):
         assert (tmp_path / "demo.png").stat().st_size > 0
+
+
+@pytest.mark.skipif(not _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics"),
+                    reason="needs shapes, sensor and metrics")
+def test_evaluate_scores_the_truth_itself_perfectly(tmp_path, capsys):
+    from dlojax.spec import Estimate
+    from dlojax.synthetic import make_recording
+
+    rec = make_recording(seed=1, n_frames=6, n_markers=N, hide_fraction=0.2, n_outliers=1)
+    rec.save_truth(tmp_path / "truth.npz", units="mm")
+    ok = np.ones(6, bool)
+    perfect = Estimate(order=rec.order, labels=rec.labels, markers=rec.markers,
+                       curve=rec.curve, score=np.zeros(6), ok=ok, status=np.zeros(6, np.int32))
+    io.write_estimate(tmp_path / "perfect.npz", perfect)
+    assert main(["evaluate", str(tmp_path / "perfect.npz"), str(tmp_path / "truth.npz")]) == 0
+    row = capsys.readouterr().out.strip().splitlines()[-1]
+    assert row.split("|")[2:-1] == [" 6 ", " 100.0 ", " 100.0 ", " 100.0 ", " 1.000 ",
+                                    " 0.00 ± 0.00 ", " 0.00 ± 0.00 "]
