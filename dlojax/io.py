@@ -61,6 +61,7 @@ _C3D_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 _ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status")
 # Arrays of a saved estimate or truth that are lengths, converted by the file's unit.
 _LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length")
+_CSV_MAX_BYTES = 8 * 2**30  # a CSV recording is held in memory as float64 (T, M, 3)
 _C3D_HINT = 'C3D files need the optional reader: pip install "dlojax[c3d]"'
 
 
@@ -291,6 +292,12 @@ def _read_points_csv(path):
     frame = frame.astype(np.int64)
     first, last = int(frame.min()), int(frame.max())
     t = last - first + 1
+    m = int(np.bincount(frame - first).max())
+    if t * m * 3 * 8 > _CSV_MAX_BYTES:
+        raise ValueError(
+            f"'{path}': frames {first}..{last} with up to {m} detections each would take "
+            f"{t * m * 24 / 2**30:.0f} GiB; check the frame column, or convert to .npz"
+        )
     order = np.argsort(frame, kind="stable")  # keeps the file's row order within a frame
     f_sorted = frame[order] - first
     counts = np.bincount(f_sorted, minlength=t)

@@ -119,6 +119,7 @@ def test_csv_long_form_gaps_counts_and_column_order(tmp_path):
         ("frame,x,y,z\n0,1,2\n", "not a number"),
         ("frame,x,y,z\n", "empty recording"),
         ("frame,x,y,z\n0.5,1,2,3\n", "whole numbers"),
+        ("frame,x,y,z\n0,1,2,3\n999999999999,1,2,3\n", "GiB; check the frame column"),
     ],
 )
 def test_csv_rejects_bad_content(tmp_path, text, match):
