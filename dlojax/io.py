@@ -292,7 +292,7 @@ def _read_points_csv(path):
     frame = frame.astype(np.int64)
     first, last = int(frame.min()), int(frame.max())
     t = last - first + 1
-    m = int(np.bincount(frame - first).max())
+    m = int(np.unique(frame, return_counts=True)[1].max())
     if t * m * 3 * 8 > _CSV_MAX_BYTES:
         raise ValueError(
             f"'{path}': frames {first}..{last} with up to {m} detections each would take "
