@@ -7,7 +7,6 @@ compiled code and a frame's result does not depend on where the chunk boundaries
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -27,21 +26,31 @@ def _pad(a: np.ndarray, k: int, fill) -> np.ndarray:
     return np.concatenate([a, pad])
 
 
-def _run(points, anchor, params, spec, estimate, samples, refine):
-    return estimate(points, spec, params=params, anchor=anchor, samples=samples, refine=refine)
+def _spec_key(spec):
+    return (type(spec), spec.n_markers, tuple(np.asarray(spec.gaps, dtype=np.float64).tolist()))
 
 
-@functools.lru_cache(maxsize=1)
-def _jit():
-    import jax
+# Compiled estimators by (estimator, spec, S, refine): the spec is a constant of the
+# compiled code (some stages need its spacing as a concrete number), and a second recording
+# with the same spec and chunk shape in the same process compiles nothing.
+_COMPILED: dict = {}
+_UNTRACEABLE = ("ConcretizationTypeError", "TracerBoolConversionError",
+                "TracerArrayConversionError", "TracerIntegerConversionError")
 
-    # One compiled function per (estimator, S, refine, chunk shape, spec structure): a
-    # second recording of the same shapes in the same process compiles nothing.
-    return jax.jit(_run, static_argnames=("estimate", "samples", "refine"))
 
+def _compiled(estimate, spec, samples, refine):
+    key = (estimate, _spec_key(spec), int(samples), bool(refine))
+    if key not in _COMPILED:
+        import jax
 
-def _jitted_run(points, anchor, params, spec, estimate, samples, refine):
-    return _jit()(points, anchor, params, spec, estimate=estimate, samples=samples, refine=refine)
+        def run(points, anchor, params):
+            return estimate(points, spec, params=params, anchor=anchor, samples=samples,
+                            refine=refine)
+
+        if len(_COMPILED) > 16:
+            _COMPILED.clear()
+        _COMPILED[key] = jax.jit(run)
+    return _COMPILED[key]
 
 
 def estimate_chunks(
@@ -81,13 +90,22 @@ def estimate_chunks(
     anchor_fn = anchor if callable(anchor) else None
     fixed_anchor = None if anchor_fn is not None or anchor is None else np.asarray(anchor)
 
-    if jit:
-        def call(pts, anc, prm):
-            return _jitted_run(pts, anc, prm, spec, estimate=estimate, samples=samples,
-                               refine=refine)
-    else:
-        def call(pts, anc, prm):
-            return _run(pts, anc, prm, spec, estimate, samples, refine)
+    def direct(pts, anc, prm):
+        return estimate(pts, spec, params=prm, anchor=anc, samples=samples, refine=refine)
+
+    state = {"call": _compiled(estimate, spec, samples, refine) if jit else direct}
+
+    def call(pts, anc, prm):
+        try:
+            return state["call"](pts, anc, prm)
+        except Exception as e:
+            # An estimator whose Python side needs concrete values cannot be traced as a
+            # whole; it is then called as it is (its own jitted stages still compile once
+            # for the padded chunk shape).
+            if state["call"] is direct or type(e).__name__ not in _UNTRACEABLE:
+                raise
+            state["call"] = direct
+            return direct(pts, anc, prm)
 
     def submit(a):
         b = min(a + k, n_frames)

@@ -39,13 +39,22 @@ needs_simulator = pytest.mark.skipif(
 )
 
 
-def _cli(*args, check=True):
+def _start(*args):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-m", "dlojax", *map(str, args)], capture_output=True,
-                       text=True, env=env, timeout=600)
+    return subprocess.Popen([sys.executable, "-m", "dlojax", *map(str, args)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc, check=True):
+    out, err = proc.communicate(timeout=600)
+    r = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
     if check:
         assert r.returncode == 0, r.stderr
     return r
+
+
+def _cli(*args, check=True):
+    return _finish(_start(*args), check)
 
 
 def _arc_recording(seed=0):
@@ -151,27 +160,39 @@ def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """One recording in each input format, labelled by subprocesses (one per format,
-    each to a different output format, in chunks of 5 frames)."""
+    """One recording in each input format, labelled by subprocesses (one per format, each
+    to a different output format): npz whole, CSV and C3D in chunks of 5 frames."""
     d = tmp_path_factory.mktemp("runs")
     pts = _arc_recording()
     io.write_points(d / "rec.npz", pts)
     io.write_points(d / "rec.csv", pts)
     io.write_points(d / "rec.c3d", pts)
     args = ["--markers", N, "--chunk", 5, "--anchor", 0, 0, 0]
-    out = {
-        "npz": _cli("label", d / "rec.npz", "--spacing", SPACING, *args, "--out", d / "a.npz"),
-        "csv": _cli("label", d / "rec.csv", "--spacing", SPACING, *args, "--out", d / "b.csv"),
-        "c3d": _cli("label", d / "rec.c3d", "--spacing", SPACING * 1000, "--units", "mm",
-                    "--markers", N, "--chunk", 5, "--anchor", 0, 0, 0, "--out", d / "c.c3d"),
+    # Started together: each pays its own import and compilation.
+    procs = {
+        "npz": _start("label", d / "rec.npz", "--spacing", SPACING, *args, "--chunk", 1000,
+                      "--out", d / "whole.npz"),
+        "csv": _start("label", d / "rec.csv", "--spacing", SPACING, *args, "--out", d / "b.csv"),
+        "c3d": _start("label", d / "rec.c3d", "--spacing", SPACING * 1000, "--units", "mm",
+                      *args, "--out", d / "c.c3d"),
     }
+    out = {k: _finish(p) for k, p in procs.items()}
     return d, pts, out
+
+
+@pytest.fixture(scope="module")
+def chunked(runs):
+    """The npz recording labelled in this process in chunks of 5 (4 + the padded last)."""
+    d = runs[0]
+    assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
+                 "--chunk", "5", "--anchor", "0", "0", "0", "--out", str(d / "a.npz")]) == 0
+    return io.read_estimate(d / "a.npz")
 
 
 @needs_estimator
 def test_label_npz_output_follows_the_contract(runs):
     d, pts, out = runs
-    e = io.read_estimate(d / "a.npz")
+    e = io.read_estimate(d / "whole.npz")
     assert e["order"].shape == (T, N) and e["labels"].shape == (T, M)
     assert e["markers"].shape == (T, N, 3) and e["curve"].shape == (T, 128, 3)
     assert e["score"].shape == e["ok"].shape == e["status"].shape == (T,)
@@ -181,28 +202,26 @@ def test_label_npz_output_follows_the_contract(runs):
     assert e["status"][5] == FrameStatus.NON_FINITE
     assert e["status"][3] == e["status"][7] == FrameStatus.TOO_FEW
     np.testing.assert_array_equal(e["ok"], e["status"] == FrameStatus.OK)
-    assert "non-finite coordinates" in out["npz"].stdout and "too few detections" in out["npz"].stdout
-    assert f"{T} frames" in out["npz"].stdout
+    stdout = out["npz"].stdout
+    assert "non-finite coordinates" in stdout and "too few detections" in stdout
+    assert f"{T} frames" in stdout
 
 
 @needs_estimator
-def test_chunked_and_unchunked_runs_agree(runs):
-    d, _, _ = runs
-    assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
-                 "--anchor", "0", "0", "0", "--out", str(d / "whole.npz")]) == 0
-    a, w = io.read_estimate(d / "a.npz"), io.read_estimate(d / "whole.npz")
+def test_chunked_and_unchunked_runs_agree(runs, chunked):
+    w = io.read_estimate(runs[0] / "whole.npz")
     for k in ("order", "labels", "ok", "status"):
-        np.testing.assert_array_equal(a[k], w[k])
+        np.testing.assert_array_equal(chunked[k], w[k])
     for k in ("markers", "curve", "score"):
-        np.testing.assert_allclose(a[k], w[k], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(chunked[k], w[k], rtol=1e-5, atol=1e-7)
 
 
 @needs_estimator
-def test_each_output_format_holds_the_same_estimate(runs):
-    d, _, _ = runs
+def test_each_output_format_holds_the_same_estimate(runs, chunked):
+    d = runs[0]
     base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
             "--chunk", "5", "--anchor", "0", "0", "0", "--out"]
-    a = io.read_estimate(d / "a.npz")
+    a = chunked
     observed = (a["order"] >= 0) & a["ok"][:, None]
     for ext, tol in ((".csv", 1e-7), (".c3d", 1e-6)):
         assert main(base + [str(d / f"a{ext}")]) == 0
@@ -216,7 +235,7 @@ def test_each_output_format_holds_the_same_estimate(runs):
 @needs_estimator
 def test_each_input_format_gives_the_same_estimate(runs):
     d, _, _ = runs
-    a = io.read_estimate(d / "a.npz")
+    a = io.read_estimate(d / "whole.npz")
     b = io.read_estimate(d / "b.csv")  # CSV input, CSV output
     c = io.read_estimate(d / "c.c3d")  # C3D input in mm, C3D output
     # CSV cannot hold the inf of frame 5 as a detection and C3D drops it as invalid:
@@ -233,10 +252,12 @@ def test_each_input_format_gives_the_same_estimate(runs):
 
 
 @needs_estimator
-def test_unit_mistake_is_warned_about(runs, capsys):
+def test_unit_mistake_is_warned_about(runs, chunked, capsys):
     d, _, _ = runs
+    # The same spec in metres, chunk shape and anchor kind as the runs before: no compiling.
     rc = main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", "100",
-               "--units", "mm", "--chunk", "5", "--out", str(d / "mm.npz")])
+               "--units", "mm", "--chunk", "5", "--anchor", "0", "0", "0",
+               "--out", str(d / "mm.npz")])
     err = capsys.readouterr().err
     assert rc == 0
     assert "warning" in err and "units" in err
@@ -247,25 +268,63 @@ def test_unit_mistake_is_warned_about(runs, capsys):
 # --------------------------------------------------------------------------- simulate, evaluate
 
 
-@needs_simulator
-def test_simulate_label_evaluate_end_to_end(tmp_path, capsys):
-    rec = tmp_path / "sim.npz"
-    assert main(["simulate", "--frames", "20", "--markers", str(N), "--outliers", "1",
-                 "--out", str(rec)]) == 0
-    truth = io.read_estimate(tmp_path / "sim_truth.npz")
-    pts = io.read_points(rec)
+needs_synthetic = pytest.mark.skipif(
+    not _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics"),
+    reason="needs shapes, sensor and metrics",
+)
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    # 700 mm over 8 markers: the spacing of the runs above, whose compiled code is reused.
+    assert main(["simulate", "--frames", "20", "--markers", str(N), "--length", "700",
+                 "--outliers", "1", "--units", "mm", "--out", str(d / "sim.npz")]) == 0
+    return d
+
+
+@needs_synthetic
+def test_simulate_writes_a_recording_and_its_truth(simulated):
+    pts = io.read_points(simulated / "sim.npz", units="mm")
+    truth = io.read_estimate(simulated / "sim_truth.npz")  # converted from mm to metres
     assert pts.n_frames == 20 and truth["markers"].shape == (20, N, 3)
-    assert truth["labels"].shape == (20, pts.n_rows)
-    np.testing.assert_allclose(truth["length"], 1.0)
-    # The same chunk shape and anchor kind as the runs above: nothing new to compile.
-    assert main(["label", str(rec), "--markers", str(N), "--spacing",
-                 f"{float(truth['spacing']):.9g}", "--chunk", "5", "--anchor", "0", "0", "0",
-                 "--out", str(tmp_path / "est.npz")]) == 0
+    assert truth["labels"].shape == (20, pts.n_rows) and pts.n_rows == M
+    np.testing.assert_allclose(truth["length"], 0.7)
+    np.testing.assert_allclose(truth["spacing"], 0.1)
+    # Every seen marker is among the detections, within the tracker noise.
+    p = pts.chunk(0, 20)
+    seen = truth["order"] >= 0
+    rows = np.take_along_axis(p, np.clip(truth["order"], 0, None)[..., None], axis=1)
+    err = np.linalg.norm(rows - truth["markers"], axis=-1)[seen]
+    assert err.max() < 5e-3 and 1e-4 < np.median(err) < 1e-3
+
+
+@needs_simulator
+def test_simulate_label_evaluate_end_to_end(simulated, chunked, capsys):
+    d = simulated
+    assert main(["label", str(d / "sim.npz"), "--markers", str(N), "--spacing", "100",
+                 "--units", "mm", "--chunk", "5", "--anchor", "0", "0", "0",
+                 "--out", str(d / "est.npz")]) == 0
     capsys.readouterr()
-    assert main(["evaluate", str(tmp_path / "est.npz"), str(tmp_path / "sim_truth.npz")]) == 0
+    assert main(["evaluate", str(d / "est.npz"), str(d / "sim_truth.npz")]) == 0
     table = capsys.readouterr().out
     for col in ("markers right %", "match M", "length error %", "cross-section mm"):
         assert col in table
+
+
+@needs_synthetic
+def test_evaluate_scores_the_truth_itself_perfectly(simulated, capsys):
+    from dlojax.spec import Estimate
+
+    truth = io.read_estimate(simulated / "sim_truth.npz")
+    perfect = Estimate(order=truth["order"], labels=truth["labels"], markers=truth["markers"],
+                       curve=truth["curve"], score=np.zeros(20), ok=np.ones(20, bool),
+                       status=np.zeros(20, np.int32))
+    io.write_estimate(simulated / "perfect.npz", perfect)
+    assert main(["evaluate", str(simulated / "perfect.npz"), str(simulated / "sim_truth.npz")]) == 0
+    row = capsys.readouterr().out.strip().splitlines()[-1]
+    assert row.split("|")[2:-1] == [" 20 ", " 100.0 ", " 100.0 ", " 100.0 ", " 1.000 ",
+                                    " 0.00 ± 0.00 ", " 0.00 ± 0.00 "]
 
 
 @pytest.mark.skipif(
@@ -281,21 +340,3 @@ def test_demo_prints_both_methods_and_writes_a_png(tmp_path, capsys):
     assert "naive sorting" in out and "dlojax (PCLG)" in out
     if _available("matplotlib"):
         assert (tmp_path / "demo.png").stat().st_size > 0
-
-
-@pytest.mark.skipif(not _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics"),
-                    reason="needs shapes, sensor and metrics")
-def test_evaluate_scores_the_truth_itself_perfectly(tmp_path, capsys):
-    from dlojax.spec import Estimate
-    from dlojax.synthetic import make_recording
-
-    rec = make_recording(seed=1, n_frames=6, n_markers=N, hide_fraction=0.2, n_outliers=1)
-    rec.save_truth(tmp_path / "truth.npz", units="mm")
-    ok = np.ones(6, bool)
-    perfect = Estimate(order=rec.order, labels=rec.labels, markers=rec.markers,
-                       curve=rec.curve, score=np.zeros(6), ok=ok, status=np.zeros(6, np.int32))
-    io.write_estimate(tmp_path / "perfect.npz", perfect)
-    assert main(["evaluate", str(tmp_path / "perfect.npz"), str(tmp_path / "truth.npz")]) == 0
-    row = capsys.readouterr().out.strip().splitlines()[-1]
-    assert row.split("|")[2:-1] == [" 6 ", " 100.0 ", " 100.0 ", " 100.0 ", " 1.000 ",
-                                    " 0.00 ± 0.00 ", " 0.00 ± 0.00 "]
