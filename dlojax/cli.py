@@ -53,7 +53,9 @@ def _estimator():
         try:
             from dlojax.estimate import estimate as fn  # the module of the same name
         except ImportError:
-            raise CLIError("this installation of dlojax has no estimator (dlojax.estimate)")
+            raise CLIError(
+                "this installation of dlojax has no estimator (dlojax.estimate)"
+            ) from None
     return fn
 
 

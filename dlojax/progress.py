@@ -65,7 +65,8 @@ class Progress:
         return self.done / dt if dt > 0 else 0.0
 
     def line(self) -> str:
-        """The text of the bar now, e.g. ``frames  42% |██████   | 420/1000 1.2e+03 f/s ETA 0:01``."""
+        """The text of the bar now, e.g.
+        ``label  42% |##########..............| 420/1000 1,200 frames/s ETA 0:01``."""
         frac = self.done / self.total if self.total else 1.0
         fill = int(round(frac * self.width))
         rate = self.rate

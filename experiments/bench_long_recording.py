@@ -27,7 +27,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dlojax import io  # noqa: E402
 from dlojax.io import _npz_member, _NpzStreamWriter  # noqa: E402
 
 
@@ -146,7 +145,8 @@ def main(argv=None):
     print(table)
     results = ROOT / "experiments" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    name = "bench_long_recording.md" if args.frames >= 1_000_000 else "bench_long_recording_small.md"
+    small = "" if args.frames >= 1_000_000 else "_small"
+    name = f"bench_long_recording{small}.md"
     (results / name).write_text(table + "\n")
 
 

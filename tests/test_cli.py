@@ -151,7 +151,8 @@ def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
     r = _cli("label", tmp_path / "none.csv", "--markers", 8, "--spacing", 0.1, "--out",
              tmp_path / "e.npz", check=False)
     assert r.returncode == 1
-    assert r.stderr.strip() == f"dlojax label: error: input file '{tmp_path / 'none.csv'}' does not exist"
+    missing = tmp_path / "none.csv"
+    assert r.stderr.strip() == f"dlojax label: error: input file '{missing}' does not exist"
     assert r.stdout == ""
 
 

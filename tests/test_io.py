@@ -4,10 +4,9 @@ import io as pyio
 import zipfile
 from typing import NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import jax.numpy as jnp
 
 from dlojax import io
 from dlojax.chunked import estimate_chunks
