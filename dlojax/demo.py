@@ -52,8 +52,8 @@ def _plot(path, rec, est, naive_markers, frame):
     if nv is not None:
         ax.plot(*nv[np.isfinite(nv[:, 0])].T, color="C3", lw=0.8, ls="--", label="naive order")
     span = np.ptp(rec.curve[frame], axis=0)
-    ax.set_box_aspect(np.maximum(span, 0.05 * span.max()))  # equal scale on every axis
-    ax.set_title(f"frame {frame}")
+    ax.set_box_aspect(np.maximum(span, 0.25 * span.max()))  # near-equal scale on the axes
+    ax.set_title(f"frame {frame}: {int(rec.visible[frame].sum())} of {N_MARKERS} markers seen")
     ax.legend(loc="upper left", fontsize=7)
     ax2 = fig.add_subplot(1, 2, 2)
     tol = 2e-3
@@ -117,5 +117,8 @@ def run(out: str | None = "dlojax_demo.png", frames: int = 200, seed: int = 0) -
     print(markdown_table(rows))
     print()
     if out:
-        _plot(out, rec, est, naive_markers, frame=int(np.argmin(rec.visible.sum(1))))
+        # A typical frame that hides something: as many markers seen as usual, one missing.
+        seen = rec.visible.sum(1)
+        pick = np.flatnonzero(seen == min(int(np.median(seen)), N_MARKERS - 1))
+        _plot(out, rec, est, naive_markers, frame=int(pick[len(pick) // 2]) if len(pick) else 0)
     return 0
