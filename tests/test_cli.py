@@ -39,8 +39,9 @@ needs_simulator = pytest.mark.skipif(
 )
 
 
-def _start(*args):
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def _start(*args, env=None):
+    env = dict(os.environ, **(env or {}),
+               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return subprocess.Popen([sys.executable, "-m", "dlojax", *map(str, args)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -59,7 +60,8 @@ def _cli(*args, check=True):
 
 def _arc_recording(seed=0):
     """A bending arc of N markers, 0.25 mm noise, one marker hidden now and then, one
-    outlier, shuffled rows with NaN padding; frame 3 empty, frame 5 with an inf, frame 7
+    outlier (three in frame 10, so that one frame fills all M rows and a CSV of it has as
+    many), shuffled rows with NaN padding; frame 3 empty, frame 5 with an inf, frame 7
     with a single detection."""
     rng = np.random.default_rng(seed)
     s = np.arange(N) * SPACING
@@ -70,6 +72,8 @@ def _arc_recording(seed=0):
         p += rng.normal(scale=0.25e-3, size=p.shape)
         rows = [p[i] for i in range(N) if not (f % 4 == 1 and i == 4)]
         rows.append(p[2] + [0.0, 0.0, 0.05])
+        if f == 10:
+            rows += [p[5] + [0.0, 0.0, -0.05], p[6] + [0.0, 0.04, 0.0]]
         pts[f, rng.permutation(M)[: len(rows)]] = rows
     pts[3] = np.nan
     pts[5, np.flatnonzero(np.isfinite(pts[5, :, 0]))[0], 1] = np.inf
@@ -169,15 +173,16 @@ def runs(tmp_path_factory):
     io.write_points(d / "rec.csv", pts)
     io.write_points(d / "rec.c3d", pts)
     args = ["--markers", N, "--chunk", 5, "--anchor", 0, 0, 0]
-    # Started together: each pays its own import and compilation.
-    procs = {
-        "npz": _start("label", d / "rec.npz", "--spacing", SPACING, *args, "--chunk", 1000,
-                      "--out", d / "whole.npz"),
-        "csv": _start("label", d / "rec.csv", "--spacing", SPACING, *args, "--out", d / "b.csv"),
-        "c3d": _start("label", d / "rec.c3d", "--spacing", SPACING * 1000, "--units", "mm",
-                      *args, "--out", d / "c.c3d"),
-    }
-    out = {k: _finish(p) for k, p in procs.items()}
+    # Each subprocess pays its own import and compilation; the C3D run, whose chunk shape is
+    # the CSV run's, comes after it and finds the compiled code in JAX's persistent cache.
+    cache = {"JAX_COMPILATION_CACHE_DIR": str(d / "jax_cache")}
+    whole = _start("label", d / "rec.npz", "--spacing", SPACING, *args, "--chunk", 1000,
+                   "--out", d / "whole.npz")
+    out = {"csv": _finish(_start("label", d / "rec.csv", "--spacing", SPACING, *args,
+                                 "--out", d / "b.csv", env=cache))}
+    out["c3d"] = _finish(_start("label", d / "rec.c3d", "--spacing", SPACING * 1000, "--units",
+                                "mm", *args, "--out", d / "c.c3d", env=cache))
+    out["npz"] = _finish(whole)
     return d, pts, out
 
 
