@@ -26,16 +26,15 @@ input and C3D in/out are held in memory (their readers need the whole file).
 from __future__ import annotations
 
 import csv
-import os
-import shutil
-import struct
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from dlojax import _c3d
+from dlojax._ondisk import NpzStreamWriter, OnDiskArray, npz_member, open_npy
 
 __all__ = [
     "UNITS",
@@ -50,6 +49,7 @@ __all__ = [
     "read_anchor_track",
     "POINT_FORMATS",
     "ESTIMATE_FORMATS",
+    "OnDiskArray",
 ]
 
 UNITS = {"m": 1.0, "mm": 1e-3}
@@ -57,12 +57,10 @@ UNITS = {"m": 1.0, "mm": 1e-3}
 
 POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
 ESTIMATE_FORMATS = (".npz", ".csv", ".c3d")
-_C3D_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 _ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status")
 # Arrays of a saved estimate or truth that are lengths, converted by the file's unit.
 _LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length")
 _CSV_MAX_BYTES = 8 * 2**30  # a CSV recording is held in memory as float64 (T, M, 3)
-_C3D_HINT = 'C3D files need the optional reader: pip install "dlojax[c3d]"'
 
 
 def _metres_per(units: str) -> float:
@@ -81,94 +79,7 @@ def _suffix(path, allowed, what) -> str:
     return ext
 
 
-def _ezc3d():
-    try:
-        import ezc3d
-    except ImportError:
-        raise ValueError(_C3D_HINT) from None
-    return ezc3d
-
-
 # --------------------------------------------------------------------------- on disk
-
-
-class OnDiskArray:
-    """A C-ordered array in a file, read in slices of its first axis without a memmap.
-
-    Plain reads rather than ``numpy.memmap`` keep the resident memory at one slice: the
-    pages of a memmap stay counted in the process's memory once touched.
-    """
-
-    def __init__(self, path, offset: int, dtype, shape: tuple[int, ...]):
-        self.path, self.offset = str(path), int(offset)
-        self.dtype, self.shape = np.dtype(dtype), tuple(int(s) for s in shape)
-        self.ndim = len(self.shape)
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, key):
-        if not isinstance(key, slice):
-            raise TypeError("OnDiskArray supports slices of the first axis only")
-        start, stop, step = key.indices(self.shape[0])
-        if step != 1:
-            raise TypeError("OnDiskArray supports contiguous slices only")
-        stop = max(stop, start)
-        row = int(np.prod(self.shape[1:], dtype=np.int64))
-        count = (stop - start) * row
-        with open(self.path, "rb") as f:
-            out = np.fromfile(
-                f, self.dtype, count=count, offset=self.offset + start * row * self.dtype.itemsize
-            )
-        if out.size != count:
-            raise ValueError(f"'{self.path}' is truncated")
-        return out.reshape((stop - start,) + self.shape[1:])
-
-    def __array__(self, dtype=None, copy=None):
-        if self.ndim == 0:
-            a = np.fromfile(self.path, self.dtype, count=1, offset=self.offset).reshape(())
-        else:
-            a = self[:]
-        return a if dtype is None else a.astype(dtype)
-
-
-def _npy_header(f):
-    version = np.lib.format.read_magic(f)
-    if version == (1, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-    else:
-        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    return shape, fortran, dtype
-
-
-def _open_npy(path):
-    with open(path, "rb") as f:
-        shape, fortran, dtype = _npy_header(f)
-        offset = f.tell()
-    if fortran or dtype.hasobject:
-        return np.load(path, allow_pickle=False)
-    return OnDiskArray(path, offset, dtype, shape)
-
-
-def _npz_member(path, key):
-    """The member ``key`` of an ``.npz``: on disk if stored uncompressed, else loaded."""
-    with zipfile.ZipFile(path) as zf:
-        names = [n[:-4] for n in zf.namelist() if n.endswith(".npy")]
-        if key not in names:
-            return None, names
-        info = zf.getinfo(key + ".npy")
-    if info.compress_type == zipfile.ZIP_STORED:
-        with open(path, "rb") as f:
-            f.seek(info.header_offset)
-            local = f.read(30)
-            name_len, extra_len = struct.unpack("<HH", local[26:30])
-            f.seek(info.header_offset + 30 + name_len + extra_len)
-            shape, fortran, dtype = _npy_header(f)
-            offset = f.tell()
-        if not fortran and not dtype.hasobject:
-            return OnDiskArray(path, offset, dtype, shape), names
-    with np.load(path, allow_pickle=False) as z:
-        return z[key], names
 
 
 # --------------------------------------------------------------------------- recordings
@@ -236,9 +147,9 @@ def read_points(path, units: str = "m") -> Recording:
     rate = None
     if ext == ".npz":
         try:
-            points, names = _npz_member(path, "points")
-            frames, _ = _npz_member(path, "frame")
-            rate_arr, _ = _npz_member(path, "rate")
+            points, names = npz_member(path, "points")
+            frames, _ = npz_member(path, "frame")
+            rate_arr, _ = npz_member(path, "rate")
         except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
             raise ValueError(f"'{path}' is not a readable .npz file ({e})") from None
         if points is None:
@@ -247,14 +158,14 @@ def read_points(path, units: str = "m") -> Recording:
             rate = float(np.asarray(rate_arr))
     elif ext == ".npy":
         try:
-            points = _open_npy(path)
+            points = open_npy(path)
         except (OSError, ValueError, EOFError) as e:
             raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
         frames = None
     elif ext == ".csv":
         points, frames = _read_points_csv(path)
     else:
-        points, frames, to_m, rate = _read_points_c3d(path)
+        points, frames, to_m, rate = _c3d.read_points(path)
     _check_points(points, path)
     t = points.shape[0]
     if frames is None:
@@ -308,32 +219,6 @@ def _read_points_csv(path):
     return points, np.arange(first, last + 1, dtype=np.int64)
 
 
-def _read_points_c3d(path):
-    ezc3d = _ezc3d()
-    try:
-        c = ezc3d.c3d(str(path))
-    except Exception as e:  # ezc3d raises bare RuntimeErrors on malformed files
-        raise ValueError(f"'{path}' is not a readable C3D file ({e})") from None
-    pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, M, T)
-    unit = _c3d_unit(c, path)
-    xyz = np.transpose(pts[:3], (2, 1, 0)).copy()  # (T, M, 3)
-    res = np.asarray(c["data"]["meta_points"]["residuals"])[0].T  # (T, M)
-    # C3D marks a missing point by a negative residual; many writers also zero it.
-    missing = (res < 0) | np.all(xyz == 0.0, axis=-1)
-    xyz[missing] = np.nan
-    first = int(c["header"]["points"]["first_frame"])
-    rate = float(c["header"]["points"]["frame_rate"]) or None
-    return xyz, np.arange(first, first + xyz.shape[0], dtype=np.int64), unit, rate
-
-
-def _c3d_unit(c, path) -> float:
-    val = c["parameters"]["POINT"].get("UNITS", {}).get("value", [])
-    name = (val[0] if len(val) else "mm").strip().lower()
-    if name not in _C3D_UNITS:
-        raise ValueError(f"'{path}': unknown C3D POINT:UNITS {name!r}")
-    return _C3D_UNITS[name]
-
-
 def write_points(path, points, frames=None, units: str = "m", rate: float | None = None):
     """Writes a recording of detections (e.g. a simulated one).
 
@@ -366,90 +251,10 @@ def write_points(path, points, frames=None, units: str = "m", rate: float | None
     else:
         valid = np.all(np.isfinite(points), axis=-1)
         labels = [f"point_{i:02d}" for i in range(points.shape[1])]
-        _write_c3d(path, points, valid, np.where(valid, 1.0, -1.0), labels, frames, rate)
-
-
-def _write_c3d(path, xyz_m, valid, residual, labels, frames, rate):
-    """C3D of (T, P, 3) metres -> mm points; residual (T, P): <0 missing, 0 filled in."""
-    ezc3d = _ezc3d()
-    t, p, _ = xyz_m.shape
-    c = ezc3d.c3d()
-    c["parameters"]["POINT"]["RATE"]["value"] = [float(rate or 100.0)]
-    c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
-    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
-    data = np.zeros((4, p, t))
-    data[:3] = np.transpose(np.where(valid[..., None], xyz_m * 1e3, 0.0), (2, 1, 0))
-    data[3] = 1.0
-    c["data"]["points"] = data
-    c["data"]["meta_points"] = {
-        "residuals": np.asarray(residual, dtype=np.float64).T[None],
-        "camera_masks": np.zeros((7, p, t), dtype=bool),
-    }
-    if len(frames):
-        c["header"]["points"]["first_frame"] = int(frames[0])
-    try:
-        c.write(str(path))
-    except Exception as e:
-        raise OSError(f"could not write C3D file '{path}' ({e})") from None
+        _c3d.write(path, points, np.where(valid, 1.0, -1.0), labels, frames, rate)
 
 
 # --------------------------------------------------------------------------- estimates
-
-
-class _NpzStreamWriter:
-    """Appends arrays chunk by chunk along their first axis, then zips them as ``.npz``.
-
-    Each key goes to its own ``.npy`` file next to the output (header first, then raw
-    chunks in order); ``close`` stores them uncompressed in the zip, streamed from disk,
-    so that neither writing nor zipping holds more than a chunk in memory, and the result
-    can be read back a slice at a time by :func:`read_points`-style readers.
-    """
-
-    def __init__(self, path, fields: dict[str, tuple[tuple[int, ...], Any]], extras=None):
-        self.path = Path(path)
-        self.fields = {k: (tuple(s), np.dtype(d)) for k, (s, d) in fields.items()}
-        self.extras = dict(extras or {})
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
-        self.files, self.written = {}, 0
-        for k, (shape, dtype) in self.fields.items():
-            f = open(self.tmp / f"{k}.npy", "wb")
-            np.lib.format.write_array_header_2_0(
-                f, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
-                    "shape": shape}
-            )
-            self.files[k] = f
-
-    def write(self, arrays: dict[str, np.ndarray]) -> None:
-        k0 = None
-        for k, (shape, dtype) in self.fields.items():
-            a = np.ascontiguousarray(arrays[k], dtype=dtype)
-            if a.shape[1:] != shape[1:] or (k0 is not None and a.shape[0] != k0):
-                raise ValueError(f"chunk of '{k}' has shape {a.shape}, expected (K,) + {shape[1:]}")
-            k0 = a.shape[0]
-            self.files[k].write(a.tobytes())
-        self.written += k0 or 0
-
-    def close(self) -> None:
-        for f in self.files.values():
-            f.close()
-        for k, (shape, _) in self.fields.items():
-            if self.written != shape[0]:
-                self.abort()
-                raise ValueError(f"wrote {self.written} frames of '{k}', expected {shape[0]}")
-        partial = self.tmp / "out.npz"
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for k in self.fields:
-                zf.write(self.tmp / f"{k}.npy", arcname=f"{k}.npy")
-            for k, v in self.extras.items():
-                with zf.open(f"{k}.npy", "w", force_zip64=True) as f:
-                    np.lib.format.write_array(f, np.asarray(v), allow_pickle=False)
-        os.replace(partial, self.path)
-        shutil.rmtree(self.tmp, ignore_errors=True)
-
-    def abort(self) -> None:
-        for f in self.files.values():
-            f.close()
-        shutil.rmtree(self.tmp, ignore_errors=True)
 
 
 class EstimateWriter:
@@ -469,14 +274,14 @@ class EstimateWriter:
             fields = {"order": ((t, n), np.int32), "labels": ((t, int(n_rows)), np.int32),
                       "markers": ((t, n, 3), f), "curve": ((t, int(samples), 3), f),
                       "score": ((t,), f), "ok": ((t,), np.bool_), "status": ((t,), np.int32)}
-            self._npz = _NpzStreamWriter(
+            self._npz = NpzStreamWriter(
                 path, fields, extras={"frame": self.frames, "units": np.array(units)}
             )
         elif self.ext == ".csv":
             self._csv = open(path, "w", newline="")
             self._csv.write("frame,slot,x,y,z,observed\n")
         else:
-            _ezc3d()  # fail before any work is done
+            _c3d.require()  # fail before any work is done
             self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
             self._res = np.full((self.t, self.n), -1.0, dtype=np.float32)
 
@@ -518,8 +323,8 @@ class EstimateWriter:
             self._csv.close()
         else:
             labels = [f"slot_{i:02d}" for i in range(self.n)]
-            _write_c3d(self.path, self._xyz.astype(np.float64), self._res >= 0, self._res,
-                       labels, self.frames, self.rate)
+            _c3d.write(self.path, self._xyz.astype(np.float64), self._res, labels, self.frames,
+                       self.rate)
 
     def abort(self) -> None:
         if self.ext == ".npz":
@@ -593,19 +398,7 @@ def read_estimate(path, units="m") -> dict[str, np.ndarray]:
         observed[fi, slot] = d[:, 5] > 0
         return {"frame": uf, "markers": markers, "observed": observed,
                 "ok": np.all(np.isfinite(markers), axis=(1, 2))}
-    ezc3d = _ezc3d()
-    c = ezc3d.c3d(str(path))
-    labels = list(c["parameters"]["POINT"]["LABELS"]["value"])
-    slots = [i for i, lab in enumerate(labels) if lab.startswith("slot_")]
-    slots.sort(key=lambda i: int(labels[i][5:]))
-    pts = np.asarray(c["data"]["points"], np.float64)[:3, slots]  # (3, N, T)
-    res = np.asarray(c["data"]["meta_points"]["residuals"])[0, slots].T
-    markers = np.transpose(pts, (2, 1, 0)) * _c3d_unit(c, path)
-    markers[res < 0] = np.nan
-    first = int(c["header"]["points"]["first_frame"])
-    return {"frame": np.arange(first, first + markers.shape[0]), "markers": markers,
-            "observed": res > 0, "ok": np.all(res >= 0, axis=1),
-            "slot_names": np.array([labels[i] for i in slots])}
+    return _c3d.read_labelled(path)
 
 
 # --------------------------------------------------------------------------- parameters
@@ -676,7 +469,7 @@ def read_anchor_track(path, n_frames: int):
     if not Path(path).is_file():
         raise FileNotFoundError(f"anchor track '{path}' does not exist")
     try:
-        track = _open_npy(path)
+        track = open_npy(path)
     except (OSError, ValueError, EOFError) as e:
         raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
     if tuple(track.shape) != (int(n_frames), 3):

@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dlojax.io import _npz_member, _NpzStreamWriter  # noqa: E402
+from dlojax._ondisk import NpzStreamWriter, npz_member  # noqa: E402
 
 
 def base_frames(n_markers: int, n_base: int, seed: int):
@@ -55,8 +55,8 @@ def base_frames(n_markers: int, n_base: int, seed: int):
 def write_recording(path: Path, n_frames: int, base: np.ndarray, chunk: int = 65536):
     """Writes ``n_frames`` frames cycling through ``base``, a chunk at a time."""
     m = base.shape[1]
-    w = _NpzStreamWriter(path, {"points": ((n_frames, m, 3), np.float32),
-                                "frame": ((n_frames,), np.int64)})
+    w = NpzStreamWriter(path, {"points": ((n_frames, m, 3), np.float32),
+                               "frame": ((n_frames,), np.int64)})
     for a in range(0, n_frames, chunk):
         b = min(a + chunk, n_frames)
         idx = np.arange(a, b) % base.shape[0]
@@ -105,8 +105,8 @@ def main(argv=None):
             seconds, rss, summary = run_label(rec, tmp / f"est_{t}.npz", args.markers, spacing,
                                               args.chunk, extra)
             out = tmp / f"est_{t}.npz"
-            ok, _ = _npz_member(out, "ok")
-            curve, _ = _npz_member(out, "curve")
+            ok, _ = npz_member(out, "ok")
+            curve, _ = npz_member(out, "curve")
             assert ok.shape == (t,) and curve.shape[0] == t, "output lost frames"
             rows.append({"run": label, "frames": t, "input MiB": in_mb,
                          "output MiB": out.stat().st_size / 2**20, "seconds": seconds,
