@@ -344,7 +344,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--frames", type=int, default=200, help="T (200)")
     sim.add_argument("--markers", type=int, default=16, help="N (16)")
     sim.add_argument("--length", type=float, default=1.0, help="cable length in --units (1 m)")
-    sim.add_argument("--motion", choices=("moving", "static"), default="moving")
+    sim.add_argument("--motion", choices=("moving", "dynamic", "static"), default="moving",
+                     help="moving: a bending arc carried by a smooth motion; dynamic: the "
+                     "physical simulator (base sways, end flicked); static: one shape")
     sim.add_argument("--noise-mm", type=float, default=0.25, help="tracker noise, mm (0.25)")
     sim.add_argument("--hidden", type=float, default=0.1, help="fraction hidden (0.1)")
     sim.add_argument("--outliers", type=int, default=1, help="spurious detections (1)")

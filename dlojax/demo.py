@@ -1,6 +1,7 @@
 """``dlojax demo``: the whole job on built-in synthetic data.
 
-A moving cable with 16 markers is seen by a noisy tracker (0.25 mm) that hides about a
+A moving cable with 16 markers (the physical simulator: its base sways like a robot
+flange, its free end is flicked) is seen by a noisy tracker (0.25 mm) that hides about a
 tenth of the markers and reports a spurious reflection; dlojax labels the markers and
 reconstructs the shape in every frame. The paper's measures are printed beside naive
 nearest-neighbour sorting (Ge et al.), and a PNG shows one frame and the match score
@@ -85,7 +86,7 @@ def run(out: str | None = "dlojax_demo.png", frames: int = 200, seed: int = 0) -
     from dlojax.spec import DLOSpec, Estimate, status_summary
     from dlojax.synthetic import make_recording
 
-    rec = make_recording(seed=seed, n_frames=frames, n_markers=N_MARKERS, motion="moving",
+    rec = make_recording(seed=seed, n_frames=frames, n_markers=N_MARKERS, motion="dynamic",
                          hide_fraction=0.1, n_outliers=1)
     spec = DLOSpec(N_MARKERS, rec.spacing)
     t, m = rec.points.shape[:2]

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["SyntheticRecording", "make_recording", "moving_centerlines"]
+__all__ = ["SyntheticRecording", "make_recording", "moving_centerlines", "dynamic_centerlines"]
 
 
 class SyntheticRecording(NamedTuple):
@@ -97,6 +97,28 @@ def moving_centerlines(n_frames: int, length: float = 1.0, n_points: int = 257, 
     return np.einsum("tij,tpj->tpi", rot, curve) + base[:, None]
 
 
+def dynamic_centerlines(n_frames: int, length: float = 1.0, seed: int = 0, dt: float = 0.01):
+    """The cable simulated by :mod:`dlojax.sim`: hanging from a base that sways and moves
+    like a robot's flange, its free end flicked now and then.
+
+    Returns:
+        (T, P, 3) node positions, metres, node 0 at the base (P = segments + 1).
+    """
+    import jax
+
+    from dlojax import sim
+
+    model = sim.CableModel(length=length)
+    kb, ki = jax.random.split(jax.random.PRNGKey(seed + 1))
+    duration = n_frames * dt
+    base = sim.random_base(kb, 1, moves=2, duration=duration, amplitude=0.1,
+                           rot_amplitude=0.5, frequency=(0.3, 1.2))
+    imp = sim.random_impulses(ki, 1, n_impulses=3, duration=duration, max_impulse=0.03)
+    res = sim.simulate(model, sim.straight(model, base), n_frames=n_frames, dt=dt,
+                       substeps=10, base=base, impulses=imp)
+    return np.asarray(res.positions, dtype=np.float64).reshape(n_frames, -1, 3)
+
+
 def make_recording(
     seed: int = 0,
     n_frames: int = 200,
@@ -115,8 +137,10 @@ def make_recording(
         n_frames: T.
         n_markers: N, evenly spaced in arc length, slot 0 at the base.
         length: cable length, metres.
-        motion: ``"moving"`` (see :func:`moving_centerlines`) or ``"static"`` (one random
-            smooth shape, seen T times with fresh noise).
+        motion: ``"moving"`` (see :func:`moving_centerlines`), ``"dynamic"`` (the
+            physical simulator, see :func:`dynamic_centerlines`; ``n_points`` is then the
+            simulator's node count) or ``"static"`` (one random smooth shape, seen T times
+            with fresh noise).
         noise_std: tracker noise per coordinate, metres (Polaris-class: 0.25 mm).
         hide_fraction: expected fraction of hidden markers (in bursts).
         n_outliers: spurious detections per frame at most.
@@ -127,12 +151,14 @@ def make_recording(
     from dlojax import sensor, shapes
     from dlojax.spec import DLOSpec
 
-    if motion not in ("moving", "static"):
-        raise ValueError(f"motion must be 'moving' or 'static', got {motion!r}")
+    if motion not in ("moving", "dynamic", "static"):
+        raise ValueError(f"motion must be 'moving', 'dynamic' or 'static', got {motion!r}")
     spec = DLOSpec(n_markers=int(n_markers), spacing=length / (n_markers - 1))
     key_shape, key_obs = jax.random.split(jax.random.PRNGKey(seed))
     if motion == "moving":
         curve = moving_centerlines(n_frames, length, n_points, seed)
+    elif motion == "dynamic":
+        curve = dynamic_centerlines(n_frames, length, seed)
     else:
         one = np.asarray(shapes.smooth(key_shape, 1, length=length, n_points=n_points))
         curve = np.repeat(one, n_frames, axis=0)
