@@ -54,6 +54,8 @@ def _plot(path, rec, est, naive_markers, frame):
         ax.plot(*nv[np.isfinite(nv[:, 0])].T, color="C3", lw=0.8, ls="--", label="naive order")
     span = np.ptp(rec.curve[frame], axis=0)
     ax.set_box_aspect(np.maximum(span, 0.25 * span.max()))  # near-equal scale on the axes
+    ax.locator_params(nbins=3)
+    ax.tick_params(labelsize=7)
     ax.set_title(f"frame {frame}: {int(rec.visible[frame].sum())} of {N_MARKERS} markers seen")
     ax.legend(loc="upper left", fontsize=7)
     ax2 = fig.add_subplot(1, 2, 2)
