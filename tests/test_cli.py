@@ -29,10 +29,12 @@ def _available(*modules):
 def _has_estimator():
     import dlojax
 
-    return callable(getattr(dlojax, "estimate", None)) or _available("dlojax.estimate")
+    has = callable(getattr(dlojax, "estimate", None)) or _available("dlojax.estimate")
+    return has and _available("dlojax.labeling")  # the estimator labels, then reconstructs
 
 
-needs_estimator = pytest.mark.skipif(not _has_estimator(), reason="needs dlojax.estimate")
+needs_estimator = pytest.mark.skipif(not _has_estimator(),
+                                     reason="needs dlojax.estimate and dlojax.labeling")
 needs_simulator = pytest.mark.skipif(
     not (_has_estimator() and _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics")),
     reason="needs dlojax.estimate, shapes, sensor and metrics",
