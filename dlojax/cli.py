@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dlojax import io
+from dlojax import fit_cli, io
 
 __all__ = ["main", "build_parser", "CLIError"]
 
@@ -59,21 +59,22 @@ def _estimator():
     return fn
 
 
-def _params_template(spec):
-    """Default parameters of the estimator for ``spec``: the structure a parameter file
-    (e.g. written by a fit) fills. None where the estimator exposes no defaults."""
-    import importlib
-    import inspect
+def _load_params(path, spec):
+    """Field parameters from a file written by ``dlojax fit``; warns where the file was
+    fitted for another cable than the one being labelled."""
+    from dlojax import learn
 
-    for name in ("dlojax.estimate", "dlojax.params"):
-        try:
-            module = importlib.import_module(name)
-        except ImportError:
-            continue
-        fn = getattr(module, "default_params", None)
-        if callable(fn):
-            return fn(spec) if inspect.signature(fn).parameters else fn()
-    return None
+    if not Path(path).is_file():
+        raise CLIError(f"parameter file '{path}' does not exist")
+    params, fitted_for, _ = learn.load_fit(path)
+    if fitted_for is not None and (
+        fitted_for.n_markers != spec.n_markers
+        or not np.allclose(np.asarray(fitted_for.gaps), np.asarray(spec.gaps), rtol=1e-3)
+    ):
+        print(f"warning: '{path}' was fitted for {fitted_for.n_markers} markers at spacing "
+              f"{float(fitted_for.mean_spacing):g} m; labelling {spec.n_markers} markers at "
+              f"{float(spec.mean_spacing):g} m", file=sys.stderr)
+    return params
 
 
 def _median_neighbour_distance(rec: io.Recording, max_frames: int = 200) -> float:
@@ -172,7 +173,7 @@ def cmd_label(args) -> int:
 
     params = None
     if args.params is not None:
-        params = io.load_params(args.params, like=_params_template(spec))
+        params = _load_params(args.params, spec)
 
     _check_scale(rec, float(gaps.mean()), args.units)
     estimate = _estimator()
@@ -225,13 +226,17 @@ def cmd_simulate(args) -> int:
     )
     io.write_points(args.out, rec.points, units=args.units, rate=args.rate)
     rec.save_truth(truth_path, units=args.units)
+    # The robot flange that holds the cable is known in every frame: hand it on, since
+    # it is what tells slot 0 from slot N-1.
+    anchor_path = str(Path(args.out).with_suffix("")) + "_anchor.npy"
+    np.save(anchor_path, np.asarray(rec.anchor) / to_m)
     spacing = args.length / (args.markers - 1)
     print(
-        f"wrote {args.out} ({args.frames} frames, up to {rec.points.shape[1]} detections each) "
-        f"and its ground truth {truth_path}\n"
+        f"wrote {args.out} ({args.frames} frames, up to {rec.points.shape[1]} detections each), "
+        f"its ground truth {truth_path} and the anchor track {anchor_path}\n"
         f"label it with: {PROG} label {args.out} --markers {args.markers} "
         f"--spacing {spacing:.6g}" + (" --units mm" if args.units == "mm" else "")
-        + " --out estimate.npz"
+        + f" --anchor-track {anchor_path} --out estimate.npz"
     )
     return 0
 
@@ -281,6 +286,12 @@ _EVAL_EXAMPLE = f"""\
 example:
   {PROG} simulate --out rec.npz && {PROG} label rec.npz --markers 16 --spacing 0.0667 \\
       --out est.npz && {PROG} evaluate est.npz rec_truth.npz"""
+
+_FIT_EXAMPLE = """example:
+  dlojax simulate --frames 2000 --markers 16 --out rec.npz   # also writes rec_truth.npz
+  dlojax fit rec.npz --truth rec_truth.npz --markers 16 --spacing 0.0667 --out params.npz
+  dlojax label rec.npz --markers 16 --spacing 0.0667 --params params.npz --out est.npz
+"""
 
 _DEMO_EXAMPLE = f"""\
 example:
@@ -365,6 +376,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--units", choices=sorted(io.UNITS), default="m",
                     help="unit of a CSV estimate (m)")
     ev.set_defaults(func=cmd_evaluate)
+
+    fit = sub.add_parser(
+        "fit", help="learn the labeling field's parameters from a recording",
+        description="Fits the field's noise covariance and penalties by gradient descent: "
+        "supervised where the recording carries its true order or labels, else hard EM.",
+        epilog=_FIT_EXAMPLE, **kw,
+    )
+    fit_cli.add_fit_arguments(fit)
+    fit.set_defaults(func=fit_cli.fit_main)
 
     de = sub.add_parser(
         "demo", help="the whole job on built-in synthetic data, beside the naive baseline",

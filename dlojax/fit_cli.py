@@ -1,6 +1,6 @@
 """``dlojax fit``: learn the field's parameters from a recording.
 
-    dlojax fit IN.npz --markers N --spacing D [--supervised | --unsupervised]
+    dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--steps 300] [--batch 256] [--lr 0.05] [--rounds 6]
                [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
 
@@ -28,6 +28,9 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the arguments of ``dlojax fit`` to ``p`` (a parser or a subparser)."""
     p.add_argument("input", help="recording .npz with 'points' (T, M, 3) metres, "
                    "optionally 'order' (T, N) or 'labels' (T, M) ground truth")
+    p.add_argument("--truth", default=None,
+                   help="ground truth .npz with 'order' or 'labels' (e.g. from dlojax "
+                   "simulate), if not in the input itself")
     p.add_argument("--markers", type=int, required=True, help="N, markers on the cable")
     p.add_argument("--spacing", type=float, required=True,
                    help="arc length between neighbouring markers, metres")
@@ -91,6 +94,17 @@ def fit_main(args) -> int:
                 order = np.asarray(z["order"]).astype(np.int32)
             elif "labels" in z.files:
                 order = order_from_labels(z["labels"], spec.n_markers)
+        if args.truth:
+            with np.load(args.truth, allow_pickle=False) as z:
+                if "order" in z.files:
+                    order = np.asarray(z["order"]).astype(np.int32)
+                elif "labels" in z.files:
+                    order = order_from_labels(z["labels"], spec.n_markers)
+                else:
+                    raise ValueError(f"{args.truth}: no 'order' or 'labels' array")
+            if order.shape[0] != points.shape[0]:
+                raise ValueError(f"{args.truth} has {order.shape[0]} frames, "
+                                 f"{args.input} has {points.shape[0]}")
         if points.ndim == 2:
             points = points[None]
         if points.ndim != 3 or points.shape[-1] != 3:

@@ -44,8 +44,6 @@ __all__ = [
     "open_estimate_writer",
     "write_estimate",
     "read_estimate",
-    "save_params",
-    "load_params",
     "read_anchor_track",
     "POINT_FORMATS",
     "ESTIMATE_FORMATS",
@@ -399,65 +397,6 @@ def read_estimate(path, units="m") -> dict[str, np.ndarray]:
         return {"frame": uf, "markers": markers, "observed": observed,
                 "ok": np.all(np.isfinite(markers), axis=(1, 2))}
     return _c3d.read_labelled(path)
-
-
-# --------------------------------------------------------------------------- parameters
-
-
-def _key_name(path) -> str:
-    parts = []
-    for k in path:
-        for attr in ("name", "key", "idx"):
-            if hasattr(k, attr):
-                parts.append(str(getattr(k, attr)))
-                break
-        else:
-            parts.append(str(k))
-    return "/".join(parts) or "value"
-
-
-def save_params(path, params) -> None:
-    """Saves a parameter pytree's leaves to ``.npz``, each under its key path
-    (e.g. ``label/log_sigma``), so that :func:`load_params` can put them back."""
-    import jax
-
-    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
-    np.savez(path, **{_key_name(p): np.asarray(v) for p, v in leaves})
-
-
-def load_params(path, like=None):
-    """Loads parameters saved by :func:`save_params` (e.g. by a fit of the noise model).
-
-    Args:
-        path: the ``.npz`` file.
-        like: a parameter pytree of the wanted structure (e.g. the defaults); each of its
-            leaves is replaced by the array saved under the same key path, which must
-            exist and have the same shape. Without it, a flat dict name -> array.
-    """
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"parameter file '{path}' does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            saved = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError) as e:
-        raise ValueError(f"'{path}' is not a readable parameter file ({e})") from None
-    if like is None:
-        return saved
-    import jax
-
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
-    new = []
-    for p, v in leaves:
-        name = _key_name(p)
-        if name not in saved:
-            raise ValueError(f"'{path}' lacks parameter '{name}'")
-        if saved[name].shape != np.shape(v):
-            raise ValueError(
-                f"'{path}': parameter '{name}' has shape {saved[name].shape}, "
-                f"expected {np.shape(v)}"
-            )
-        new.append(saved[name].astype(np.asarray(v).dtype))
-    return jax.tree_util.tree_unflatten(treedef, new)
 
 
 def read_anchor_track(path, n_frames: int):

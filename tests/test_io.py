@@ -2,7 +2,6 @@
 
 import io as pyio
 import zipfile
-from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -255,34 +254,6 @@ def test_estimate_writer_checks(tmp_path, rng):
 
 
 # --------------------------------------------------------------------------- parameters
-
-
-class _Noise(NamedTuple):
-    log_sigma: np.ndarray
-    skip: float
-
-
-class _Params(NamedTuple):
-    noise: _Noise
-    weights: dict
-
-
-def test_params_round_trip_into_the_default_structure(tmp_path):
-    p = _Params(_Noise(np.array([0.1, -0.2]), 0.5), {"bend": np.float32(3.0)})
-    io.save_params(tmp_path / "p.npz", p)
-    flat = io.load_params(tmp_path / "p.npz")
-    assert set(flat) == {"noise/log_sigma", "noise/skip", "weights/bend"}
-    like = _Params(_Noise(np.zeros(2), 0.0), {"bend": np.float32(1.0)})
-    q = io.load_params(tmp_path / "p.npz", like=like)
-    assert isinstance(q, _Params)
-    np.testing.assert_array_equal(q.noise.log_sigma, [0.1, -0.2])
-    assert float(q.weights["bend"]) == 3.0
-    with pytest.raises(ValueError, match="shape"):
-        io.load_params(tmp_path / "p.npz", like=_Params(_Noise(np.zeros(3), 0.0), {"bend": 1.0}))
-    with pytest.raises(ValueError, match="lacks parameter"):
-        io.load_params(tmp_path / "p.npz", like={"other": 1.0})
-    with pytest.raises(FileNotFoundError):
-        io.load_params(tmp_path / "none.npz")
 
 
 # --------------------------------------------------------------------------- progress
