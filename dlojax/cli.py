@@ -45,18 +45,11 @@ def _warn(msg: str) -> None:
 
 
 def _estimator():
-    """The package's ``estimate`` function, imported only when a command needs it."""
-    import dlojax
+    """The package's ``estimate``, imported only when a command needs it (JAX is slow to
+    import, and ``--help`` or a bad argument should answer at once)."""
+    from dlojax.estimate import estimate
 
-    fn = getattr(dlojax, "estimate", None)
-    if not callable(fn):
-        try:
-            from dlojax.estimate import estimate as fn  # the module of the same name
-        except ImportError:
-            raise CLIError(
-                "this installation of dlojax has no estimator (dlojax.estimate)"
-            ) from None
-    return fn
+    return estimate
 
 
 def _load_params(path, spec):

@@ -10,7 +10,6 @@ over time (if matplotlib is installed: ``pip install "dlojax[plot]"``).
 
 from __future__ import annotations
 
-import inspect
 import time
 
 import numpy as np
@@ -24,8 +23,7 @@ def _naive(points, spec, anchor):
     """Naive sorting's labels and markers (its markers are the detections it picked)."""
     from dlojax.baselines import label_naive
 
-    kw = {"anchor": anchor} if "anchor" in inspect.signature(label_naive).parameters else {}
-    lab = label_naive(points, spec, **kw)
+    lab = label_naive(points, spec, anchor=anchor)
     order = np.asarray(lab.order)
     picked = np.take_along_axis(points, np.clip(order, 0, None)[..., None], axis=1)
     markers = np.where((order >= 0)[..., None], picked, np.nan)
@@ -107,13 +105,9 @@ def run(out: str | None = "dlojax_demo.png", frames: int = 200, seed: int = 0) -
           + ", ".join(f"{n} {k}" for k, n in status_summary(est.status).items()))
     truth = rec.truth()
     rows = []
-    naive_markers = None
-    try:
-        nl, naive_markers, nok = _naive(rec.points, spec, rec.anchor)
-        rows.append({"method": "naive sorting", **measures(truth, labels=nl,
-                                                           markers=naive_markers, ok=nok)})
-    except ImportError:
-        print("(the naive baseline dlojax.baselines.label_naive is not available)")
+    nl, naive_markers, nok = _naive(rec.points, spec, rec.anchor)
+    rows.append({"method": "naive sorting", **measures(truth, labels=nl,
+                                                       markers=naive_markers, ok=nok)})
     rows.append({"method": "dlojax (PCLG)", **measures(
         truth, labels=est.labels, markers=est.markers, curve=est.curve, ok=est.ok)})
     print()

@@ -4,7 +4,6 @@ Subprocesses pay the JAX import and compilation each time, so there are few of t
 the rest goes through ``main(argv)`` in this process.
 """
 
-import importlib.util
 import os
 import subprocess
 import sys
@@ -20,25 +19,6 @@ from dlojax.spec import FrameStatus
 ROOT = Path(__file__).resolve().parents[1]
 N, T, M = 8, 12, 11  # M as the sensor model pads N = 8 with one ghost
 SPACING = 0.1
-
-
-def _available(*modules):
-    return all(importlib.util.find_spec(m) is not None for m in modules)
-
-
-def _has_estimator():
-    import dlojax
-
-    has = callable(getattr(dlojax, "estimate", None)) or _available("dlojax.estimate")
-    return has and _available("dlojax.labeling")  # the estimator labels, then reconstructs
-
-
-needs_estimator = pytest.mark.skipif(not _has_estimator(),
-                                     reason="needs dlojax.estimate and dlojax.labeling")
-needs_simulator = pytest.mark.skipif(
-    not (_has_estimator() and _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics")),
-    reason="needs dlojax.estimate, shapes, sensor and metrics",
-)
 
 
 def _start(*args, env=None):
@@ -197,7 +177,6 @@ def chunked(runs):
     return io.read_estimate(d / "a.npz")
 
 
-@needs_estimator
 def test_label_npz_output_follows_the_contract(runs):
     d, pts, out = runs
     e = io.read_estimate(d / "whole.npz")
@@ -215,7 +194,6 @@ def test_label_npz_output_follows_the_contract(runs):
     assert f"{T} frames" in stdout
 
 
-@needs_estimator
 def test_chunked_and_unchunked_runs_agree(runs, chunked):
     w = io.read_estimate(runs[0] / "whole.npz")
     for k in ("order", "labels", "ok", "status"):
@@ -224,7 +202,6 @@ def test_chunked_and_unchunked_runs_agree(runs, chunked):
         np.testing.assert_allclose(chunked[k], w[k], rtol=1e-5, atol=1e-7)
 
 
-@needs_estimator
 def test_each_output_format_holds_the_same_estimate(runs, chunked):
     d = runs[0]
     base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
@@ -240,7 +217,6 @@ def test_each_output_format_holds_the_same_estimate(runs, chunked):
         np.testing.assert_array_equal(r["ok"], a["ok"])
 
 
-@needs_estimator
 def test_each_input_format_gives_the_same_estimate(runs):
     d, _, _ = runs
     a = io.read_estimate(d / "whole.npz")
@@ -259,7 +235,6 @@ def test_each_input_format_gives_the_same_estimate(runs):
     assert list(c["slot_names"]) == [f"slot_{i:02d}" for i in range(N)]
 
 
-@needs_estimator
 def test_unit_mistake_is_warned_about(runs, chunked, capsys):
     d, _, _ = runs
     # The same spec in metres, chunk shape and anchor kind as the runs before: no compiling.
@@ -276,12 +251,6 @@ def test_unit_mistake_is_warned_about(runs, chunked, capsys):
 # --------------------------------------------------------------------------- simulate, evaluate
 
 
-needs_synthetic = pytest.mark.skipif(
-    not _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics"),
-    reason="needs shapes, sensor and metrics",
-)
-
-
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     d = tmp_path_factory.mktemp("sim")
@@ -291,7 +260,6 @@ def simulated(tmp_path_factory):
     return d
 
 
-@needs_synthetic
 def test_simulate_writes_a_recording_and_its_truth(simulated):
     pts = io.read_points(simulated / "sim.npz", units="mm")
     truth = io.read_estimate(simulated / "sim_truth.npz")  # converted from mm to metres
@@ -307,7 +275,6 @@ def test_simulate_writes_a_recording_and_its_truth(simulated):
     assert err.max() < 5e-3 and 1e-4 < np.median(err) < 1e-3
 
 
-@needs_simulator
 def test_simulate_label_evaluate_end_to_end(simulated, chunked, capsys):
     d = simulated
     assert main(["label", str(d / "sim.npz"), "--markers", str(N), "--spacing", "100",
@@ -320,7 +287,6 @@ def test_simulate_label_evaluate_end_to_end(simulated, chunked, capsys):
         assert col in table
 
 
-@needs_synthetic
 def test_evaluate_scores_the_truth_itself_perfectly(simulated, capsys):
     from dlojax.spec import Estimate
 
@@ -335,16 +301,10 @@ def test_evaluate_scores_the_truth_itself_perfectly(simulated, capsys):
                                     " 0.00 ± 0.00 ", " 0.00 ± 0.00 "]
 
 
-@pytest.mark.skipif(
-    not (_has_estimator() and _available("dlojax.shapes", "dlojax.sensor", "dlojax.metrics",
-                                         "dlojax.baselines")),
-    reason="needs the estimator, simulator pieces, metrics and the naive baseline",
-)
 def test_demo_prints_both_methods_and_writes_a_png(tmp_path, capsys):
     from dlojax import demo
 
     assert demo.run(out=str(tmp_path / "demo.png"), frames=20) == 0
     out = capsys.readouterr().out
     assert "naive sorting" in out and "dlojax (PCLG)" in out
-    if _available("matplotlib"):
-        assert (tmp_path / "demo.png").stat().st_size > 0
+    assert (tmp_path / "demo.png").stat().st_size > 0  # matplotlib is in the test extra

@@ -1,15 +1,12 @@
+import jax
 import numpy as np
 import pytest
 
-import jax
-
-pytest.importorskip("dlojax.labeling")
-
-from dlojax import shapes  # noqa: E402
-from dlojax.estimate import estimate  # noqa: E402
-from dlojax.metrics import cross_section_error  # noqa: E402
-from dlojax.sensor import TrackerModel, observe  # noqa: E402
-from dlojax.spec import DLOSpec, Estimate, FrameStatus  # noqa: E402
+from dlojax import shapes
+from dlojax.estimate import estimate
+from dlojax.metrics import cross_section_error
+from dlojax.sensor import TrackerModel, observe
+from dlojax.spec import DLOSpec, Estimate, FrameStatus
 
 N = 8
 SPEC = DLOSpec(n_markers=N, spacing=1.0 / (N - 1))
