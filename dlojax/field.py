@@ -111,16 +111,14 @@ def default_params(
     Returns:
         A :class:`FieldParams` of float32 leaves.
     """
-    if spec is not None:
-        rel = float(noise_std) / float(spec.mean_spacing)
-    else:
-        rel = 0.0
-    s_r = math.sqrt(2.0 * rel**2 + model_r**2)
-    s_t = math.sqrt(9.0 * rel**2 + model_theta**2)
+    # jnp rather than math: the spacing may be traced (under jit, or differentiated).
+    rel = 0.0 if spec is None else jnp.asarray(noise_std, jnp.float32) / spec.mean_spacing
+    s_r = jnp.sqrt(2.0 * rel**2 + model_r**2)
+    s_t = jnp.sqrt(9.0 * rel**2 + model_theta**2)
     f = jnp.float32
     return FieldParams(
-        sigma_chol=jnp.array([math.log(s_r), 0.0, math.log(s_t)], f),
-        log_slack=jnp.array(math.log(4.0 * s_r), f),
+        sigma_chol=jnp.stack([jnp.log(s_r), jnp.zeros_like(s_r), jnp.log(s_t)]).astype(f),
+        log_slack=jnp.log(4.0 * s_r).astype(f),
         log_occlusion=jnp.array(math.log(occlusion), f),
         log_outlier=jnp.array(math.log(outlier), f),
         log_bend=jnp.array(math.log(bend), f),

@@ -141,3 +141,14 @@ def test_step_logits_teacher_forcing_and_degenerate_geometry(params):
     # coincident previous points: still finite
     g = jax.grad(loss, argnums=(0, 1))(params, jnp.zeros((3, 3)))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+
+
+def test_defaults_trace_with_the_spacing():
+    # The chunked command line compiles the whole estimator with the spec inside: the
+    # defaults must follow a traced spacing and equal the eager ones.
+    eager = F.default_params(DLOSpec(8, 0.1))
+    traced = jax.jit(lambda s: F.default_params(DLOSpec(8, s)))(0.1)
+    for a, b in zip(eager, traced):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    g = jax.grad(lambda s: F.covariance(F.default_params(DLOSpec(8, s)))[0, 0])(0.1)
+    assert np.isfinite(g) and g < 0  # more spacing, less relative noise
