@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from dlojax.geometry import safe_norm
 from dlojax.labeling import _check_inputs, _sanitize
-from dlojax.spec import DLOSpec, FrameStatus, Labeling
+from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 
 __all__ = ["label_none", "label_naive"]
 
@@ -25,11 +25,10 @@ def _status(bad, n_valid):
                      jnp.where(n_valid < 2, FrameStatus.TOO_FEW, FrameStatus.OK)).astype(jnp.int32)
 
 
-def _finish(order, m, n, status):
+def _finish(order, m, status):
     ok = status == FrameStatus.OK
     order = jnp.where(ok, order, -1).astype(jnp.int32)
-    labels = jnp.full((m,), -1, jnp.int32).at[jnp.where(order >= 0, order, m)].set(
-        jnp.arange(n, dtype=jnp.int32), mode="drop")
+    labels = labels_from_order(order, m)
     score = jnp.where(ok, 0.0, -jnp.inf)
     return Labeling(order=order, labels=labels, score=score, ok=ok, status=status)
 
@@ -43,7 +42,7 @@ def _none_batch(points, n):
         slot = jnp.where(valid & (rank < n), rank, n)
         order = jnp.full((n,), -1, jnp.int32).at[slot].set(jnp.arange(m, dtype=jnp.int32),
                                                            mode="drop")
-        return _finish(order, m, n, _status(bad, jnp.sum(valid)))
+        return _finish(order, m, _status(bad, jnp.sum(valid)))
 
     return jax.vmap(one)(points)
 
@@ -87,7 +86,7 @@ def _naive_batch(points, anchor, spec, bound, has_anchor):
         visited = jnp.zeros((m,), bool).at[start].set(True)
         _, rows = jax.lax.scan(step, (start, visited, jnp.array(True)), None, length=n - 1)
         order = jnp.concatenate([start[None], rows]).astype(jnp.int32)
-        return _finish(order, m, n, _status(bad, n_valid))
+        return _finish(order, m, _status(bad, n_valid))
 
     return jax.vmap(one)(points, anchor)
 

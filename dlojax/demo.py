@@ -22,11 +22,10 @@ N_MARKERS = 16
 def _naive(points, spec, anchor):
     """Naive sorting's labels and markers (its markers are the detections it picked)."""
     from dlojax.baselines import label_naive
+    from dlojax.spec import slot_points
 
     lab = label_naive(points, spec, anchor=anchor)
-    order = np.asarray(lab.order)
-    picked = np.take_along_axis(points, np.clip(order, 0, None)[..., None], axis=1)
-    markers = np.where((order >= 0)[..., None], picked, np.nan)
+    markers = np.asarray(slot_points(points, lab.order))
     return np.asarray(lab.labels), markers, np.asarray(lab.ok)
 
 

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from dlojax import field as F
 from dlojax.geometry import safe_div, safe_norm
-from dlojax.spec import DLOSpec, FrameStatus, Labeling
+from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 
 __all__ = ["label", "label_frame", "TANGENTS"]
 
@@ -315,7 +315,6 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     order (N,), labels (M,), score (), ok (), status ().
     """
     m = points.shape[0]
-    n = spec.n_markers
     pts, valid, bad = _sanitize(points)
     arcl = spec.arclengths.astype(pts.dtype)
     n_valid = jnp.sum(valid)
@@ -346,8 +345,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
     tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
     order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
-    labels = jnp.full((m,), -1, jnp.int32).at[jnp.where(order >= 0, order, m)].set(
-        jnp.arange(n, dtype=jnp.int32), mode="drop")
+    labels = labels_from_order(order, m)
 
     status = jnp.where(
         jnp.any(bad), FrameStatus.NON_FINITE,

@@ -25,6 +25,8 @@ __all__ = [
     "Labeling",
     "Estimate",
     "status_summary",
+    "labels_from_order",
+    "slot_points",
 ]
 
 
@@ -117,6 +119,29 @@ def status_summary(status) -> dict[str, int]:
     status = np.asarray(status).reshape(-1)
     codes, counts = np.unique(status, return_counts=True)
     return {FrameStatus.NAMES.get(int(c), f"code {int(c)}"): int(n) for c, n in zip(codes, counts)}
+
+
+def labels_from_order(order, n_rows: int):
+    """Slot of each detection row from the row of each slot (the contract's two views).
+
+    Args:
+        order: int (..., N): row index of the detection at each slot, -1 where hidden.
+        n_rows: M, detection rows per frame.
+
+    Returns:
+        int32 (..., M): slot of each row, -1 for rows no slot points at.
+    """
+    order = jnp.asarray(order)
+    hit = order[..., None, :] == jnp.arange(n_rows)[:, None]  # (..., M, N)
+    return jnp.where(jnp.any(hit, -1), jnp.argmax(hit, -1), -1).astype(jnp.int32)
+
+
+def slot_points(points, order):
+    """Detections at each slot: ``points`` (..., M, 3), ``order`` int (..., N) ->
+    (..., N, 3), NaN where the order says -1."""
+    points, order = jnp.asarray(points), jnp.asarray(order)
+    picked = jnp.take_along_axis(points, jnp.clip(order, 0, None)[..., None], axis=-2)
+    return jnp.where((order >= 0)[..., None], picked, jnp.nan)
 
 
 class Labeling(NamedTuple):

@@ -9,11 +9,13 @@ Everything here runs on the dynamic simulator (:mod:`dlojax.sim`) and the tracke
 from __future__ import annotations
 
 import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dlojax import sim
+from dlojax.spec import labels_from_order, slot_points
 
 RESULTS = os.path.join("experiments", "results")
 MODEL = sim.CableModel()  # the paper's cable: 1 m, r = 5 mm, 128 segments
@@ -62,19 +64,12 @@ def flat(a):
 
 def gather(points, order):
     """Detections at each slot, (B, N, 3), NaN where the order says -1."""
-    points, order = np.asarray(points), np.asarray(order)
-    picked = np.take_along_axis(points, np.clip(order, 0, None)[..., None], axis=1)
-    return np.where((order >= 0)[..., None], picked, np.nan)
+    return np.asarray(slot_points(points, order))
 
 
 def labels_of(order, n_rows):
     """Row labels (B, M) from an order (B, N): slot of each row, -1 elsewhere."""
-    order = np.asarray(order)
-    b, n = order.shape
-    labels = np.full((b, n_rows), -1, np.int32)
-    rows, slots = np.nonzero(order >= 0)
-    labels[rows, order[rows, slots]] = slots
-    return labels
+    return np.asarray(labels_from_order(order, n_rows))
 
 
 def no_labeling(points, spec):

@@ -46,3 +46,27 @@ def test_status_summary_counts_by_reason():
     s = status_summary(jnp.array([0, 0, 2, 1, 2]))
     assert s == {"ok": 2, "non-finite coordinates": 1, "too few detections": 2}
     assert FrameStatus.NAMES[FrameStatus.NO_CHAIN]
+
+
+def test_labels_from_order_and_slot_points_against_loops():
+    from dlojax.spec import labels_from_order, slot_points
+
+    rng = np.random.default_rng(0)
+    b, n, m = 5, 4, 7
+    order = np.full((b, n), -1)
+    for i in range(b):
+        rows = rng.permutation(m)[:n]
+        order[i] = np.where(rng.random(n) < 0.3, -1, rows)
+    points = rng.normal(size=(b, m, 3))
+    want_labels = np.full((b, m), -1)
+    want_points = np.full((b, n, 3), np.nan)
+    for i in range(b):
+        for k in range(n):
+            if order[i, k] >= 0:
+                want_labels[i, order[i, k]] = k
+                want_points[i, k] = points[i, order[i, k]]
+    got = labels_from_order(order, m)
+    assert got.dtype == jnp.int32
+    np.testing.assert_array_equal(got, want_labels)
+    np.testing.assert_allclose(slot_points(points, order), want_points, rtol=1e-6)
+    np.testing.assert_array_equal(labels_from_order(order[0], m), want_labels[0])
