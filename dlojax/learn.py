@@ -88,7 +88,10 @@ class FitResult(NamedTuple):
         params: the fitted :class:`dlojax.field.FieldParams` (slack set from Sigma).
         loss: (steps,) minibatch loss per optimisation step (nats per step of the chain).
         select: (steps,) its selection part; density: (steps,) its density part.
-        final_loss: loss of the fitted params on all frames (float).
+        final_loss: loss of the fitted params on all frames (float), without the prior.
+        stopped: why the fit stopped (``"converged"``, ``"no decrease"``,
+            ``"max iterations"``, ``"non-finite"``).
+        iterations: Newton iterations (or Adam steps) taken.
     """
 
     params: F.FieldParams
@@ -96,6 +99,8 @@ class FitResult(NamedTuple):
     select: np.ndarray
     density: np.ndarray
     final_loss: float
+    stopped: str = ""
+    iterations: int = 0
 
 
 class EMResult(NamedTuple):
@@ -105,8 +110,9 @@ class EMResult(NamedTuple):
         params: the fitted parameters.
         history: one dict per round: ``round``, ``loss`` (final loss of the round's fit on
             its labels), ``changed`` (fraction of frames whose order changed against the
-            previous round), ``ok`` (fraction of frames labelled), ``losses`` (the round's
-            per-step minibatch losses).
+            previous round), ``ok`` (fraction of frames labelled), ``used`` (fraction
+            refitted), ``losses`` (the objective per iteration of the round's fit),
+            ``stopped`` (why the round's fit stopped).
         stopped: why it stopped: ``"labels unchanged"``, ``"relative loss change"`` or
             ``"max rounds"``.
     """
@@ -385,12 +391,133 @@ def _full_loss(params, points, order, spec, weights, max_skip, same_skip=False):
     return weights[0] * s + weights[1] * d
 
 
+# ---------------------------------------------------------------------------------------
+# The prior and the full-batch Newton fit
+
+# Which leaves the fit moves: the slack is a hard gate (zero gradient) and is set from Sigma.
+_FREE = ("sigma_chol", "log_occlusion", "log_outlier", "log_bend")
+
+
+def _to_vec(p: F.FieldParams):
+    return jnp.concatenate([p.sigma_chol, p.log_occlusion[None], p.log_outlier[None],
+                            p.log_bend[None]])
+
+
+def _from_vec(v, log_slack) -> F.FieldParams:
+    return F.FieldParams(sigma_chol=v[:3], log_slack=log_slack, log_occlusion=v[3],
+                         log_outlier=v[4], log_bend=v[5])
+
+
+class Prior(NamedTuple):
+    """A Gaussian prior on the free coordinates of the parameters (see :func:`default_prior`).
+
+    Attributes:
+        center: (6,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend]``.
+        scale: (6,) standard deviation of each coordinate.
+    """
+
+    center: jax.Array
+    scale: jax.Array
+
+
+def default_prior(spec: DLOSpec | None = None, noise_std: float = F.NOISE_STD,
+                  log_std: float = 1.0) -> Prior:
+    """The weak prior of the fits, centred on the parameters derived from geometry and the
+    tracker noise (:func:`dlojax.field.default_params`).
+
+    Every positive quantity (the two standard deviations of Sigma's Cholesky factor, the
+    occlusion and outlier penalties, the bending weight) is log-normal around its derived
+    value with ``log_std`` (1: the derivations are order-of-magnitude arguments, right
+    within a factor of e at one standard deviation); the off-diagonal ``l21`` is normal
+    around 0 with the derived ``sqrt(Sigma_tt)`` as its standard deviation (a correlation
+    of about +-0.7 at one standard deviation). It enters the fit as a proper prior: its
+    negative log-density is added to the summed negative log-likelihood of all steps (so
+    to the per-step mean divided by the number of steps), which makes it negligible where
+    the frames determine a parameter and decisive where they do not.
+
+    Why a prior at all: the selection term is a conditional (discriminative) likelihood.
+    Where the true candidate wins clearly, it keeps decreasing as the field narrows and
+    as "stop" becomes dearer (the outlier penalty grows): on separable steps it has no
+    finite minimum in those directions, and Sigma's three entries are seen only through
+    ``n^T Sigma n`` over the small angles of real steps. Without a prior, fits from
+    different starts end at different points of these flat valleys.
+    """
+    c = _to_vec(F.default_params(spec, noise_std=noise_std))
+    s = jnp.full((6,), float(log_std), jnp.float32)
+    s = s.at[1].set(jnp.exp(c[2]))
+    return Prior(center=c.astype(jnp.float32), scale=s)
+
+
+def log_prior(params: F.FieldParams, prior: Prior):
+    """Negative log-density (nats, up to a constant) of ``params`` under ``prior``."""
+    z = (_to_vec(params) - prior.center) / prior.scale
+    return 0.5 * jnp.sum(z * z)
+
+
+@functools.partial(jax.jit, static_argnames=("max_skip", "same_skip"))
+def _objective(vec, log_slack, points, order, spec, weights, center, scale, n_steps,
+               max_skip, same_skip):
+    p = _from_vec(vec, log_slack)
+    s, d = _batch_terms(points, order, spec, p, max_skip, same_skip)
+    z = (vec - center) / scale
+    return weights[0] * s + weights[1] * d + 0.5 * jnp.sum(z * z) / n_steps, (s, d)
+
+
+@functools.partial(jax.jit, static_argnames=("max_skip", "same_skip"))
+def _newton_parts(vec, log_slack, points, order, spec, weights, center, scale, n_steps,
+                  max_skip, same_skip):
+    def f(v):
+        return _objective(v, log_slack, points, order, spec, weights, center, scale,
+                          n_steps, max_skip, same_skip)[0]
+
+    g_fn = jax.grad(f)
+    val, (s, d) = _objective(vec, log_slack, points, order, spec, weights, center, scale,
+                             n_steps, max_skip, same_skip)
+    return val, s, d, g_fn(vec), jax.jacfwd(g_fn)(vec)
+
+
+def _newton_step(g, h, max_step):
+    """Saddle-free Newton direction: ``-H^-1 g`` with H's eigenvalues taken in absolute
+    value and floored (a direction of negative or vanishing curvature is still a descent
+    direction), then cut to ``max_step`` in the log-parameters."""
+    w, v = np.linalg.eigh(h)
+    w = np.maximum(np.abs(w), max(1e-9, 1e-9 * float(np.max(np.abs(w)))))
+    step = -v @ ((v.T @ g) / w)
+    n = float(np.linalg.norm(step))
+    if n > max_step:
+        step *= max_step / n
+    return step
+
+
 def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = None, *,
-                   steps: int = 200, batch_size: int = 256, learning_rate: float = 0.05,
+                   method: str = "newton", steps: int | None = None, tol: float = 1e-6,
+                   prior: Prior | None = None, prior_weight: float = 1.0,
+                   batch_size: int = 256, learning_rate: float = 0.05,
                    seed: int = 0, max_skip: int = 8, select_weight: float = 1.0,
                    density_weight: float = 0.0, fixed_slack: bool = False,
-                   same_skip: bool = False) -> FitResult:
-    """Fit the field's parameters to frames of known order with Adam (jitted ``lax.scan``).
+                   same_skip: bool = True, refit_slack: bool = False) -> FitResult:
+    """Fit the field's parameters to frames of known order.
+
+    The objective is the chain NLL of :func:`chain_loss` (nats per step) plus the weak
+    prior of :func:`default_prior` (its negative log-density over the number of steps of
+    the frames, i.e. the posterior mode): a well-posed minimum, the same from any start.
+
+    Methods:
+        ``"newton"`` (default): full-batch damped Newton on the six free coordinates
+        (exact gradient and Hessian, eigenvalues in absolute value, backtracking line
+        search). The data of a fit (thousands of frames) fit in memory and the parameter
+        vector is tiny, so one Hessian costs a few gradients and the fit converges in
+        tens of iterations whatever the conditioning; it stops when the Newton decrement
+        (the predicted decrease, ``g^T H^-1 g / 2``) falls under ``tol`` nats per step,
+        when the line search finds no decrease (float32 resolution), or after ``steps``
+        iterations (default 50).
+        ``"adam"``: optax Adam on minibatches of ``batch_size`` frames for ``steps``
+        steps (default 300), for data that do not fit in memory; no convergence test.
+
+    The slack ``sigma_L`` is a hard gate: it is held during the fit at the value of the
+    prior's centre (4 standard deviations of ``r``, so which steps are in reach does not
+    depend on the start), and set afterwards from the fitted Sigma by the same rule
+    (unless ``fixed_slack``, which keeps the start's slack throughout).
 
     Args:
         points: (B, M, 3) metres, NaN rows empty.
@@ -398,9 +525,12 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
             :class:`dlojax.sensor.Observation` ``.order``).
         spec: :class:`DLOSpec`.
         params: start; default ``dlojax.field.default_params(spec)``.
-        steps: optimisation steps; each takes a minibatch of ``batch_size`` frames
-            (epochs of random permutations, drawn from ``seed``).
-        learning_rate: Adam's step on the log-parameters.
+        method: ``"newton"`` or ``"adam"``.
+        steps: most Newton iterations, or Adam steps.
+        tol: Newton's stopping threshold on the decrement, nats per step.
+        prior: :class:`Prior`; default ``default_prior(spec)`` (nominal tracker noise).
+        prior_weight: multiplies the prior's log-density (0: maximum likelihood).
+        batch_size, learning_rate, seed: Adam's minibatches and step size.
         max_skip: as :func:`dlojax.labeling.label` (use the same value when labelling).
         select_weight, density_weight: weights of the two parts of the loss (see the
             module docstring: 0 for the density fits the labeling, 1 the noise model).
@@ -408,50 +538,125 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
         fixed_slack: keep ``sigma_L`` as given instead of 4 std of ``r`` of the fitted Sigma.
 
     Returns:
-        :class:`FitResult`.
+        :class:`FitResult` (``loss``: the objective per Newton iteration, or the minibatch
+        loss per Adam step).
     """
     pts, o = _check_data(points, order, spec)
+    if method not in ("newton", "adam"):
+        raise ValueError(f"method must be 'newton' or 'adam', got {method!r}")
+    if steps is None:
+        steps = 50 if method == "newton" else 300
     if int(steps) < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if int(batch_size) < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if float(prior_weight) < 0:
+        raise ValueError(f"prior_weight must be >= 0, got {prior_weight}")
     if params is None:
         params = F.default_params(spec)
+    if prior is None:
+        prior = default_prior(spec)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, pts.dtype), params)
+    w = jnp.asarray([select_weight, density_weight], pts.dtype)
+    ms, ss = int(max_skip), bool(same_skip)
+    if method == "adam":
+        return _fit_adam(pts, o, spec, params, int(steps), int(batch_size), learning_rate,
+                         seed, ms, w, bool(fixed_slack), ss)
+    center = jnp.asarray(prior.center, pts.dtype)
+    scale = jnp.asarray(prior.scale, pts.dtype) / math.sqrt(max(float(prior_weight), 1e-30))
+    if float(prior_weight) == 0.0:
+        scale = jnp.full_like(scale, jnp.inf)
+    # The prior is one term against the sum over every step of the frames.
+    n_steps = jnp.asarray(max(int(jnp.sum(o >= 0)), 1), pts.dtype)
+    log_slack = (params.log_slack if fixed_slack
+                 else set_slack(_from_vec(center, params.log_slack)).log_slack)
+    args = (log_slack, pts, o, spec, w, center, scale, n_steps)
+    vec = _to_vec(params)
+    hist, sel, den = [], [], []
+    stopped = "max iterations"
+    for _ in range(int(steps)):
+        val, s, d, g, h = _newton_parts(vec, *args, max_skip=ms, same_skip=ss)
+        val, g, h = float(val), np.asarray(g, np.float64), np.asarray(h, np.float64)
+        hist.append(val)
+        sel.append(float(s))
+        den.append(float(d))
+        if not (np.isfinite(val) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
+            stopped = "non-finite"
+            break
+        step = _newton_step(g, h, max_step=2.0)
+        slope = float(g @ step)
+        if -0.5 * slope < tol:
+            stopped = "converged"
+            break
+        t = 1.0
+        for _ in range(30):
+            cand = vec + jnp.asarray(t * step, vec.dtype)
+            fv = float(_objective(cand, *args, max_skip=ms, same_skip=ss)[0])
+            if np.isfinite(fv) and fv <= val + 1e-4 * t * slope:
+                break
+            t *= 0.5
+        else:
+            stopped = "no decrease"
+            break
+        vec = cand
+    new = _from_vec(vec, log_slack)
+    if refit_slack:
+        new = set_slack(new)
+    final = float(_full_loss(new, pts, o, spec, w, max_skip=ms, same_skip=ss))
+    return FitResult(new, np.asarray(hist), np.asarray(sel), np.asarray(den), final,
+                     stopped, len(hist))
+
+
+def _fit_adam(pts, o, spec, params, steps, batch_size, learning_rate, seed, max_skip, w,
+              fixed_slack, same_skip):
     b = pts.shape[0]
-    bs = min(int(batch_size), b)
+    bs = min(batch_size, b)
     rng = np.random.default_rng(seed)
     per_epoch = b // bs
-    n_epochs = -(-int(steps) // per_epoch)
+    n_epochs = -(-steps // per_epoch)
     idx = np.concatenate([rng.permutation(b)[: per_epoch * bs].reshape(per_epoch, bs)
-                          for _ in range(n_epochs)])[: int(steps)]
-    w = jnp.asarray([select_weight, density_weight], pts.dtype)
+                          for _ in range(n_epochs)])[:steps]
     new, (loss, s, d) = _fit_scan(params, pts, o, jnp.asarray(idx, jnp.int32),
-                                  jnp.asarray(learning_rate, pts.dtype),
-                                  w, spec,
-                                  max_skip=int(max_skip), fixed_slack=bool(fixed_slack),
-                                  same_skip=bool(same_skip))
-    final = float(_full_loss(new, pts, o, spec, w, max_skip=int(max_skip),
-                             same_skip=bool(same_skip)))
-    return FitResult(new, np.asarray(loss), np.asarray(s), np.asarray(d), final)
+                                  jnp.asarray(learning_rate, pts.dtype), w, spec,
+                                  max_skip=max_skip, fixed_slack=fixed_slack,
+                                  same_skip=same_skip)
+    final = float(_full_loss(new, pts, o, spec, w, max_skip=max_skip, same_skip=same_skip))
+    return FitResult(new, np.asarray(loss), np.asarray(s), np.asarray(d), final,
+                     "max iterations", steps)
 
 
 def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds: int = 8,
-           rtol: float = 1e-3, steps: int = 200, batch_size: int = 256,
-           learning_rate: float = 0.05, seed: int = 0, max_skip: int = 8,
-           density_weight: float = 0.0, label_kwargs: dict | None = None) -> EMResult:
+           rtol: float = 1e-3, steps: int | None = None, tol: float = 1e-6,
+           prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
+           batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
+           max_skip: int = 8, density_weight: float = 0.0, same_skip: bool = True,
+           refit: str = "consistent", label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
     Each round labels every frame with :func:`dlojax.labeling.label` (frames it cannot
-    label are left out of the refit), then runs :func:`fit_supervised` from the current
-    parameters on those orders. Stops when no frame's order changed (a fixed point), when
-    the round's loss changed by less than ``rtol`` relative to the previous round's, or
-    after ``rounds`` rounds.
+    label are left out of the refit), then fits the parameters to those orders by
+    :func:`fit_supervised` from the current parameters, run to convergence (the
+    full-batch Newton fit with the weak prior, so that each M-step reaches the maximum of
+    the round's objective instead of stopping after a fixed number of steps). Stops when
+    no frame's order changed (a fixed point), when the round's objective (chain NLL plus
+    prior, nats per step) changed by less than ``rtol`` relative to the previous round's,
+    or after ``rounds`` rounds.
+
+    Which frames are refitted (``refit``): ``"consistent"`` (default) keeps the frames
+    whose labeling is consistent with the cable: every slot filled or every detection
+    on the chain. A labeling that leaves a slot empty *and* a detection unexplained says
+    that a marker is hidden while a ghost appears in its place; far more often it is a
+    chain the walk broke off (measured: on looped cables nearly all wrong labelings are
+    of this kind, the right ones never), and refitting to it teaches the field that
+    breaking chains is cheap, which hard EM then confirms round after round. ``"ok"``
+    keeps every frame the labeling could label.
 
     Args:
         points: (B, M, 3) metres, NaN rows empty.
-        spec, params, steps, batch_size, learning_rate, seed, max_skip, density_weight:
-            as :func:`fit_supervised` (per round).
+        spec, params, steps, tol, prior, prior_weight, method, batch_size, learning_rate,
+            seed, max_skip, density_weight, same_skip: as :func:`fit_supervised` (per
+            round).
+        refit: ``"consistent"`` or ``"ok"``, see above.
         label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
 
     Returns:
@@ -464,10 +669,13 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         raise ValueError(f"points must have shape (B, M, 3), got {pts.shape}")
     if int(rounds) < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
+    if refit not in ("consistent", "ok"):
+        raise ValueError(f"refit must be 'consistent' or 'ok', got {refit!r}")
     if params is None:
         params = F.default_params(spec)
     kw = dict(label_kwargs or {})
     kw.setdefault("max_skip", max_skip)
+    n_valid = jnp.sum(jnp.all(jnp.isfinite(pts), axis=-1), axis=-1)
     history = []
     prev_order = None
     prev_loss = None
@@ -477,22 +685,32 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         order = jnp.where(lab.ok[:, None], lab.order, -1)
         changed = 1.0 if prev_order is None else float(jnp.mean(
             jnp.any(order != prev_order, axis=1)))
+        n_lab = jnp.sum(lab.order >= 0, axis=-1)
+        keep = lab.ok
+        if refit == "consistent":
+            keep = keep & ((n_lab == spec.n_markers) | (n_lab == n_valid))
+        fit_order = jnp.where(keep[:, None], order, -1)
         if prev_order is not None and changed == 0.0:
             history.append(dict(round=r, loss=prev_loss, changed=0.0,
-                                ok=float(jnp.mean(lab.ok)), losses=np.zeros(0)))
+                                ok=float(jnp.mean(lab.ok)), used=float(jnp.mean(keep)),
+                                losses=np.zeros(0), stopped="skipped"))
             stopped = "labels unchanged"
             break
-        res = fit_supervised(pts, order, spec, params, steps=steps, batch_size=batch_size,
+        res = fit_supervised(pts, fit_order, spec, params, method=method, steps=steps, tol=tol,
+                             prior=prior, prior_weight=prior_weight, batch_size=batch_size,
                              learning_rate=learning_rate, seed=seed + r, max_skip=max_skip,
-                             density_weight=density_weight)
+                             density_weight=density_weight, same_skip=same_skip)
         params = res.params
-        history.append(dict(round=r, loss=res.final_loss, changed=changed,
-                            ok=float(jnp.mean(lab.ok)), losses=res.loss))
-        if prev_loss is not None and abs(res.final_loss - prev_loss) <= rtol * max(
+        loss = float(res.loss[-1]) if method == "newton" else res.final_loss
+        history.append(dict(round=r, loss=loss, changed=changed,
+                            ok=float(jnp.mean(lab.ok)), used=float(jnp.mean(keep)),
+                            losses=res.loss,
+                            stopped=res.stopped))
+        if prev_loss is not None and abs(loss - prev_loss) <= rtol * max(
                 abs(prev_loss), 1e-12):
             stopped = "relative loss change"
             break
-        prev_loss = res.final_loss
+        prev_loss = loss
         prev_order = order
     return EMResult(params, history, stopped)
 
