@@ -1,13 +1,16 @@
 """``dlojax fit``: learn the field's parameters from a recording.
 
     dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
-               [--steps 300] [--batch 256] [--lr 0.05] [--rounds 6]
+               [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
+               [--rounds 8] [--refit consistent|ok] [--no-calibrate]
                [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
 
 ``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
 supervised fit, the ground truth as ``order`` (T, N) (row of each slot, -1 hidden) or
 ``labels`` (T, M) (slot of each row, -1 for none). Without ground truth (or with
-``--unsupervised``) the fit is hard EM. ``PARAMS.npz`` is read back by
+``--unsupervised``) the fit is hard EM. The default fit is full-batch Newton to
+convergence with the weak prior of :func:`dlojax.learn.default_prior` (``--method adam``
+for minibatch Adam on recordings too large for memory). ``PARAMS.npz`` is read back by
 :func:`dlojax.learn.load_params` (``dlojax label --params PARAMS.npz``).
 
 The command line hooks in through :func:`add_fit_arguments` (fills a parser or
@@ -39,10 +42,22 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                       help="require ground truth in the input (default: use it if present)")
     mode.add_argument("--unsupervised", action="store_true",
                       help="ignore any ground truth: hard EM on the points alone")
-    p.add_argument("--steps", type=int, default=300, help="Adam steps (per EM round)")
-    p.add_argument("--batch", type=int, default=256, help="frames per minibatch")
+    p.add_argument("--method", choices=("newton", "adam"), default="newton",
+                   help="full-batch Newton to convergence (default) or minibatch Adam")
+    p.add_argument("--steps", type=int, default=None,
+                   help="most Newton iterations (default 50) or Adam steps (default 300), "
+                   "per EM round")
+    p.add_argument("--tol", type=float, default=1e-6,
+                   help="Newton stops when the predicted decrease is under this, nats/step")
+    p.add_argument("--prior-weight", type=float, default=1.0,
+                   help="weight of the weak prior at the derived parameters (0: none)")
+    p.add_argument("--batch", type=int, default=256, help="frames per Adam minibatch")
     p.add_argument("--lr", type=float, default=0.05, help="Adam step size (log-parameters)")
-    p.add_argument("--rounds", type=int, default=6, help="most hard-EM rounds")
+    p.add_argument("--rounds", type=int, default=8, help="most hard-EM rounds")
+    p.add_argument("--refit", choices=("consistent", "ok"),
+                   default="consistent", help="which labelings hard EM refits to")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="hard EM: do not fit the first round to the full NLL")
     p.add_argument("--rtol", type=float, default=1e-3,
                    help="hard EM stops when the loss changes by less than this, relative")
     p.add_argument("--density-weight", type=float, default=0.0,
@@ -111,10 +126,10 @@ def fit_main(args) -> int:
             raise ValueError(f"points must have shape (T, M, 3), got {points.shape}")
         if args.supervised and order is None:
             raise ValueError(f"{args.input}: --supervised needs 'order' or 'labels'")
+        noise = F.NOISE_STD if args.noise is None else float(args.noise)
         if args.init:
             start = L.load_params(args.init)
         else:
-            noise = F.NOISE_STD if args.noise is None else float(args.noise)
             start = F.default_params(spec, noise_std=noise)
         anchor = None
         if args.anchor is not None:
@@ -124,27 +139,38 @@ def fit_main(args) -> int:
             if anchor.shape != (points.shape[0], 3):
                 raise ValueError(f"anchor track must have shape ({points.shape[0]}, 3), "
                                  f"got {anchor.shape}")
-        common = dict(steps=args.steps, batch_size=args.batch, learning_rate=args.lr,
-                      seed=args.seed, density_weight=args.density_weight)
+        prior = L.default_prior(spec, noise_std=noise)
+        common = dict(method=args.method, steps=args.steps, tol=args.tol, prior=prior,
+                      prior_weight=args.prior_weight, batch_size=args.batch,
+                      learning_rate=args.lr, seed=args.seed,
+                      density_weight=args.density_weight)
         if order is not None and not args.unsupervised:
             res = L.fit_supervised(points, order, spec, start, **common)
             params = res.params
-            meta = dict(mode="supervised", frames=int(points.shape[0]), steps=args.steps,
-                        final_loss=res.final_loss, density_weight=args.density_weight)
+            meta = dict(mode="supervised", frames=int(points.shape[0]),
+                        method=args.method, iterations=res.iterations, stopped=res.stopped,
+                        final_loss=res.final_loss, density_weight=args.density_weight,
+                        prior_weight=args.prior_weight)
             print(f"supervised fit on {points.shape[0]} frames: loss {res.loss[0]:.4f} -> "
-                  f"{res.final_loss:.4f} nats/step")
+                  f"{res.final_loss:.4f} nats/step, {res.iterations} iterations, "
+                  f"stopped: {res.stopped}")
         else:
             kw = {} if anchor is None else dict(anchor=anchor)
             res = L.fit_em(points, spec, start, rounds=args.rounds, rtol=args.rtol,
+                           refit=args.refit, calibrate=not args.no_calibrate,
                            label_kwargs=kw, **common)
             params = res.params
-            meta = dict(mode="unsupervised", frames=int(points.shape[0]), steps=args.steps,
-                        rounds=len(res.history), stopped=res.stopped,
-                        final_loss=res.history[-1]["loss"],
-                        density_weight=args.density_weight)
+            meta = dict(mode="unsupervised", frames=int(points.shape[0]),
+                        method=args.method, rounds=len(res.history), stopped=res.stopped,
+                        final_loss=res.history[-1]["loss"], refit=args.refit,
+                        density_weight=args.density_weight,
+                        prior_weight=args.prior_weight,
+                        history=[dict(loss=h["loss"], changed=h["changed"], ok=h["ok"],
+                                      used=h["used"]) for h in res.history])
             for h in res.history:
                 print(f"round {h['round']}: loss {h['loss']:.4f}, "
-                      f"orders changed {h['changed']:.1%}, labelled {h['ok']:.1%}")
+                      f"orders changed {h['changed']:.1%}, labelled {h['ok']:.1%}, "
+                      f"refitted {h['used']:.1%}")
             print(f"hard EM stopped: {res.stopped}")
         L.save_params(args.out, params, spec, meta)
     except (ValueError, OSError) as e:

@@ -18,7 +18,11 @@ point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
   true candidate (and of "stop" at the end of the chain). With ``same_skip`` only the
   detections the walk would reach with the true step's skip compete (the labels fix
   which markers are hidden): a local softmax cannot see that skipping a detected marker
-  leaves it unexplained, which the walk's chain score charges. This term fits the
+  leaves it unexplained, which the walk's chain score charges. The fits use it by
+  default: with every skip competing, the fitted field must make the skipping candidates
+  lose locally, which the walk does not need, and it labelled looped cables worse than
+  the hand-set defaults (measured in ``experiments/learn_noise.py`` while choosing).
+  This term fits the
   penalties and the bending weight; it saturates once the true candidate wins clearly,
   so alone it does not fix the scale of Sigma.
 - density: ``-log N(e; 0, n^T Sigma n)`` of the true next detection, its residual ``e =
@@ -33,8 +37,21 @@ point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
   long gaps (measured in ``experiments/learn_noise.py``); use 1 to fit the noise model.
 
 ``sigma_L`` (the connectivity slack) is a hard gate of the walk: its gradient is zero, so
-it is not optimised but set after each fit from the fitted Sigma by the rule of
-:func:`dlojax.field.default_params` (4 standard deviations of ``r``).
+it is not optimised; the fit holds it at the value derived from geometry and the nominal
+tracker noise (:func:`dlojax.field.default_params`), so which true steps are in the walk's
+reach does not depend on the start (``refit_slack`` sets it afterwards from the fitted
+Sigma instead).
+
+The fit is well posed by a weak prior (:func:`default_prior`): the selection term is a
+conditional likelihood that, on steps where the true candidate wins clearly, keeps
+improving as the field narrows and as stopping becomes dearer, and sees Sigma's three
+entries only through ``n^T Sigma n`` over the small angles of real steps. Minibatch Adam
+from starts 5x off in either direction ended at very different points of these flat
+valleys; full-batch Newton without a prior converges but still ends at start-dependent
+outlier penalties and correlations. The prior, centred on the derived parameters and
+counted once against the sum over all steps, decides only those directions. With it the
+optimum is unique and :func:`fit_supervised` reaches it by damped Newton on the six free
+coordinates in tens of iterations (``experiments/learn_noise.py``).
 
 Reading the noise off Sigma: a chord between two points with noise ``sigma`` per
 coordinate has length variance ``2 sigma^2``, so ``sigma = delta sqrt(v / 2)`` with ``v``
@@ -68,6 +85,10 @@ __all__ = [
     "frame_loss_terms",
     "fit_supervised",
     "fit_em",
+    "consistent_frames",
+    "Prior",
+    "default_prior",
+    "log_prior",
     "scale_params",
     "set_slack",
     "noise_from_params",
@@ -152,7 +173,7 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         params: :class:`dlojax.field.FieldParams`.
         max_skip: largest step in slots, as the walk's.
         same_skip: only detections at the true step's skip compete (see the module
-            docstring); default all detections.
+            docstring; the fits' default); default here all detections.
 
     Returns:
         ``(sel, sel_w, dens, dens_w)``, each (N,): selection NLL and its weight (1 where
@@ -625,12 +646,24 @@ def _fit_adam(pts, o, spec, params, steps, batch_size, learning_rate, seed, max_
                      "max iterations", steps)
 
 
+def consistent_frames(points, order):
+    """(B,) bool: the labeling fills every slot or puts every detection on the chain.
+
+    Args:
+        points: (B, M, 3) metres, NaN rows empty; order: (B, N) int, -1 where no detection.
+    """
+    n_valid = jnp.sum(jnp.all(jnp.isfinite(points), axis=-1), axis=-1)
+    n_lab = jnp.sum(order >= 0, axis=-1)
+    return (n_lab == order.shape[-1]) | (n_lab == n_valid)
+
+
 def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds: int = 8,
            rtol: float = 1e-3, steps: int | None = None, tol: float = 1e-6,
            prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
            batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
            max_skip: int = 8, density_weight: float = 0.0, same_skip: bool = True,
-           refit: str = "consistent", label_kwargs: dict | None = None) -> EMResult:
+           refit: str = "consistent", calibrate: bool = True,
+           label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
     Each round labels every frame with :func:`dlojax.labeling.label` (frames it cannot
@@ -651,12 +684,21 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     breaking chains is cheap, which hard EM then confirms round after round. ``"ok"``
     keeps every frame the labeling could label.
 
+    Calibration (``calibrate``, default on): the first round's M-step fits the full NLL
+    (selection and density, whatever ``density_weight``), so that Sigma is first set from
+    the data's own residuals from the locus (the density term is the maximum-likelihood
+    term for Sigma, which the noise recovery shows reaches the same value from any start)
+    rather than carried over from the start; the later rounds fit the selection term
+    (``density_weight``) from there. The loss of that first round is not compared with
+    the next one's by the stopping rule.
+
     Args:
         points: (B, M, 3) metres, NaN rows empty.
         spec, params, steps, tol, prior, prior_weight, method, batch_size, learning_rate,
             seed, max_skip, density_weight, same_skip: as :func:`fit_supervised` (per
             round).
         refit: ``"consistent"`` or ``"ok"``, see above.
+        calibrate: fit the first round's M-step to the full NLL, see above.
         label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
 
     Returns:
@@ -675,7 +717,6 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         params = F.default_params(spec)
     kw = dict(label_kwargs or {})
     kw.setdefault("max_skip", max_skip)
-    n_valid = jnp.sum(jnp.all(jnp.isfinite(pts), axis=-1), axis=-1)
     history = []
     prev_order = None
     prev_loss = None
@@ -685,10 +726,9 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         order = jnp.where(lab.ok[:, None], lab.order, -1)
         changed = 1.0 if prev_order is None else float(jnp.mean(
             jnp.any(order != prev_order, axis=1)))
-        n_lab = jnp.sum(lab.order >= 0, axis=-1)
         keep = lab.ok
         if refit == "consistent":
-            keep = keep & ((n_lab == spec.n_markers) | (n_lab == n_valid))
+            keep = keep & consistent_frames(pts, order)
         fit_order = jnp.where(keep[:, None], order, -1)
         if prev_order is not None and changed == 0.0:
             history.append(dict(round=r, loss=prev_loss, changed=0.0,
@@ -696,17 +736,20 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
                                 losses=np.zeros(0), stopped="skipped"))
             stopped = "labels unchanged"
             break
+        dw = 1.0 if (calibrate and r == 0) else density_weight
         res = fit_supervised(pts, fit_order, spec, params, method=method, steps=steps, tol=tol,
                              prior=prior, prior_weight=prior_weight, batch_size=batch_size,
                              learning_rate=learning_rate, seed=seed + r, max_skip=max_skip,
-                             density_weight=density_weight, same_skip=same_skip)
+                             density_weight=dw, same_skip=same_skip)
         params = res.params
         loss = float(res.loss[-1]) if method == "newton" else res.final_loss
         history.append(dict(round=r, loss=loss, changed=changed,
                             ok=float(jnp.mean(lab.ok)), used=float(jnp.mean(keep)),
                             losses=res.loss,
                             stopped=res.stopped))
-        if prev_loss is not None and abs(loss - prev_loss) <= rtol * max(
+        # The calibrating round's objective (with the density) is not comparable.
+        comparable = not (calibrate and r == 1)
+        if prev_loss is not None and comparable and abs(loss - prev_loss) <= rtol * max(
                 abs(prev_loss), 1e-12):
             stopped = "relative loss change"
             break

@@ -37,15 +37,25 @@ def data():
 @pytest.fixture(scope="module")
 def fit_from_off(data):
     start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 5.0)
-    return start, L.fit_supervised(data.points, data.order, SPEC, start, steps=80,
-                                   batch_size=64, learning_rate=0.1, density_weight=1.0)
+    return start, L.fit_supervised(data.points, data.order, SPEC, start, density_weight=1.0)
 
 
-def test_loss_finite_and_decreases(data, fit_from_off):
+@pytest.fixture(scope="module")
+def selection_fits(data):
+    """The selection NLL from 5x off in both directions (the labeling's fit)."""
+    default = F.default_params(SPEC, noise_std=NOISE)
+    return {f: L.fit_supervised(data.points, data.order, SPEC, L.scale_params(default, f))
+            for f in (5.0, 0.2)}
+
+
+def test_newton_converges_monotonically(fit_from_off):
     _, res = fit_from_off
-    assert res.loss.shape == (80,)
+    assert res.stopped == "converged", res.stopped
+    assert 2 <= res.iterations < 50
     assert np.all(np.isfinite(res.loss))
-    assert np.mean(res.loss[-10:]) < np.mean(res.loss[:10]) - 0.5
+    # Backtracking keeps every accepted iterate below the previous one.
+    assert np.all(np.diff(res.loss) <= 1e-6 * np.abs(res.loss[:-1]) + 1e-7)
+    assert res.loss[-1] < res.loss[0] - 0.5
     assert np.isfinite(res.final_loss)
     assert res.params.sigma_chol.dtype == jnp.float32
 
@@ -59,6 +69,82 @@ def test_fit_moves_noise_towards_truth(data, fit_from_off):
     # Positivity by construction: every penalty stays positive, Sigma positive-definite.
     assert np.all(np.linalg.eigvalsh(np.asarray(F.covariance(res.params))) > 0)
     assert float(F.slack(res.params)) > 0
+
+
+def test_fit_is_a_stationary_point_independent_of_the_start(data, selection_fits):
+    """Both starts end at one minimum: the same parameters, and there the gradient of
+    the objective (chain NLL + prior / steps, recomputed through the public functions)
+    vanishes against its size at the start."""
+    a, b = selection_fits[5.0], selection_fits[0.2]
+    assert a.stopped == b.stopped == "converged"
+    va, vb = np.asarray(L._to_vec(a.params)), np.asarray(L._to_vec(b.params))
+    np.testing.assert_allclose(va, vb, atol=0.05)
+    prior = L.default_prior(SPEC)
+    n_steps = float(np.sum(np.asarray(data.order) >= 0))
+
+    def objective(p):
+        return (L.chain_loss(p, data.points, data.order, SPEC, density_weight=0.0,
+                             same_skip=True) + L.log_prior(p, prior) / n_steps)
+
+    grad = jax.jit(jax.grad(objective))
+    start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 5.0)._replace(
+        log_slack=a.params.log_slack)
+    g0 = np.asarray(L._to_vec(grad(start)))
+    g1 = np.asarray(L._to_vec(grad(a.params)))
+    assert np.linalg.norm(g1) < 1e-2 * np.linalg.norm(g0), (g0, g1)
+
+
+def test_prior_decides_where_the_data_do_not(data):
+    """A dominating prior returns its centre; one frame cannot move the fit far from it;
+    log_prior is zero at the centre and quadratic around it."""
+    prior = L.default_prior(SPEC)
+    start = L.scale_params(F.default_params(SPEC), 3.0)
+    res = L.fit_supervised(data.points, data.order, SPEC, start, prior=prior,
+                           prior_weight=1e6)
+    np.testing.assert_allclose(np.asarray(L._to_vec(res.params)), np.asarray(prior.center),
+                               atol=1e-2)
+    p0 = F.default_params(SPEC)
+    assert float(L.log_prior(p0, prior)) == pytest.approx(0.0, abs=1e-10)
+    p1 = p0._replace(log_bend=p0.log_bend + 2.0)
+    assert float(L.log_prior(p1, prior)) == pytest.approx(0.5 * 4.0, rel=1e-5)
+
+
+def test_newton_step_is_exact_on_a_quadratic_and_descends_on_saddles():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(6, 6))
+    h = a @ a.T + 0.1 * np.eye(6)
+    x_star = rng.normal(size=6)
+    g = h @ (np.zeros(6) - x_star)
+    np.testing.assert_allclose(L._newton_step(g, h, max_step=1e9), x_star, rtol=1e-8)
+    h2 = np.diag([1.0, -2.0, 0.5, 3.0, 1e-14, 2.0])
+    g2 = rng.normal(size=6)
+    s = L._newton_step(g2, h2, max_step=0.3)
+    assert float(g2 @ s) < 0
+    assert np.linalg.norm(s) <= 0.3 + 1e-12
+
+
+def test_consistent_frames():
+    nan = np.nan
+    pts = np.zeros((3, 4, 3))
+    pts[2, 3] = nan
+    order = np.array([[0, 1, 2],      # full chain, one detection left over (a ghost)
+                      [0, -1, 1],     # a slot empty and two detections unexplained
+                      [0, -1, 1]])    # a slot empty, every detection on the chain
+    np.testing.assert_array_equal(
+        np.asarray(L.consistent_frames(jnp.asarray(pts), jnp.asarray(order))),
+        [True, False, False])
+    pts[2, 2] = nan
+    np.testing.assert_array_equal(
+        np.asarray(L.consistent_frames(jnp.asarray(pts), jnp.asarray(order))),
+        [True, False, True])
+
+
+def test_adam_variant_still_runs(data):
+    start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 5.0)
+    res = L.fit_supervised(data.points, data.order, SPEC, start, method="adam", steps=40,
+                           batch_size=64, learning_rate=0.1, density_weight=1.0)
+    assert res.loss.shape == (40,) and np.all(np.isfinite(res.loss))
+    assert np.mean(res.loss[-5:]) < np.mean(res.loss[:5])
 
 
 _step_logits = jax.jit(F.step_logits)
@@ -146,8 +232,7 @@ def test_save_load_round_trip(tmp_path):
 
 def test_em_stops_by_its_rule(data):
     start = F.default_params(SPEC, noise_std=NOISE)
-    res = L.fit_em(data.points[:64], SPEC, start, rounds=6, rtol=0.05, steps=20,
-                   batch_size=64)
+    res = L.fit_em(data.points, SPEC, start, rounds=6, rtol=0.05)
     assert res.stopped in ("labels unchanged", "relative loss change")
     assert 2 <= len(res.history) < 6
     last = res.history[-1]
@@ -157,8 +242,39 @@ def test_em_stops_by_its_rule(data):
         prev = res.history[-2]["loss"]
         assert abs(last["loss"] - prev) <= 0.05 * abs(prev)
     assert all(np.isfinite(h["loss"]) for h in res.history)
+    # Every M-step runs to convergence, on the consistent labelings only.
+    assert all(h["stopped"] in ("converged", "no decrease", "skipped") for h in res.history)
+    assert all(0 < h["used"] <= h["ok"] for h in res.history)
     with pytest.raises(ValueError):
         L.fit_em(data.points[:4], SPEC, rounds=0)
+    with pytest.raises(ValueError):
+        L.fit_em(data.points[:4], SPEC, refit="all")
+
+
+def test_em_from_far_off_recovers_the_labels(data):
+    """From parameters 5x too wide or too narrow, hard EM on the points alone relabels
+    the frames as well as the parameters fitted to the true labels do."""
+    from dlojax import metrics
+    from dlojax.labeling import label
+
+    pts = data.points
+    truth = data.labels
+    start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 5.0)
+    anchor = _arcs(jax.random.PRNGKey(0), 128)[:, 0]  # the data's slot-0 ends
+    sup = L.fit_supervised(pts, data.order, SPEC, start)
+
+    def acc(p):
+        lab = label(pts, SPEC, p, anchor=anchor)
+        return float(jnp.mean(metrics.label_accuracy(lab.labels, truth).per_marker))
+
+    a_sup = acc(sup.params)
+    assert a_sup > 0.9, a_sup
+    for factor in (5.0, 0.2):
+        off = L.scale_params(F.default_params(SPEC, noise_std=NOISE), factor)
+        em = L.fit_em(pts, SPEC, off, rounds=4, label_kwargs=dict(anchor=anchor))
+        assert em.history[0]["stopped"] == "converged"
+        a_off, a_em = acc(off), acc(em.params)
+        assert a_em >= a_sup - 0.03, (factor, a_off, a_em, a_sup)
 
 
 def test_bad_input():
@@ -169,26 +285,31 @@ def test_bad_input():
         L.fit_supervised(np.zeros((2, 5, 3)), np.full((2, N), 7, np.int32), SPEC, p)
     with pytest.raises(ValueError):
         L.fit_supervised(np.zeros((2, 5)), np.zeros((2, N), np.int32), SPEC, p)
+    ok = (np.zeros((2, 5, 3)), np.zeros((2, N), np.int32), SPEC, p)
+    with pytest.raises(ValueError):
+        L.fit_supervised(*ok, method="lbfgs")
+    with pytest.raises(ValueError):
+        L.fit_supervised(*ok, prior_weight=-1.0)
 
 
 def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     from dlojax import fit_cli
 
     rec = tmp_path / "rec.npz"
-    np.savez(rec, points=np.asarray(data.points[:64]), labels=np.asarray(data.labels[:64]))
+    np.savez(rec, points=np.asarray(data.points), labels=np.asarray(data.labels))
     np.testing.assert_array_equal(
-        fit_cli.order_from_labels(np.asarray(data.labels[:64]), N), np.asarray(data.order[:64]))
+        fit_cli.order_from_labels(np.asarray(data.labels), N), np.asarray(data.order))
     out = tmp_path / "p.npz"
     rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
-                       "--steps", "20", "--batch", "64", "--noise", str(NOISE),
+                       "--steps", "20", "--noise", str(NOISE),
                        "--out", str(out)])
     assert rc == 0
     p, spec, meta = L.load_fit(out)
     assert meta["mode"] == "supervised" and spec.n_markers == N
     assert np.all(np.isfinite(np.asarray(p.sigma_chol)))
-    np.savez(rec, points=np.asarray(data.points[:64]))
+    np.savez(rec, points=np.asarray(data.points))
     rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
-                       "--steps", "20", "--batch", "64", "--rounds", "2", "--noise",
+                       "--steps", "20", "--rounds", "2", "--noise",
                        str(NOISE), "--out", str(out)])
     assert rc == 0
     _, _, meta = L.load_fit(out)
