@@ -11,6 +11,8 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from dlojax.parallel import map_slices
+
 __all__ = ["estimate_chunks", "DEFAULT_CHUNK"]
 
 DEFAULT_CHUNK = 4096
@@ -97,7 +99,8 @@ def estimate_chunks(
 
     def call(pts, anc, prm):
         try:
-            return state["call"](pts, anc, prm)
+            # each chunk cut over the cores (the compiled estimator runs on one)
+            return map_slices(lambda p, a: state["call"](p, a, prm), pts, anc)
         except Exception as e:
             # An estimator whose Python side needs concrete values cannot be traced as a
             # whole; it is then called as it is (its own jitted stages still compile once
@@ -110,7 +113,10 @@ def estimate_chunks(
     def submit(a):
         b = min(a + k, n_frames)
         pts = _pad(np.asarray(get_points(a, b)), k, np.nan)  # empty frames: flagged, sliced off
-        anc = fixed_anchor if anchor_fn is None else _pad(np.asarray(anchor_fn(a, b)), k, None)
+        if anchor_fn is not None:
+            anc = _pad(np.asarray(anchor_fn(a, b)), k, None)
+        else:
+            anc = None if fixed_anchor is None else np.broadcast_to(fixed_anchor, (k, 3))
         return a, b, call(pts, anc, params)
 
     def finish(job):

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from dlojax.parallel import map_slices
 from dlojax.reconstruct import reconstruct
 from dlojax.refine import RefineParams
 from dlojax.spec import DLOSpec, Estimate, FrameStatus
@@ -39,17 +41,31 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
     """
     from dlojax.labeling import label  # its own module; imported late to keep this light
 
-    points = jnp.asarray(points)
+    points = points if isinstance(points, jax.Array) else np.asarray(points)
     single = points.ndim == 2
     if single:
         points = points[None]
-    lab = label(points, spec, params, anchor, **label_kw)
-    markers, curve, recon = reconstruct(points, lab.order, spec, samples=samples,
-                                        refine=refine, refine_params=refine_params)
-    ok = lab.ok & recon.ok
-    status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
-    est = Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
-                   score=lab.score, ok=ok, status=status.astype(jnp.int32))
+    if anchor is not None:
+        anchor = anchor if isinstance(anchor, jax.Array) else np.asarray(anchor)
+        if anchor.shape == (3,) and points.ndim == 3:
+            anchor = (jnp if isinstance(anchor, jax.Array) else np).broadcast_to(
+                anchor, (points.shape[0], 3))
+        if points.ndim == 3 and anchor.shape != (points.shape[0], 3):
+            raise ValueError(f"anchor must have shape (3,) or ({points.shape[0]}, 3), "
+                             f"got {anchor.shape}")
+
+    def run(pts, anc):
+        lab = label(pts, spec, params, anc, **label_kw)
+        markers, curve, recon = reconstruct(pts, lab.order, spec, samples=samples,
+                                            refine=refine, refine_params=refine_params)
+        ok = lab.ok & recon.ok
+        status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
+        return Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
+                        score=lab.score, ok=ok, status=status.astype(jnp.int32))
+
+    # label and reconstruct both run a batch as one loop on one core: the batch is cut
+    # over the cores here, once for the two stages.
+    est = map_slices(run, points, anchor)
     if single:
         est = jax.tree_util.tree_map(lambda a: a[0], est)
     return est

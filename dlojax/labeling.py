@@ -1,7 +1,8 @@
 """PCLG labeling: order unordered marker detections along the cable.
 
 One frame at a time (:func:`label_frame`), batched with ``vmap`` at the public edge
-(:func:`label`). For every start (all detections, or the most end-like ones) a beam of the
+(:func:`label`), a batch cut over the CPU's cores (:mod:`dlojax.parallel`). For every
+start (the most end-like detections, :data:`DEFAULT_STARTS` of them, or all) a beam of the
 K best partial chains walks ``N - 1`` steps under ``lax.scan``; each step scores every
 detection with the PCC field (:mod:`dlojax.field`) given a local tangent, may skip over
 hidden markers, or stops. A chain's score is
@@ -30,14 +31,23 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dlojax import field as F
 from dlojax.geometry import safe_div, safe_norm
+from dlojax.parallel import map_slices
 from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 
 __all__ = ["label", "label_frame", "TANGENTS"]
 
 TANGENTS = ("circle", "chord", "reflect")
+
+DEFAULT_STARTS = 8
+"""Walks per frame by default. A chain has two ends; the rest of the starts are for what
+looks like an end without being one (a ghost beside the cable, a merged detection, the
+far side of a hidden burst). On the accuracy table (experiments/label_accuracy.py) 8
+starts label the same frames as walks from every detection at N = 8, 16, 32, and cost a
+quarter of them at N = 32 (experiments/bench_label.py)."""
 
 # Counts traces of the batched core (a test checks a second call does not retrace).
 _TRACES = {"n": 0}
@@ -308,7 +318,7 @@ def end_scores(pts, valid, spacing):
 
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
-                max_skip=8, tangent="circle", n_starts=None, tie_margin=1.0):
+                max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0):
     """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
@@ -325,6 +335,10 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         start_ok = valid
     else:
         es = end_scores(pts, valid, spec.mean_spacing.astype(pts.dtype))
+        if anchor is not None:
+            # slot 0 sits at the anchor: the detection nearest it always starts a walk.
+            da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
+            es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
         _, starts = jax.lax.top_k(es, n_starts)
         start_ok = valid[starts]
 
@@ -364,6 +378,10 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
                  has_anchor, tie_margin):
     _TRACES["n"] += 1
+    if params is None:
+        # Built here rather than eagerly per call: a dozen small ops cost more than a
+        # frame of labeling.
+        params = F.default_params(spec)
 
     def one(p, a):
         return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
@@ -390,15 +408,23 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
 CHUNK = 1
 
 
+def _asarray(x):
+    # numpy stays numpy until the jitted call moves it: an eager jnp op per argument
+    # costs as much as labeling a small frame.
+    return x if isinstance(x, jax.Array) else np.asarray(x)
+
+
 def _check_inputs(points, spec, anchor):
     if not isinstance(spec, DLOSpec):
         raise ValueError(f"spec must be a DLOSpec, got {type(spec).__name__}")
-    pts = jnp.asarray(points)
-    if not jnp.issubdtype(pts.dtype, jnp.floating):
-        if jnp.issubdtype(pts.dtype, jnp.integer):
-            pts = pts.astype(jnp.float32)
+    pts = _asarray(points)
+    if not np.issubdtype(pts.dtype, np.floating):
+        if np.issubdtype(pts.dtype, np.integer):
+            pts = pts.astype(np.float32)
         else:
             raise ValueError(f"points must be a float array, got dtype {pts.dtype}")
+    if pts.dtype != jax.dtypes.canonicalize_dtype(pts.dtype):  # float64 without x64
+        pts = pts.astype(jax.dtypes.canonicalize_dtype(pts.dtype))
     single = pts.ndim == 2
     if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
         raise ValueError(f"points must have shape (M, 3) or (B, M, 3), got {pts.shape}")
@@ -409,19 +435,19 @@ def _check_inputs(points, spec, anchor):
         raise ValueError("points must have at least one row (M >= 1)")
     has_anchor = anchor is not None
     if has_anchor:
-        a = jnp.asarray(anchor, pts.dtype)
+        a = _asarray(anchor).astype(pts.dtype)
         if a.shape == (3,):
-            a = jnp.broadcast_to(a, (b, 3))
+            a = (jnp if isinstance(a, jax.Array) else np).broadcast_to(a, (b, 3))
         elif a.shape != (b, 3):
             raise ValueError(f"anchor must have shape (3,) or ({b}, 3), got {a.shape}")
     else:
-        a = jnp.zeros((b, 3), pts.dtype)
+        a = np.zeros((b, 3), pts.dtype)
     return pts, a, has_anchor, single
 
 
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
           beam: int = 1, max_skip: int = 8, tangent: str = "circle",
-          n_starts: int | None = None, tie_margin: float = 1.0) -> Labeling:
+          n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 
     Args:
@@ -434,8 +460,9 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
         tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
             the last chord) or ``"reflect"`` (the paper's reflection rule).
-        n_starts: None walks from every detection; an int walks from that many of the
-            most end-like detections (faster, see :func:`end_scores`).
+        n_starts: walks from that many of the most end-like detections (see
+            :func:`end_scores`; with an anchor the detection nearest it is always one);
+            None walks from every detection. The default, :data:`DEFAULT_STARTS`.
         tie_margin: nats within which the least-bending chain wins.
 
     Returns:
@@ -460,11 +487,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         raise ValueError(f"max_skip must be >= 1, got {max_skip}")
     if n_starts is not None and int(n_starts) < 1:
         raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
-    if params is None:
-        params = F.default_params(spec)
-    return _label_batch(pts, a, spec, params, beam=int(beam), max_skip=int(max_skip),
-                        tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
-                        has_anchor=has_anchor, tie_margin=float(tie_margin))
+    core = functools.partial(
+        _label_batch, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
+        tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
+        has_anchor=has_anchor, tie_margin=float(tie_margin))
+    return map_slices(core, pts, a)
 
 
 def trace_count() -> int:

@@ -257,6 +257,9 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
         starts = range(m)
     else:
         es = _end_scores(pts, valid, spacing)
+        if anchor is not None:
+            da = np.where(valid, _norm(pts - anchor), np.inf)
+            es[int(np.argmin(da))] = np.inf
         starts = np.argsort(-es, kind="stable")[:n_starts]
     entries = []
     for s in starts:
@@ -301,7 +304,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
 
 
 def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=8,
-                    tangent="circle", n_starts=None, tie_margin=1.0) -> Labeling:
+                    tangent="circle", n_starts=8, tie_margin=1.0) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.

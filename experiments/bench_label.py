@@ -4,7 +4,7 @@ Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 fo
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
 the latency of one jitted frame (median, 99th percentile); the compile time; and where
-the time goes (beam width K, number of starts).
+the time goes (beam width K, number of starts, one core or all).
 
     PYTHONPATH=. python experiments/bench_label.py [--beam 4] [--sizes 1,1000,10000]
 
@@ -15,6 +15,7 @@ Prints markdown and writes experiments/results/bench_label.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
 
@@ -22,9 +23,31 @@ import jax
 import numpy as np
 
 from dlojax import sensor, shapes
-from dlojax.labeling import label
+from dlojax.labeling import DEFAULT_STARTS, label
+from dlojax.parallel import workers
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+
+
+# frames/s of the paper's published C++ on one core of this kind of machine (issue text)
+CPP = {8: 52_000, 16: 24_000, 32: 9_200}
+
+
+@contextlib.contextmanager
+def _threads(value):
+    """DLOJAX_THREADS set to ``value`` (None: unset) inside the block."""
+    old = os.environ.get("DLOJAX_THREADS")
+    if value is None:
+        os.environ.pop("DLOJAX_THREADS", None)
+    else:
+        os.environ["DLOJAX_THREADS"] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("DLOJAX_THREADS", None)
+        else:
+            os.environ["DLOJAX_THREADS"] = old
 
 
 def data(n, b, seed=0):
@@ -55,15 +78,18 @@ def main():
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     k = args.beam
-    out = [f"## label: frames/s (beam K = {k}, all starts, M = N + 2), "
-           f"{jax.devices()[0].platform} x{os.cpu_count()} cores, shared: provisional", "",
-           "| N | B | label frames/s | numpy reference frames/s | ratio |",
-           "|---|---|---|---|---|"]
+    out = [f"## label: frames/s (beam K = {k}, {DEFAULT_STARTS} starts, M = N + 2, the batch "
+           f"cut over {workers()} cores), {jax.devices()[0].platform}: provisional", "",
+           "| N | B | label frames/s | numpy reference frames/s | ratio | paper's C++ (one "
+           "core, greedy, fixed start) |",
+           "|---|---|---|---|---|---|"]
     print("\n".join(out), flush=True)
     lat = ["", "## One jitted frame (B = 1): latency and compile time", "",
            "| N | median ms | p99 ms | compile s |", "|---|---|---|---|"]
     where = ["", "## Where the time goes (B = 1000, frames/s)", "",
-             "| N | K=1 all starts | K=4 all starts | K=1, 4 starts | K=4, 4 starts |",
+             f"| N | default: K=1, {DEFAULT_STARTS} starts, {workers()} cores | "
+             f"K=1, {DEFAULT_STARTS} starts, 1 core | K=1, all starts, 1 core | "
+             f"K=4, {DEFAULT_STARTS} starts, {workers()} cores |",
              "|---|---|---|---|---|"]
     for n in (8, 16, 32):
         spec, pts, anc = data(n, max(sizes))
@@ -74,7 +100,8 @@ def main():
             def run(b=b):
                 label(pts[:b], spec, anchor=anc[:b], beam=k).labels.block_until_ready()
             t = timed(run, repeat=2 if b <= 1000 else 1)
-            row = f"| {n} | {b} | {b / t:,.0f} | {ref_fps:.2f} | {b / t / ref_fps:,.0f}x |"
+            row = (f"| {n} | {b} | {b / t:,.0f} | {ref_fps:.2f} | {b / t / ref_fps:,.0f}x | "
+                   f"{CPP[n]:,} |")
             out.append(row)
             print(row, flush=True)
         t0 = time.perf_counter()
@@ -94,11 +121,14 @@ def main():
         print(lat[-1], flush=True)
         cells = []
         bb = min(1000, max(sizes))
-        for kk, ns in ((1, None), (4, None), (1, 4), (4, 4)):
+        cases = ((1, DEFAULT_STARTS, None), (1, DEFAULT_STARTS, "1"), (1, None, "1"),
+                 (4, DEFAULT_STARTS, None))
+        for kk, ns, threads in cases:
             def run2(kk=kk, ns=ns):
                 label(pts[:bb], spec, anchor=anc[:bb], beam=kk,
                       n_starts=ns).labels.block_until_ready()
-            cells.append(f"{bb / timed(run2):,.0f}")
+            with _threads(threads):
+                cells.append(f"{bb / timed(run2):,.0f}")
         where.append(f"| {n} | " + " | ".join(cells) + " |")
         print(where[-1], flush=True)
     text = "\n".join(out + lat + where) + "\n"

@@ -1,0 +1,69 @@
+"""A batch cut over the cores gives what the whole batch gives, frame by frame."""
+
+import _synth as S
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dlojax.labeling import label
+from dlojax.parallel import map_slices, workers
+from dlojax.spec import DLOSpec
+
+
+def _frame_fn(x, y):
+    # a frame-wise function with a pytree output
+    return {"s": jnp.sum(x, axis=1) + y, "p": x * 2.0}
+
+
+@pytest.mark.parametrize("b,w", [(130, 2), (257, 3), (64, 4), (10, 2)])
+def test_map_slices_equals_whole_call(b, w):
+    rng = np.random.default_rng(b)
+    x = rng.normal(size=(b, 4)).astype(np.float32)
+    y = rng.normal(size=(b,)).astype(np.float32)
+    got = map_slices(_frame_fn, x, y, n_workers=w, min_slice=8)
+    want = _frame_fn(x, y)
+    for k in want:
+        assert got[k].shape == want[k].shape
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-6)
+
+
+def test_map_slices_calls_whole_under_a_trace():
+    seen = []
+
+    def fn(x):
+        seen.append(x.shape[0])
+        return x + 1.0
+
+    x = jnp.ones((256, 3))
+    out = jax.jit(lambda a: map_slices(fn, a, n_workers=4, min_slice=8))(x)
+    assert seen == [256]
+    np.testing.assert_array_equal(np.asarray(out), 2.0)
+    seen.clear()
+    map_slices(fn, x, n_workers=4, min_slice=8)
+    assert seen == [64, 64, 64, 64]
+
+
+def test_workers_from_environment(monkeypatch):
+    monkeypatch.setenv("DLOJAX_THREADS", "3")
+    assert workers() == 3
+    monkeypatch.delenv("DLOJAX_THREADS")
+    assert workers() >= 1
+    for bad in ("0", "two"):
+        monkeypatch.setenv("DLOJAX_THREADS", bad)
+        with pytest.raises(ValueError, match="DLOJAX_THREADS"):
+            workers()
+
+
+def test_label_cut_over_threads_equals_one_call(monkeypatch):
+    n, m, b = 6, 8, 150
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    rng = np.random.default_rng(3)
+    frames = [S.observe(rng, S.smooth(rng, n), m_rows=m) for _ in range(b)]
+    pts = np.stack([f[0] for f in frames]).astype(np.float32)
+    monkeypatch.setenv("DLOJAX_THREADS", "1")
+    whole = label(pts, spec)
+    monkeypatch.setenv("DLOJAX_THREADS", "2")  # 75 frames a slice
+    cut = label(pts, spec)
+    for a, c in zip(whole, cut):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
