@@ -107,8 +107,10 @@ class FitResult(NamedTuple):
 
     Attributes:
         params: the fitted :class:`dlojax.field.FieldParams` (slack set from Sigma).
-        loss: (steps,) minibatch loss per optimisation step (nats per step of the chain).
-        select: (steps,) its selection part; density: (steps,) its density part.
+        loss: the objective (chain NLL plus prior, nats per step) of every Newton
+            iteration's start point, full batch; for ``method="adam"`` the minibatch loss
+            per step (no prior).
+        select: its selection part; density: its density part (same length).
         final_loss: loss of the fitted params on all frames (float), without the prior.
         stopped: why the fit stopped (``"converged"``, ``"no decrease"``,
             ``"max iterations"``, ``"non-finite"``).

@@ -195,16 +195,17 @@ def plot(curves, adam, em, path):
         ax[1].plot(loss, label=f"Adam from {name}", lw=1)
     ax[1].set_xlabel(f"Adam step (minibatch of {BATCH} frames)")
     ax[1].set_ylabel("selection NLL, nats per step")
-    ax[1].set_title("the former minibatch fit: the two starts do not meet")
+    ax[1].set_title("minibatch Adam: similar losses, other parameters (see the table)")
     ax[1].legend(fontsize=7)
     for factor, res in em.items():
-        h = res.history
+        h = res.history[1:]  # round 0 fits the full NLL (calibration), another scale
         ax[2].plot([x["round"] for x in h], [x["loss"] for x in h], "o-",
-                   label=f"from x{factor:g} ({res.stopped})")
-        ax[2].plot([x["round"] for x in h], [x["changed"] for x in h], "x--", lw=0.8,
+                   label=f"from x{factor:g}: selection objective ({res.stopped})")
+        ax[2].plot([x["round"] for x in res.history], [x["changed"] for x in res.history],
+                   "x--", lw=0.8,
                    label=f"from x{factor:g}: fraction of orders changed")
     ax[2].set_xlabel("hard EM round")
-    ax[2].set_ylabel("objective after the M-step / fraction changed")
+    ax[2].set_ylabel("objective after the M-step (nats/step) / fraction")
     ax[2].set_title("unsupervised hard EM")
     ax[2].legend(fontsize=7)
     fig.tight_layout()
@@ -222,7 +223,7 @@ def main():
         "sigma_mean: `delta sqrt(mean v / 2)`, v the field's residual variance "
         "`n^T Sigma n` averaged over the frames' steps. On arcs the PCC model is exact, so "
         "the residual is sensor noise only; on random smooth cables it also holds the "
-        "model's error.", "",
+        "model's error. Every row has its own frames.", "",
         "| cable | true noise (mm) | start | start sigma_rr (mm) | sigma_rr (mm) | ratio | "
         "sigma_mean (mm) | ratio | final loss | iterations | stopped | fit time (s) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -286,7 +287,8 @@ def main():
                   f"kinds): supervised {g_sup:+.3f}, unsupervised {g_em:+.3f}, ratio "
                   f"{ratio:.2f}. Hard EM {len(r.history)} rounds, stopped by "
                   f"'{r.stopped}', {em_time[factor]:.1f} s; per round (objective / "
-                  "fraction of orders changed / fraction refitted): " + ", ".join(
+                  "fraction of orders changed / fraction refitted; round 0 fits the full "
+                  "NLL to calibrate Sigma, its objective is on another scale): " + ", ".join(
                       f"{h['loss']:.4f} / {h['changed']:.3f} / {h['used']:.3f}"
                       for h in r.history) + ".", "",
                   f"Fitted from x{factor:g}, hard EM: " + fmt_params(r.params)]

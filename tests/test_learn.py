@@ -306,7 +306,21 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     assert rc == 0
     p, spec, meta = L.load_fit(out)
     assert meta["mode"] == "supervised" and spec.n_markers == N
+    assert meta["stopped"] in ("converged", "no decrease", "max iterations")
     assert np.all(np.isfinite(np.asarray(p.sigma_chol)))
+    # ``dlojax label --params`` reads the file and labels as the library does with it.
+    from dlojax import cli
+    from dlojax.labeling import label
+
+    est = tmp_path / "est.npz"
+    few = tmp_path / "few.npz"
+    np.savez(few, points=np.asarray(data.points[:8]))
+    assert cli.main(["label", str(few), "--markers", str(N), "--spacing",
+                     str(float(SPEC.spacing)), "--no-refine", "--no-progress", "--params",
+                     str(out), "--out", str(est)]) == 0
+    with np.load(est) as z:
+        got = z["labels"]
+    np.testing.assert_array_equal(got, np.asarray(label(data.points[:8], SPEC, p).labels))
     np.savez(rec, points=np.asarray(data.points))
     rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
                        "--steps", "20", "--rounds", "2", "--noise",
