@@ -237,6 +237,13 @@ def main():
     adam_curves = {k: v for k, v in wp_curves.items() if not k.startswith("selection")}
     lines += ["", f"## Is the fit well posed? Selection NLL on {N_TRAIN} training frames "
               "(clean, occluded, looped), from both starts", "",
+              "The selection NLL is evaluated at each fit's own slack: Adam resets the "
+              "slack from its fitted Sigma_rr (4 standard deviations) after every step, and a "
+              "narrower reach both removes competitors and drops the true steps it cannot "
+              "reach from the loss, which is why its NLL is lower; the Newton fits hold the "
+              "slack at its derived value. Without the prior Newton reaches the same NLL from "
+              "both starts but not the same occlusion and outlier penalties: the data do not "
+              "determine them.", "",
               "| start | method | iterations | stopped | selection NLL (no prior) | "
               "time (s) | parameters |", "|---|---|---|---|---|---|---|"]
     for r in wp_rows:
