@@ -7,7 +7,10 @@ slot (an ``order``, -1 where the marker is hidden), it
    not knots; past a hidden end the spline continues on the circle through the three
    outermost observed markers, the piecewise-constant-curvature guess);
 2. optionally refines all N markers under known span lengths and least bending
-   (:mod:`dlojax.refine`), hidden markers starting on that spline;
+   (:mod:`dlojax.refine`), hidden markers starting on that spline; hidden markers past
+   the outermost observed ones, where no data act and least bending would only
+   straighten the guess, are then placed again on the continuation of the refined
+   observed section;
 3. samples the centerline at S points evenly spaced in its own arc length, from slot 0
    to slot N-1.
 
@@ -44,7 +47,8 @@ class Reconstruction(NamedTuple):
         span_rms: float (B,): RMS of (span arc length - gap), metres.
         bending: float (B,): integral of squared curvature, 1/metre.
         loss_start, loss_end: float (B,): refinement energy before and after (equal
-            without refinement).
+            without refinement), before the ends past the outermost observed markers
+            are predicted again (see below).
         curve_length: float (B,): arc length of the returned curve, metres.
 
     The residuals are those of the natural spline through all N returned markers.
@@ -74,6 +78,15 @@ def gather_slots(points, order):
     return jnp.where(mask[..., None], p, 0.0), mask
 
 
+def _observed_span(mask):
+    """bool (B, N): slots from the first observed one to the last (gaps inside included)."""
+    n = mask.shape[-1]
+    idx = jnp.arange(n)
+    first = jnp.argmax(mask, axis=-1)
+    last = n - 1 - jnp.argmax(mask[..., ::-1], axis=-1)
+    return (idx >= first[..., None]) & (idx <= last[..., None])
+
+
 @partial(jax.jit, static_argnames=("samples", "refine", "extrapolate"))
 def _reconstruct(points, order, s, params, samples, refine, extrapolate):
     p, mask = gather_slots(points, order)
@@ -81,28 +94,36 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
     ok = count >= 2
     spl0 = sp.fit(s, p, mask)
     x0 = sp.evaluate(spl0, s, extrapolate=extrapolate)
+    basis = spline_basis(s, params.nodes)
+
+    def residuals(xx, pp, mm):
+        t = energy_terms(xx, pp, mm, s, params, basis)
+        n_obs = jnp.maximum(jnp.sum(mm), 1)
+        e = t["data"] + t["length"] + t["bending"]
+        return (jnp.sqrt(jnp.sum(t["sq"]) / n_obs), jnp.sum(t["lengths"]) - (s[-1] - s[0]),
+                jnp.sqrt(jnp.mean((t["lengths"] - jnp.diff(s)) ** 2)), t["bending_raw"], e)
+
     if refine:
         res = _refine(x0, p, mask, s, params)
         # Frames without two observed markers keep the (meaningless) start; flagged below.
         x = jnp.where(ok[:, None, None], res.markers, x0)
+        # Past the outermost observed marker no data act, and least bending would only
+        # straighten the guessed end: it is predicted again from the refined observed
+        # section, by the same continuation as the start (measured closer than the
+        # straightened end on smooth random and hanging cables, experiments/
+        # reconstruction_accuracy.py).
+        x = jnp.where(_observed_span(mask)[..., None], x,
+                      sp.evaluate(sp.fit(s, x, _observed_span(mask)), s,
+                                  extrapolate=extrapolate))
         spl = sp.fit(s, x)
         curve, _, total = sp.resample(spl, samples)
-        diag = (res.data_rms, res.length_error, res.span_rms, res.bending, res.loss_start,
-                res.loss_end)
+        *diag, _ = jax.vmap(residuals)(x, p, mask)
+        diag = (*diag, res.loss_start, res.loss_end)
     else:
         x = x0
         curve, _, total = sp.resample(spl0, samples, extrapolate=extrapolate)
-        basis = spline_basis(s, params.nodes)
-
-        def one(xx, pp, mm):
-            t = energy_terms(xx, pp, mm, s, params, basis)
-            n_obs = jnp.maximum(jnp.sum(mm), 1)
-            e = t["data"] + t["length"] + t["bending"]
-            return (jnp.sqrt(jnp.sum(t["sq"]) / n_obs), jnp.sum(t["lengths"]) - (s[-1] - s[0]),
-                    jnp.sqrt(jnp.mean((t["lengths"] - jnp.diff(s)) ** 2)), t["bending_raw"],
-                    e, e)
-
-        diag = jax.vmap(one)(x, p, mask)
+        *diag, e = jax.vmap(residuals)(x, p, mask)
+        diag = (*diag, e, e)
     nan = jnp.asarray(jnp.nan, x.dtype)
     x = jnp.where(ok[:, None, None], x, nan)
     curve = jnp.where(ok[:, None, None], curve, nan)

@@ -75,6 +75,24 @@ def test_hidden_markers_filled_within_a_few_mm(scene):
     assert np.mean(e_on) < 0.8 * np.mean(e_off)
 
 
+def test_hidden_ends_continue_the_refined_shape():
+    # Circle arcs with both end pairs hidden: no data act past the outermost observed
+    # markers, and least bending would straighten the guess there (by ~2 cm at two
+    # spans); the returned ends continue the refined arc.
+    k = jnp.linspace(1.5, 3.0, B)
+    curve = shapes.arc(k)
+    true = np.asarray(shapes.markers_on(curve, SPEC.arclengths))
+    obs = observe(jax.random.PRNGKey(9), true, TrackerModel(noise_std=SIGMA))
+    order = np.array(obs.order)
+    order[:, [0, 1, N - 2, N - 1]] = -1
+    x = np.asarray(reconstruct(obs.points, order, SPEC, samples=64)[0])
+    err = np.linalg.norm(x - true, axis=-1)
+    ends = err[:, [0, 1, N - 2, N - 1]]
+    # the circle through three noisy markers 6.7 cm apart sets the end's error
+    assert np.max(ends) < 1.2e-2 and np.mean(ends) < 4e-3
+    assert np.mean(err[:, 2:N - 2]) < np.sqrt(3) * SIGMA
+
+
 def test_curve_is_close_to_truth(scene):
     from dlojax.metrics import cross_section_error
 
