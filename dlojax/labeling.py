@@ -92,6 +92,22 @@ def _pick(x, i):
     return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=0).astype(x.dtype)
 
 
+# arccos(x) = sqrt(1 - x) * P(x) on [0, 1], |error| <= 2e-8 rad (Abramowitz & Stegun
+# 4.4.46): a square root and a polynomial vectorise, where XLA's arccos (an atan2) runs
+# element by element and was the costliest piece of a walk step.
+_ACOS = (1.5707963050, -0.2145988016, 0.0889789874, -0.0501743046, 0.0308918810,
+         -0.0170881256, 0.0066700901, -0.0012624911)
+
+
+def _fast_arccos(c):
+    x = jnp.abs(c)
+    poly = jnp.zeros_like(x) + _ACOS[-1]
+    for a in _ACOS[-2::-1]:
+        poly = poly * x + a
+    r = jnp.sqrt(jnp.maximum(1.0 - x, 0.0)) * poly
+    return jnp.where(c < 0, jnp.pi - r, r)
+
+
 def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
     """Beam walk from one start row. Returns the final beam (K entries)."""
     m = pts.shape[0]
@@ -153,7 +169,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         t = jnp.where(use_cone, u1, b.tan)
         c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
         sn = jnp.sqrt(1.0 - c * c)
-        phi = jnp.arccos(c)
+        phi = _fast_arccos(c)
         ca, sa = jnp.cos(a1), jnp.sin(a1)
         theta = jnp.where(use_cone, jnp.abs(phi - a1), phi)
         cos_t = jnp.where(use_cone, c * ca + sn * sa, c)

@@ -159,3 +159,11 @@ def test_baselines_same_api(batch):
     r0 = label_none(pts, SPEC)
     rows = np.where(np.isfinite(pts[0, :, 0]))[0][:N]
     np.testing.assert_array_equal(np.asarray(r0.order[0])[: len(rows)], rows)
+
+
+def test_fast_arccos_matches_numpy():
+    from dlojax.labeling import _fast_arccos
+
+    x = np.linspace(-1.0, 1.0, 20001)
+    got = np.asarray(_fast_arccos(jnp.asarray(x, jnp.float32)), np.float64)
+    np.testing.assert_allclose(got, np.arccos(x), atol=1e-6)
