@@ -164,6 +164,6 @@ def test_baselines_same_api(batch):
 def test_fast_arccos_matches_numpy():
     from dlojax.labeling import _fast_arccos
 
-    x = np.linspace(-1.0, 1.0, 20001)
-    got = np.asarray(_fast_arccos(jnp.asarray(x, jnp.float32)), np.float64)
-    np.testing.assert_allclose(got, np.arccos(x), atol=1e-6)
+    x = np.linspace(-1.0, 1.0, 20001).astype(np.float32)  # compared at the same inputs
+    got = np.asarray(_fast_arccos(jnp.asarray(x)), np.float64)
+    np.testing.assert_allclose(got, np.arccos(x.astype(np.float64)), atol=1e-6)
