@@ -15,7 +15,8 @@ from dlojax.estimate import estimate
 from dlojax.field import FieldParams, default_params, null_logit, step_logits
 from dlojax.io import read_estimate, read_points, write_estimate, write_points
 from dlojax.labeling import label
-from dlojax.learn import fit_em, fit_supervised, load_fit, load_params, save_params
+from dlojax.learn import (Prior, consistent_frames, default_prior, fit_em, fit_supervised,
+                          load_fit, load_params, log_prior, save_params)
 from dlojax.reconstruct import Reconstruction, reconstruct
 from dlojax.reference import label_reference
 from dlojax.refine import RefineParams, RefineResult
@@ -32,12 +33,15 @@ __all__ = [
     "FrameStatus",
     "Labeling",
     "Observation",
+    "Prior",
     "Reconstruction",
     "RefineParams",
     "RefineResult",
     "Spline",
     "TrackerModel",
+    "consistent_frames",
     "default_params",
+    "default_prior",
     "estimate",
     "fit_em",
     "fit_supervised",
@@ -47,6 +51,7 @@ __all__ = [
     "label_reference",
     "load_fit",
     "load_params",
+    "log_prior",
     "metrics",
     "null_logit",
     "observe",
