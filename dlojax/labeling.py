@@ -289,6 +289,88 @@ def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
     return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
 
 
+def _end_theta(pe, p1, p2, arc1, npts, q, tangent):
+    """Angle at chain end ``pe`` between its outward tangent and ``q - pe``.
+
+    ``p1``, ``p2``: the next two chain points inward (``arc1``: arc length pe-p1); the
+    tangent is the circle's through p2, p1, pe where the chain has 3+ points (and the
+    tangent rule is not ``"chord"``), else the cone of the chord p1 -> pe.
+    """
+    d = q - pe
+    rho = safe_norm(d)
+    chord = pe - p1
+    cn = safe_norm(chord)
+    a1 = F.inv_sinc(safe_div(cn, jnp.where(arc1 > 0, arc1, 1.0)))
+    theta = F.cone_theta(safe_div(chord, cn), a1, d, rho)
+    if tangent != "chord":
+        t = F.circle_tangent(p2, p1, pe)
+        th_c = jnp.arccos(jnp.clip(safe_div(jnp.sum(d * t), rho), -1.0 + 1e-7, 1.0 - 1e-7))
+        theta = jnp.where(npts >= 3, th_c, theta)
+    return rho, theta
+
+
+def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
+    """How well one chain explains the anchor (where slot 0 sits), and where it puts it.
+
+    The anchor is one more point of the cable, at slot 0: seen from either end of the
+    chain with that end's outward tangent, ``h`` hidden slots away (h = 0 .. the slots
+    the chain leaves free), it is scored by the same field as a step of h arcs (the
+    bending prior included). h = 0 means the end detection is slot 0 itself: its
+    distance to the anchor is then judged by the field's chord noise alone. Every hidden
+    marker is charged by the walk already, so only the fit differs between placements.
+
+    Returns:
+        (gain, rev, h0): the best placement's log-likelihood (``-inf`` if none is within
+        reach), whether the chain's last point is slot 0's end, and the slot of the end
+        detection nearest the anchor.
+    """
+    n = arcl.shape[0]
+    m = pts.shape[0]
+    last_slot = b.slot
+    spare = n - 1 - last_slot
+
+    def slot_of(r):
+        return jnp.argmax(b.order == r)
+
+    def pick(r):
+        return _pick(pts, jnp.clip(r, 0, m - 1))
+
+    hd = b.head
+    s1 = slot_of(hd[1])
+    rho_a, th_a = _end_theta(pick(hd[0]), pick(hd[1]), pick(hd[2]), _pick(arcl, s1),
+                             b.npts, anchor, tangent)
+    sp = slot_of(b.prev)
+    rho_b, th_b = _end_theta(pick(b.cur), pick(b.prev), pick(b.prev2),
+                             _pick(arcl, last_slot) - _pick(arcl, sp), b.npts, anchor, tangent)
+    h = jnp.arange(n)
+    arc_h = jnp.where(h >= 1, arcl, 1.0)
+    g1 = arcl[1] - arcl[0] if n > 1 else jnp.asarray(1.0, pts.dtype)
+    l11 = jnp.exp(params.sigma_chol[0])
+    logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
+    sl = F.slack(params)
+
+    def fit(rho, theta):
+        ll = (F.log_likelihood(rho / arc_h, theta, params, jnp.maximum(h, 1))
+              - F.bend_weight(params) * theta * theta)
+        at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)
+        ll = jnp.where(h == 0, at, ll)
+        ok = (h <= spare) & ((h == 0) | (rho <= arc_h * (1.0 + sl)))
+        return jnp.where(ok, ll, -jnp.inf)
+
+    both = jnp.stack([fit(rho_a, th_a), fit(rho_b, th_b)])  # (2, N): end, h
+    best = jnp.argmax(both.reshape(-1))
+    return both.reshape(-1)[best], best // n == 1, (best % n).astype(jnp.int32)
+
+
+def _place(order_rel, last_slot, rev, h0):
+    """Final (N,) order: relative slots 0..last_slot, reversed if ``rev``, shifted by h0."""
+    n = order_rel.shape[0]
+    i = jnp.arange(n) - h0
+    src = jnp.where(rev, last_slot - i, i)
+    ok = (i >= 0) & (i <= last_slot)
+    return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
+
+
 def end_scores(pts, valid, spacing):
     """How end-like each detection is (M,), higher = more end-like.
 
@@ -333,18 +415,28 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
     score = jnp.where(start_ok[:, None], beams.score, -jnp.inf).reshape(-1)
     bend = beams.bend.reshape(-1)
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
+    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
+    if anchor is not None:
+        # The anchor is a point of the cable at slot 0: each chain is also judged by how
+        # well it explains it (h = 0 always can, so the fit is finite for every chain).
+        afit, arev, ah0 = jax.vmap(
+            lambda b: _anchor_fit(pts, b, a, arcl, params, tangent))(flat)
+        explained = jnp.isfinite(afit)
+        score = score + jnp.where(explained, afit, 0.0)
     best = jnp.max(score)
     near = score >= best - tie_margin
     pick = jnp.argmin(jnp.where(near, bend, jnp.inf))
-    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
     order_rel = flat.order[pick]
     last_slot = flat.slot[pick]
     npts = flat.npts[pick]
     chain_score = score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
 
-    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
     tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
     order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
+    if anchor is not None:
+        order = jnp.where(explained[pick],
+                          _place(order_rel, last_slot, arev[pick], ah0[pick]), order)
     labels = labels_from_order(order, m)
 
     status = jnp.where(

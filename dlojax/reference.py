@@ -227,6 +227,49 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
     return beam
 
 
+def _end_theta(pe, p1, p2, arc1, npts, q, tangent):
+    d = q - pe
+    rho = _norm(d)
+    chord = pe - p1
+    cn = _norm(chord)
+    a1 = float(_inv_sinc(_div(cn, arc1 if arc1 > 0 else 1.0)))
+    if tangent != "chord" and npts >= 3:
+        t = _circle_tangent(p2, p1, pe)
+        return rho, float(_acos(_div(np.dot(d, t), rho)))
+    return rho, abs(float(_acos(_div(np.dot(d, _div(chord, cn)), rho))) - a1)
+
+
+def _anchor_fit(pts, e, anchor, arcl, p, tangent):
+    """(fit, rev, h0) of the anchor at slot 0 (see dlojax.labeling._anchor_fit)."""
+    n = arcl.shape[0]
+    if not np.isfinite(e["score"]) or e["npts"] < 2:
+        return 0.0, False, 0
+    order, last = e["order"], e["slot"]
+    slot = {int(r): s for s, r in enumerate(order) if r >= 0}
+    h = e["head"]
+    rows = [int(r) for r in order if r >= 0]
+    p2a = pts[h[2]] if len(h) > 2 else pts[h[0]]
+    ends = [
+        _end_theta(pts[h[0]], pts[h[1]], p2a, arcl[slot[h[1]]], e["npts"], anchor, tangent),
+        _end_theta(pts[rows[-1]], pts[rows[-2]], pts[rows[-3]] if len(rows) > 2 else pts[rows[0]],
+                   arcl[last] - arcl[slot[rows[-2]]], e["npts"], anchor, tangent),
+    ]
+    g1 = arcl[1] - arcl[0] if n > 1 else 1.0
+    best = (-np.inf, False, 0)
+    for end, (rho, theta) in enumerate(ends):
+        for hh in range(0, n - last):
+            if hh == 0:
+                f = (-0.5 * (rho / g1) ** 2 / p["s11"] - math.log(2.0 * math.pi)
+                     - 0.5 * p["logdet"])
+            else:
+                if rho > arcl[hh] * (1.0 + p["slack"]):
+                    continue
+                f = float(_ll(rho / arcl[hh], theta, hh, p)) - p["bend"] * theta**2
+            if f > best[0]:
+                best = (f, end == 1, hh)
+    return best
+
+
 def _end_scores(pts, valid, spacing):
     m = pts.shape[0]
     out = np.full(m, -np.inf)
@@ -266,6 +309,9 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
                 e = dict(e, score=-np.inf)
             entries.append(e)
     scores = np.array([e["score"] for e in entries])
+    if anchor is not None:
+        fits = [_anchor_fit(pts, e, anchor, arcl, p, tangent) for e in entries]
+        scores = scores + np.array([f[0] for f in fits])
     best = scores.max()
     if not np.isfinite(best):
         return fail._replace(status=FrameStatus.NO_CHAIN)
@@ -277,13 +323,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     order_rel, last = e["order"], e["slot"]
     first, lastp = pts[order_rel[0]], pts[order_rel[last]]
     if anchor is not None:
-        d0, d1 = _norm(first - anchor), _norm(lastp - anchor)
-        rev = d1 < d0
-        dnear = min(d0, d1)
-        spare = n - 1 - last
-        tol = p["slack"] * spacing
-        reach = [h for h in range(n) if arcl[h] >= dnear - tol and h <= spare]
-        h0 = reach[0] if reach else spare
+        rev, h0 = fits[pick][1], fits[pick][2]
     else:
         rev = _norm(lastp) < _norm(first)
         h0 = 0
@@ -296,7 +336,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     for slot, row in enumerate(order):
         if row >= 0:
             labels[row] = slot
-    score = e["score"] - p["out"] * (valid.sum() - 1)
+    score = scores[pick] - p["out"] * (valid.sum() - 1)
     return Labeling(order, labels, score, True, FrameStatus.OK)
 
 
