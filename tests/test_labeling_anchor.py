@@ -1,0 +1,50 @@
+"""The anchor (where slot 0 sits) is scored as a point of the cable by the field.
+
+Constructed frames that the nearest-end rule got wrong: a tightly bent anchored end
+whose first markers are hidden (the offset of the chain depends on the curvature, not
+on the first arc that reaches the anchor), and the two end markers merged into one
+detection at their mean (half a spacing from the anchor: it cannot be slot 0).
+"""
+
+import _synth as S
+import numpy as np
+import pytest
+
+from dlojax.labeling import label
+from dlojax.reference import label_reference
+from dlojax.spec import DLOSpec
+
+N, M = 8, 11
+SPACING = 1.0 / (N - 1)
+SPEC = DLOSpec(N, SPACING)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    rng = np.random.default_rng(3)
+    pts, labels, anchors = [], [], []
+    for curv in (6.0, 8.0):  # bend radius 12-17 cm, a bit more than one spacing
+        mk = S.arc(N, SPACING, curv)
+        for rev in (False, True):
+            m = mk[::-1] if rev else mk  # the anchored end either way round in space
+            for hide, ghosts in (((0, 1, 2), []), ((0, 1), [(m[0] + m[1]) / 2])):
+                p, lab, _ = S.observe(rng, m, m_rows=M, hide=hide, ghosts=ghosts)
+                pts.append(p)
+                labels.append(lab)
+                anchors.append(m[0])
+    return np.stack(pts), np.stack(labels), np.stack(anchors)
+
+
+def test_bent_anchored_end_hidden_or_merged(frames):
+    pts, labels, anchors = frames
+    res = label(pts, SPEC, anchor=anchors)
+    assert np.all(np.asarray(res.ok))
+    np.testing.assert_array_equal(np.asarray(res.labels), labels)
+
+
+def test_anchor_fit_agrees_with_reference(frames):
+    pts, _, anchors = frames
+    got = label(pts, SPEC, anchor=anchors)
+    ref = label_reference(pts, SPEC, anchor=anchors)
+    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
+    np.testing.assert_allclose(np.asarray(got.score), ref.score, rtol=1e-4, atol=1e-3)
