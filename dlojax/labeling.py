@@ -2,9 +2,10 @@
 
 One frame at a time (:func:`label_frame`), batched with ``vmap`` at the public edge
 (:func:`label`). For every start (all detections, or the most end-like ones) a beam of the
-K best partial chains walks ``N - 1`` steps under ``lax.scan``; each step scores every
-detection with the PCC field (:mod:`dlojax.field`) given a local tangent, may skip over
-hidden markers, or stops. A chain's score is
+K best partial chains walks ``N - 1`` steps under ``lax.scan`` (K = 1: one greedy walk
+for each of the ``FIRST_STEPS`` best first steps, a choice no tangent informs); each step
+scores every detection with the PCC field (:mod:`dlojax.field`) given a local tangent,
+may skip over hidden markers, or stops. A chain's score is
 
     sum over steps [field log-likelihood - w theta^2]
         - occlusion penalty * (hidden markers) - outlier penalty * (detections left out),
@@ -16,11 +17,13 @@ and the chain of highest score wins; among chains within ``tie_margin`` nats of 
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
 
-Orientation: with an ``anchor`` the chain end nearer the anchor is slot 0's side, and the
-number of hidden slots before the first detection is the slot whose arc length is nearest
-the anchor's distance to it (the anchor is where slot 0 sits, e.g. the clamp). Without an
-anchor, slot 0 is the chain end nearer the coordinate origin and the chain starts at slot
-0 (hidden markers at the ends are all put after the last detection).
+Orientation: with an ``anchor`` (where slot 0 sits, e.g. the clamp) the anchor is scored
+as a point of the cable: seen from either chain end with that end's tangent, h hidden
+slots away, under the same field (see :func:`_anchor_fit`); the fit joins every chain's
+score, and the best placement fixes which end is slot 0 and how many end markers are
+hidden before the first detection. Without an anchor, slot 0 is the chain end nearer the
+coordinate origin and the chain starts at slot 0 (hidden markers at the ends are all put
+after the last detection).
 """
 
 from __future__ import annotations
@@ -38,6 +41,11 @@ from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 __all__ = ["label", "label_frame", "TANGENTS"]
 
 TANGENTS = ("circle", "chord", "reflect")
+
+# First steps kept per start by the greedy walk (K = 1): the first step has no tangent,
+# so the nearest detection on the locus may be a neighbouring turn of a loop; the true
+# second marker is then nearly always the runner-up.
+FIRST_STEPS = 2
 
 # Counts traces of the batched core (a test checks a second call does not retrace).
 _TRACES = {"n": 0}
@@ -82,8 +90,11 @@ def _pick(x, i):
     return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=0).astype(x.dtype)
 
 
-def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
-    """Beam walk from one start row. Returns the final beam (K entries)."""
+def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None):
+    """Beam walk from one start row. Returns the final beam (K entries).
+
+    ``rank`` (greedy walks only, ``k_beam == 1``): which first step to take, 0 = best.
+    """
     m = pts.shape[0]
     n = spec.n_markers
     arcl = spec.arclengths.astype(pts.dtype)
@@ -97,8 +108,17 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
     theta0 = F.inv_sinc(rho0 / jnp.where(arcl[jnp.clip(k0, 0, n - 1)] > 0,
                                          arcl[jnp.clip(k0, 0, n - 1)], 1.0))
     # Options: K extensions or stop right away (a lone detection: score 0).
+    # The first step has no tangent: every detection within reach fits the locus, and
+    # the choice is only judged once the chain has more points (see _rescore_first).
+    # A greedy walk (K = 1) is therefore run once per kept first step: ``rank`` r takes
+    # the r-th best first step.
+    k_step = k_beam
     opts = jnp.concatenate([gain0, F.null_logit(params, n - 1)[None].astype(dt)])
-    top, idx = jax.lax.top_k(opts, k_beam)
+    if rank is None:
+        top, idx = jax.lax.top_k(opts, k_beam)
+    else:
+        top, idx = jax.lax.top_k(opts, min(FIRST_STEPS, m + 1))
+        top, idx = _pick(top, rank)[None], _pick(idx, rank)[None]
     is_stop = idx == m
     j = jnp.where(is_stop, start, idx)
     kk = jnp.where(is_stop, 0, k0[jnp.clip(idx, 0, m - 1)])
@@ -181,16 +201,16 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         ext = beam.score[:, None] + g
         stay = beam.score[:, None] + jnp.where(
             beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
-        opts = jnp.concatenate([ext, stay], axis=1).reshape(-1)
-        if k_beam == 1:
-            idx = jnp.argmax(opts)[None]
-            top = jnp.max(opts)[None]
+        opts = jnp.concatenate([ext, stay], axis=1)
+        if k_step == 1:
+            choice = jnp.argmax(opts, axis=1)
+            top = jnp.max(opts, axis=1)
         else:
-            top, idx = jax.lax.top_k(opts, k_beam)
-        parent = idx // (m + 1)
-        choice = idx % (m + 1)
+            top, idx = jax.lax.top_k(opts.reshape(-1), k_step)
+            parent = idx // (m + 1)
+            choice = idx % (m + 1)
         is_stop = choice == m
-        if k_beam == 1:
+        if k_step == 1:
             b, kp, thp, a1p, u1p = beam, k, theta, a1, u1
         else:
             sel = jax.vmap(_pick, (None, 0))
@@ -232,8 +252,9 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
 
     if n > 2:
         beam, _ = jax.lax.scan(step, beam, None, length=n - 2)
-    return beam._replace(score=beam.score + jax.vmap(
-        lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam))
+    # (an entry that never had a finite score stays -inf: its first gain is -inf too)
+    fix = jax.vmap(lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam)
+    return beam._replace(score=beam.score + jnp.where(jnp.isfinite(beam.score), fix, 0.0))
 
 
 def _rescore_first(pts, b: _Beam, arcl, params, tangent):
@@ -412,7 +433,13 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
                              k_beam=k_beam, max_skip=max_skip, tangent=tangent)
-    beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
+    if k_beam == 1:
+        # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
+        ranks = jnp.arange(min(FIRST_STEPS, m + 1))
+        beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(starts)
+        beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]), beams)
+    else:
+        beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
     score = jnp.where(start_ok[:, None], beams.score, -jnp.inf).reshape(-1)
     bend = beams.bend.reshape(-1)
     flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)

@@ -17,6 +17,8 @@ from dlojax.spec import DLOSpec, FrameStatus, Labeling
 
 __all__ = ["label_reference"]
 
+FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
+
 
 def _p(params):
     c = np.asarray(params.sigma_chol, float)
@@ -128,6 +130,9 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
     mask0[start] = False
     g0, k0, th0 = _gain(rho0, None, mask0, 0, arcl, p, max_skip)
     opts = np.concatenate([g0, [-p["occ"] * (n - 1)]])
+    k_step = k_beam
+    if k_beam == 1:  # a greedy walk keeps two first steps, each walked greedily
+        k_beam = min(FIRST_STEPS, m + 1)
     top, idx = _top(opts, k_beam)
     beam = []
     for sc, i in zip(top, idx, strict=True):
@@ -145,64 +150,71 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
             e["order"][k0[i]] = i
         beam.append(e)
 
-    for _ in range(max(n - 2, 0)):
-        cands = []
-        for e in beam:
-            pc = pts[e["cur"]]
-            d = pts - pc
-            rho = _norm(d)
-            chord = pc - pts[e["prev"]]
-            cn = _norm(chord)
-            a1 = _inv_sinc(_div(cn, e["arc_last"]))
-            u1 = _div(chord, cn)
-            cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
-            if tangent == "chord" or e["npts"] < 3:
-                theta = cone
+    def walk_on(beam, k_beam):
+        for _ in range(max(n - 2, 0)):
+            cands = []
+            for e in beam:
+                pc = pts[e["cur"]]
+                d = pts - pc
+                rho = _norm(d)
+                chord = pc - pts[e["prev"]]
+                cn = _norm(chord)
+                a1 = _inv_sinc(_div(cn, e["arc_last"]))
+                u1 = _div(chord, cn)
+                cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
+                if tangent == "chord" or e["npts"] < 3:
+                    theta = cone
+                else:
+                    theta = _acos(_div(d @ e["tan"], rho))
+                mask = valid & ~e["visited"] & e["alive"]
+                g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
+                stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
+                cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
+            opts = np.concatenate([c[0] for c in cands])
+            if k_beam == 1:
+                idx = np.array([int(np.argmax(opts))])
+                top = opts[idx]
             else:
-                theta = _acos(_div(d @ e["tan"], rho))
-            mask = valid & ~e["visited"] & e["alive"]
-            g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
-            stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
-            cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
-        opts = np.concatenate([c[0] for c in cands])
-        if k_beam == 1:
-            idx = np.array([int(np.argmax(opts))])
-            top = opts[idx]
-        else:
-            top, idx = _top(opts, k_beam)
-        new = []
-        for sc, i in zip(top, idx, strict=True):
-            par, j = divmod(int(i), m + 1)
-            e = beam[par]
-            e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),
-                      head=list(e["head"]))
-            if j == m:
-                e2["alive"] = False
+                top, idx = _top(opts, k_beam)
+            new = []
+            for sc, i in zip(top, idx, strict=True):
+                par, j = divmod(int(i), m + 1)
+                e = beam[par]
+                e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),
+                          head=list(e["head"]))
+                if j == m:
+                    e2["alive"] = False
+                    new.append(e2)
+                    continue
+                _, g, k, theta, a1, u1 = cands[par]
+                kk = int(k[j])
+                pc, q = pts[e["cur"]], pts[j]
+                if tangent == "circle":
+                    tan = _circle_tangent(pts[e["prev"]], pc, q)
+                elif tangent == "reflect":
+                    u2 = _div(q - pc, _norm(q - pc))
+                    w = u2 - np.dot(u2, u1) * u1
+                    wn = _norm(w)
+                    w = w / wn if wn > 1e-9 else np.zeros(3)
+                    t_cone = math.cos(a1) * u1 + math.sin(a1) * w
+                    tan = _reflect(e["tan"] if e["npts"] >= 3 else t_cone, u2)
+                else:
+                    tan = e["tan"]
+                ns = e["slot"] + kk
+                e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], npts=e["npts"] + 1,
+                          slot=ns, arc_last=arcl[min(ns, n - 1)] - arcl[e["slot"]], tan=tan)
+                e2["visited"][j] = True
+                e2["order"][ns] = j
+                if len(e2["head"]) < 4:
+                    e2["head"].append(j)
                 new.append(e2)
-                continue
-            _, g, k, theta, a1, u1 = cands[par]
-            kk = int(k[j])
-            pc, q = pts[e["cur"]], pts[j]
-            if tangent == "circle":
-                tan = _circle_tangent(pts[e["prev"]], pc, q)
-            elif tangent == "reflect":
-                u2 = _div(q - pc, _norm(q - pc))
-                w = u2 - np.dot(u2, u1) * u1
-                wn = _norm(w)
-                w = w / wn if wn > 1e-9 else np.zeros(3)
-                t_cone = math.cos(a1) * u1 + math.sin(a1) * w
-                tan = _reflect(e["tan"] if e["npts"] >= 3 else t_cone, u2)
-            else:
-                tan = e["tan"]
-            ns = e["slot"] + kk
-            e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], npts=e["npts"] + 1,
-                      slot=ns, arc_last=arcl[min(ns, n - 1)] - arcl[e["slot"]], tan=tan)
-            e2["visited"][j] = True
-            e2["order"][ns] = j
-            if len(e2["head"]) < 4:
-                e2["head"].append(j)
-            new.append(e2)
-        beam = new
+            beam = new
+        return beam
+
+    if k_step == 1 and k_beam > 1:
+        beam = [x for e in beam for x in walk_on([e], 1)]
+    else:
+        beam = walk_on(beam, k_beam)
 
     for e in beam:  # re-score the first step, judged backwards like the others
         if not np.isfinite(e["score"]) or e["npts"] < 3:

@@ -1,0 +1,43 @@
+"""Spirals on a table whose turns run 0.2-0.6 spacings apart (fixed seeds).
+
+The first step of a walk has no tangent, so from the spiral's end the nearest detection
+on the locus may be a marker of the neighbouring turn; the greedy walk keeps two first
+steps per start. With one, frames 4, 5, 12 and 16 of this set went wrong.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from dlojax import sensor, shapes
+from dlojax.labeling import label
+from dlojax.reference import label_reference
+from dlojax.spec import DLOSpec
+
+N = 16
+SPEC = DLOSpec(N, 1.0 / (N - 1))
+
+
+@pytest.fixture(scope="module")
+def spirals():
+    c = shapes.loops(jax.random.PRNGKey(5), 24, spacing=1.0 / (N - 1), spiral=1.0,
+                     gap=(0.2, 0.6))
+    mk = shapes.markers_on(c, SPEC.arclengths)
+    ob = sensor.observe(jax.random.PRNGKey(6), mk, sensor.TrackerModel())
+    return np.asarray(ob.points), np.asarray(ob.labels), np.asarray(mk[:, 0])
+
+
+def test_tight_spirals(spirals):
+    pts, labels, anchors = spirals
+    res = label(pts, SPEC, anchor=anchors)
+    exact = np.all(np.asarray(res.labels) == labels, axis=1)
+    assert exact[[4, 5, 12, 16]].all()
+    assert exact.sum() >= 22
+
+
+def test_tight_spirals_agree_with_reference(spirals):
+    pts, _, anchors = spirals
+    sel = [4, 5, 12, 16]
+    got = label(pts[sel], SPEC, anchor=anchors[sel])
+    ref = label_reference(pts[sel], SPEC, anchor=anchors[sel])
+    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
