@@ -322,7 +322,13 @@ def step_logits(
     if h == 1:
         theta = None
     elif tan is not None:
-        theta = safe_arccos(safe_div(jnp.sum(d * tan, -1), rho))
+        # right after a step over hidden markers the walk uses the cone of the last chord
+        n = arcl.shape[0]
+        s = jnp.asarray(slot)
+        gap1 = jnp.where(s > 0, jnp.take(arcl, jnp.clip(s, 0, n - 1))
+                         - jnp.take(arcl, jnp.clip(s - 1, 0, n - 1)), 0.0)
+        circ = safe_arccos(safe_div(jnp.sum(d * tan, -1), rho))
+        theta = jnp.where(prev_arcs[-1] > 1.5 * gap1, cone, circ)
     else:
         theta = cone
     return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)

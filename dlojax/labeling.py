@@ -185,7 +185,12 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         u1 = safe_div(chord, cn)
         # One arccos per candidate: against the tangent, or (cone rule) against the last
         # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
-        use_cone = (b.npts < 3) if tangent != "chord" else jnp.array(True)
+        # Right after a step over hidden markers the circle through the last three points
+        # would assume one curvature across the unseen span and the chord before it; the
+        # cone of the last chord assumes only the constant-curvature arc it spans.
+        gap1 = _pick(arcl, b.slot) - _pick(arcl, b.slot - 1)
+        skipped = b.arc_last > 1.5 * gap1
+        use_cone = (b.npts < 3) | skipped if tangent != "chord" else jnp.array(True)
         t = jnp.where(use_cone, u1, b.tan)
         c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
         sn = jnp.sqrt(1.0 - c * c)

@@ -162,7 +162,9 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                 a1 = _inv_sinc(_div(cn, e["arc_last"]))
                 u1 = _div(chord, cn)
                 cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
-                if tangent == "chord" or e["npts"] < 3:
+                gap1 = arcl[e["slot"]] - arcl[max(e["slot"] - 1, 0)] if e["slot"] > 0 else 0.0
+                skipped = e["arc_last"] > 1.5 * gap1
+                if tangent == "chord" or e["npts"] < 3 or skipped:
                     theta = cone
                 else:
                     theta = _acos(_div(d @ e["tan"], rho))
