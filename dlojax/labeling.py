@@ -3,9 +3,10 @@
 One frame at a time (:func:`label_frame`), batched with ``vmap`` at the public edge
 (:func:`label`), a batch cut over the CPU's cores (:mod:`dlojax.parallel`). For every
 start (the most end-like detections, :data:`DEFAULT_STARTS` of them, or all) a beam of the
-K best partial chains walks ``N - 1`` steps under ``lax.scan``; each step scores every
-detection with the PCC field (:mod:`dlojax.field`) given a local tangent, may skip over
-hidden markers, or stops. A chain's score is
+K best partial chains walks ``N - 1`` steps under ``lax.scan`` (K = 1: one greedy walk
+for each of the ``FIRST_STEPS`` best first steps, a choice no tangent informs); each step
+scores every detection with the PCC field (:mod:`dlojax.field`) given a local tangent,
+may skip over hidden markers, or stops. A chain's score is
 
     sum over steps [field log-likelihood - w theta^2]
         - occlusion penalty * (hidden markers) - outlier penalty * (detections left out),
@@ -17,11 +18,13 @@ and the chain of highest score wins; among chains within ``tie_margin`` nats of 
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
 
-Orientation: with an ``anchor`` the chain end nearer the anchor is slot 0's side, and the
-number of hidden slots before the first detection is the slot whose arc length is nearest
-the anchor's distance to it (the anchor is where slot 0 sits, e.g. the clamp). Without an
-anchor, slot 0 is the chain end nearer the coordinate origin and the chain starts at slot
-0 (hidden markers at the ends are all put after the last detection).
+Orientation: with an ``anchor`` (where slot 0 sits, e.g. the clamp) the anchor is scored
+as a point of the cable: seen from either chain end with that end's tangent, h hidden
+slots away, under the same field (see :func:`_anchor_fit`); the fit joins every chain's
+score, and the best placement fixes which end is slot 0 and how many end markers are
+hidden before the first detection. Without an anchor, slot 0 is the chain end nearer the
+coordinate origin and the chain starts at slot 0 (hidden markers at the ends are all put
+after the last detection).
 """
 
 from __future__ import annotations
@@ -41,6 +44,11 @@ from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 __all__ = ["label", "label_frame", "TANGENTS"]
 
 TANGENTS = ("circle", "chord", "reflect")
+
+# First steps kept per start by the greedy walk (K = 1): the first step has no tangent,
+# so the nearest detection on the locus may be a neighbouring turn of a loop; the true
+# second marker is then nearly always the runner-up.
+FIRST_STEPS = 2
 
 DEFAULT_STARTS = 8
 """Walks per frame by default. A chain has two ends; the rest of the starts are for what
@@ -108,8 +116,11 @@ def _fast_arccos(c):
     return jnp.where(c < 0, jnp.pi - r, r)
 
 
-def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
-    """Beam walk from one start row. Returns the final beam (K entries)."""
+def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None):
+    """Beam walk from one start row. Returns the final beam (K entries).
+
+    ``rank`` (greedy walks only, ``k_beam == 1``): which first step to take, 0 = best.
+    """
     m = pts.shape[0]
     n = spec.n_markers
     arcl = spec.arclengths.astype(pts.dtype)
@@ -123,8 +134,17 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
     theta0 = F.inv_sinc(rho0 / jnp.where(arcl[jnp.clip(k0, 0, n - 1)] > 0,
                                          arcl[jnp.clip(k0, 0, n - 1)], 1.0))
     # Options: K extensions or stop right away (a lone detection: score 0).
+    # The first step has no tangent: every detection within reach fits the locus, and
+    # the choice is only judged once the chain has more points (see _rescore_first).
+    # A greedy walk (K = 1) is therefore run once per kept first step: ``rank`` r takes
+    # the r-th best first step.
+    k_step = k_beam
     opts = jnp.concatenate([gain0, F.null_logit(params, n - 1)[None].astype(dt)])
-    top, idx = jax.lax.top_k(opts, k_beam)
+    if rank is None:
+        top, idx = jax.lax.top_k(opts, k_beam)
+    else:
+        top, idx = jax.lax.top_k(opts, min(FIRST_STEPS, m + 1))
+        top, idx = _pick(top, rank)[None], _pick(idx, rank)[None]
     is_stop = idx == m
     j = jnp.where(is_stop, start, idx)
     kk = jnp.where(is_stop, 0, k0[jnp.clip(idx, 0, m - 1)])
@@ -165,7 +185,12 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         u1 = safe_div(chord, cn)
         # One arccos per candidate: against the tangent, or (cone rule) against the last
         # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
-        use_cone = (b.npts < 3) if tangent != "chord" else jnp.array(True)
+        # Right after a step over hidden markers the circle through the last three points
+        # would assume one curvature across the unseen span and the chord before it; the
+        # cone of the last chord assumes only the constant-curvature arc it spans.
+        gap1 = _pick(arcl, b.slot) - _pick(arcl, b.slot - 1)
+        skipped = b.arc_last > 1.5 * gap1
+        use_cone = (b.npts < 3) | skipped if tangent != "chord" else jnp.array(True)
         t = jnp.where(use_cone, u1, b.tan)
         c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
         sn = jnp.sqrt(1.0 - c * c)
@@ -207,16 +232,16 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
         ext = beam.score[:, None] + g
         stay = beam.score[:, None] + jnp.where(
             beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
-        opts = jnp.concatenate([ext, stay], axis=1).reshape(-1)
-        if k_beam == 1:
-            idx = jnp.argmax(opts)[None]
-            top = jnp.max(opts)[None]
+        opts = jnp.concatenate([ext, stay], axis=1)
+        if k_step == 1:
+            choice = jnp.argmax(opts, axis=1)
+            top = jnp.max(opts, axis=1)
         else:
-            top, idx = jax.lax.top_k(opts, k_beam)
-        parent = idx // (m + 1)
-        choice = idx % (m + 1)
+            top, idx = jax.lax.top_k(opts.reshape(-1), k_step)
+            parent = idx // (m + 1)
+            choice = idx % (m + 1)
         is_stop = choice == m
-        if k_beam == 1:
+        if k_step == 1:
             b, kp, thp, a1p, u1p = beam, k, theta, a1, u1
         else:
             sel = jax.vmap(_pick, (None, 0))
@@ -258,8 +283,9 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent):
 
     if n > 2:
         beam, _ = jax.lax.scan(step, beam, None, length=n - 2)
-    return beam._replace(score=beam.score + jax.vmap(
-        lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam))
+    # (an entry that never had a finite score stays -inf: its first gain is -inf too)
+    fix = jax.vmap(lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam)
+    return beam._replace(score=beam.score + jnp.where(jnp.isfinite(beam.score), fix, 0.0))
 
 
 def _rescore_first(pts, b: _Beam, arcl, params, tangent):
@@ -315,6 +341,88 @@ def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
     return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
 
 
+def _end_theta(pe, p1, p2, arc1, npts, q, tangent):
+    """Angle at chain end ``pe`` between its outward tangent and ``q - pe``.
+
+    ``p1``, ``p2``: the next two chain points inward (``arc1``: arc length pe-p1); the
+    tangent is the circle's through p2, p1, pe where the chain has 3+ points (and the
+    tangent rule is not ``"chord"``), else the cone of the chord p1 -> pe.
+    """
+    d = q - pe
+    rho = safe_norm(d)
+    chord = pe - p1
+    cn = safe_norm(chord)
+    a1 = F.inv_sinc(safe_div(cn, jnp.where(arc1 > 0, arc1, 1.0)))
+    theta = F.cone_theta(safe_div(chord, cn), a1, d, rho)
+    if tangent != "chord":
+        t = F.circle_tangent(p2, p1, pe)
+        th_c = jnp.arccos(jnp.clip(safe_div(jnp.sum(d * t), rho), -1.0 + 1e-7, 1.0 - 1e-7))
+        theta = jnp.where(npts >= 3, th_c, theta)
+    return rho, theta
+
+
+def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
+    """How well one chain explains the anchor (where slot 0 sits), and where it puts it.
+
+    The anchor is one more point of the cable, at slot 0: seen from either end of the
+    chain with that end's outward tangent, ``h`` hidden slots away (h = 0 .. the slots
+    the chain leaves free), it is scored by the same field as a step of h arcs (the
+    bending prior included). h = 0 means the end detection is slot 0 itself: its
+    distance to the anchor is then judged by the field's chord noise alone. Every hidden
+    marker is charged by the walk already, so only the fit differs between placements.
+
+    Returns:
+        (gain, rev, h0): the best placement's log-likelihood (``-inf`` if none is within
+        reach), whether the chain's last point is slot 0's end, and the slot of the end
+        detection nearest the anchor.
+    """
+    n = arcl.shape[0]
+    m = pts.shape[0]
+    last_slot = b.slot
+    spare = n - 1 - last_slot
+
+    def slot_of(r):
+        return jnp.argmax(b.order == r)
+
+    def pick(r):
+        return _pick(pts, jnp.clip(r, 0, m - 1))
+
+    hd = b.head
+    s1 = slot_of(hd[1])
+    rho_a, th_a = _end_theta(pick(hd[0]), pick(hd[1]), pick(hd[2]), _pick(arcl, s1),
+                             b.npts, anchor, tangent)
+    sp = slot_of(b.prev)
+    rho_b, th_b = _end_theta(pick(b.cur), pick(b.prev), pick(b.prev2),
+                             _pick(arcl, last_slot) - _pick(arcl, sp), b.npts, anchor, tangent)
+    h = jnp.arange(n)
+    arc_h = jnp.where(h >= 1, arcl, 1.0)
+    g1 = arcl[1] - arcl[0] if n > 1 else jnp.asarray(1.0, pts.dtype)
+    l11 = jnp.exp(params.sigma_chol[0])
+    logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
+    sl = F.slack(params)
+
+    def fit(rho, theta):
+        ll = (F.log_likelihood(rho / arc_h, theta, params, jnp.maximum(h, 1))
+              - F.bend_weight(params) * theta * theta)
+        at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)
+        ll = jnp.where(h == 0, at, ll)
+        ok = (h <= spare) & ((h == 0) | (rho <= arc_h * (1.0 + sl)))
+        return jnp.where(ok, ll, -jnp.inf)
+
+    both = jnp.stack([fit(rho_a, th_a), fit(rho_b, th_b)])  # (2, N): end, h
+    best = jnp.argmax(both.reshape(-1))
+    return both.reshape(-1)[best], best // n == 1, (best % n).astype(jnp.int32)
+
+
+def _place(order_rel, last_slot, rev, h0):
+    """Final (N,) order: relative slots 0..last_slot, reversed if ``rev``, shifted by h0."""
+    n = order_rel.shape[0]
+    i = jnp.arange(n) - h0
+    src = jnp.where(rev, last_slot - i, i)
+    ok = (i >= 0) & (i <= last_slot)
+    return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
+
+
 def end_scores(pts, valid, spacing):
     """How end-like each detection is (M,), higher = more end-like.
 
@@ -360,21 +468,37 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
                              k_beam=k_beam, max_skip=max_skip, tangent=tangent)
-    beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
+    if k_beam == 1:
+        # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
+        ranks = jnp.arange(min(FIRST_STEPS, m + 1))
+        beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(starts)
+        beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]), beams)
+    else:
+        beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
     score = jnp.where(start_ok[:, None], beams.score, -jnp.inf).reshape(-1)
     bend = beams.bend.reshape(-1)
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
+    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
+    if anchor is not None:
+        # The anchor is a point of the cable at slot 0: each chain is also judged by how
+        # well it explains it (h = 0 always can, so the fit is finite for every chain).
+        afit, arev, ah0 = jax.vmap(
+            lambda b: _anchor_fit(pts, b, a, arcl, params, tangent))(flat)
+        explained = jnp.isfinite(afit)
+        score = score + jnp.where(explained, afit, 0.0)
     best = jnp.max(score)
     near = score >= best - tie_margin
     pick = jnp.argmin(jnp.where(near, bend, jnp.inf))
-    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
     order_rel = flat.order[pick]
     last_slot = flat.slot[pick]
     npts = flat.npts[pick]
     chain_score = score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
 
-    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
     tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
     order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
+    if anchor is not None:
+        order = jnp.where(explained[pick],
+                          _place(order_rel, last_slot, arev[pick], ah0[pick]), order)
     labels = labels_from_order(order, m)
 
     status = jnp.where(

@@ -17,6 +17,8 @@ from dlojax.spec import DLOSpec, FrameStatus, Labeling
 
 __all__ = ["label_reference"]
 
+FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
+
 
 def _p(params):
     c = np.asarray(params.sigma_chol, float)
@@ -128,6 +130,9 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
     mask0[start] = False
     g0, k0, th0 = _gain(rho0, None, mask0, 0, arcl, p, max_skip)
     opts = np.concatenate([g0, [-p["occ"] * (n - 1)]])
+    k_step = k_beam
+    if k_beam == 1:  # a greedy walk keeps two first steps, each walked greedily
+        k_beam = min(FIRST_STEPS, m + 1)
     top, idx = _top(opts, k_beam)
     beam = []
     for sc, i in zip(top, idx, strict=True):
@@ -145,64 +150,73 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
             e["order"][k0[i]] = i
         beam.append(e)
 
-    for _ in range(max(n - 2, 0)):
-        cands = []
-        for e in beam:
-            pc = pts[e["cur"]]
-            d = pts - pc
-            rho = _norm(d)
-            chord = pc - pts[e["prev"]]
-            cn = _norm(chord)
-            a1 = _inv_sinc(_div(cn, e["arc_last"]))
-            u1 = _div(chord, cn)
-            cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
-            if tangent == "chord" or e["npts"] < 3:
-                theta = cone
+    def walk_on(beam, k_beam):
+        for _ in range(max(n - 2, 0)):
+            cands = []
+            for e in beam:
+                pc = pts[e["cur"]]
+                d = pts - pc
+                rho = _norm(d)
+                chord = pc - pts[e["prev"]]
+                cn = _norm(chord)
+                a1 = _inv_sinc(_div(cn, e["arc_last"]))
+                u1 = _div(chord, cn)
+                cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
+                gap1 = arcl[e["slot"]] - arcl[max(e["slot"] - 1, 0)] if e["slot"] > 0 else 0.0
+                skipped = e["arc_last"] > 1.5 * gap1
+                if tangent == "chord" or e["npts"] < 3 or skipped:
+                    theta = cone
+                else:
+                    theta = _acos(_div(d @ e["tan"], rho))
+                mask = valid & ~e["visited"] & e["alive"]
+                g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
+                stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
+                cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
+            opts = np.concatenate([c[0] for c in cands])
+            if k_beam == 1:
+                idx = np.array([int(np.argmax(opts))])
+                top = opts[idx]
             else:
-                theta = _acos(_div(d @ e["tan"], rho))
-            mask = valid & ~e["visited"] & e["alive"]
-            g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
-            stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
-            cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
-        opts = np.concatenate([c[0] for c in cands])
-        if k_beam == 1:
-            idx = np.array([int(np.argmax(opts))])
-            top = opts[idx]
-        else:
-            top, idx = _top(opts, k_beam)
-        new = []
-        for sc, i in zip(top, idx, strict=True):
-            par, j = divmod(int(i), m + 1)
-            e = beam[par]
-            e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),
-                      head=list(e["head"]))
-            if j == m:
-                e2["alive"] = False
+                top, idx = _top(opts, k_beam)
+            new = []
+            for sc, i in zip(top, idx, strict=True):
+                par, j = divmod(int(i), m + 1)
+                e = beam[par]
+                e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),
+                          head=list(e["head"]))
+                if j == m:
+                    e2["alive"] = False
+                    new.append(e2)
+                    continue
+                _, g, k, theta, a1, u1 = cands[par]
+                kk = int(k[j])
+                pc, q = pts[e["cur"]], pts[j]
+                if tangent == "circle":
+                    tan = _circle_tangent(pts[e["prev"]], pc, q)
+                elif tangent == "reflect":
+                    u2 = _div(q - pc, _norm(q - pc))
+                    w = u2 - np.dot(u2, u1) * u1
+                    wn = _norm(w)
+                    w = w / wn if wn > 1e-9 else np.zeros(3)
+                    t_cone = math.cos(a1) * u1 + math.sin(a1) * w
+                    tan = _reflect(e["tan"] if e["npts"] >= 3 else t_cone, u2)
+                else:
+                    tan = e["tan"]
+                ns = e["slot"] + kk
+                e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], npts=e["npts"] + 1,
+                          slot=ns, arc_last=arcl[min(ns, n - 1)] - arcl[e["slot"]], tan=tan)
+                e2["visited"][j] = True
+                e2["order"][ns] = j
+                if len(e2["head"]) < 4:
+                    e2["head"].append(j)
                 new.append(e2)
-                continue
-            _, g, k, theta, a1, u1 = cands[par]
-            kk = int(k[j])
-            pc, q = pts[e["cur"]], pts[j]
-            if tangent == "circle":
-                tan = _circle_tangent(pts[e["prev"]], pc, q)
-            elif tangent == "reflect":
-                u2 = _div(q - pc, _norm(q - pc))
-                w = u2 - np.dot(u2, u1) * u1
-                wn = _norm(w)
-                w = w / wn if wn > 1e-9 else np.zeros(3)
-                t_cone = math.cos(a1) * u1 + math.sin(a1) * w
-                tan = _reflect(e["tan"] if e["npts"] >= 3 else t_cone, u2)
-            else:
-                tan = e["tan"]
-            ns = e["slot"] + kk
-            e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], npts=e["npts"] + 1,
-                      slot=ns, arc_last=arcl[min(ns, n - 1)] - arcl[e["slot"]], tan=tan)
-            e2["visited"][j] = True
-            e2["order"][ns] = j
-            if len(e2["head"]) < 4:
-                e2["head"].append(j)
-            new.append(e2)
-        beam = new
+            beam = new
+        return beam
+
+    if k_step == 1 and k_beam > 1:
+        beam = [x for e in beam for x in walk_on([e], 1)]
+    else:
+        beam = walk_on(beam, k_beam)
 
     for e in beam:  # re-score the first step, judged backwards like the others
         if not np.isfinite(e["score"]) or e["npts"] < 3:
@@ -225,6 +239,49 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
              + p["out"])
         e["score"] = e["score"] + float(g) - e["gain0"]
     return beam
+
+
+def _end_theta(pe, p1, p2, arc1, npts, q, tangent):
+    d = q - pe
+    rho = _norm(d)
+    chord = pe - p1
+    cn = _norm(chord)
+    a1 = float(_inv_sinc(_div(cn, arc1 if arc1 > 0 else 1.0)))
+    if tangent != "chord" and npts >= 3:
+        t = _circle_tangent(p2, p1, pe)
+        return rho, float(_acos(_div(np.dot(d, t), rho)))
+    return rho, abs(float(_acos(_div(np.dot(d, _div(chord, cn)), rho))) - a1)
+
+
+def _anchor_fit(pts, e, anchor, arcl, p, tangent):
+    """(fit, rev, h0) of the anchor at slot 0 (see dlojax.labeling._anchor_fit)."""
+    n = arcl.shape[0]
+    if not np.isfinite(e["score"]) or e["npts"] < 2:
+        return 0.0, False, 0
+    order, last = e["order"], e["slot"]
+    slot = {int(r): s for s, r in enumerate(order) if r >= 0}
+    h = e["head"]
+    rows = [int(r) for r in order if r >= 0]
+    p2a = pts[h[2]] if len(h) > 2 else pts[h[0]]
+    ends = [
+        _end_theta(pts[h[0]], pts[h[1]], p2a, arcl[slot[h[1]]], e["npts"], anchor, tangent),
+        _end_theta(pts[rows[-1]], pts[rows[-2]], pts[rows[-3]] if len(rows) > 2 else pts[rows[0]],
+                   arcl[last] - arcl[slot[rows[-2]]], e["npts"], anchor, tangent),
+    ]
+    g1 = arcl[1] - arcl[0] if n > 1 else 1.0
+    best = (-np.inf, False, 0)
+    for end, (rho, theta) in enumerate(ends):
+        for hh in range(0, n - last):
+            if hh == 0:
+                f = (-0.5 * (rho / g1) ** 2 / p["s11"] - math.log(2.0 * math.pi)
+                     - 0.5 * p["logdet"])
+            else:
+                if rho > arcl[hh] * (1.0 + p["slack"]):
+                    continue
+                f = float(_ll(rho / arcl[hh], theta, hh, p)) - p["bend"] * theta**2
+            if f > best[0]:
+                best = (f, end == 1, hh)
+    return best
 
 
 def _end_scores(pts, valid, spacing):
@@ -269,6 +326,9 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
                 e = dict(e, score=-np.inf)
             entries.append(e)
     scores = np.array([e["score"] for e in entries])
+    if anchor is not None:
+        fits = [_anchor_fit(pts, e, anchor, arcl, p, tangent) for e in entries]
+        scores = scores + np.array([f[0] for f in fits])
     best = scores.max()
     if not np.isfinite(best):
         return fail._replace(status=FrameStatus.NO_CHAIN)
@@ -280,13 +340,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     order_rel, last = e["order"], e["slot"]
     first, lastp = pts[order_rel[0]], pts[order_rel[last]]
     if anchor is not None:
-        d0, d1 = _norm(first - anchor), _norm(lastp - anchor)
-        rev = d1 < d0
-        dnear = min(d0, d1)
-        spare = n - 1 - last
-        tol = p["slack"] * spacing
-        reach = [h for h in range(n) if arcl[h] >= dnear - tol and h <= spare]
-        h0 = reach[0] if reach else spare
+        rev, h0 = fits[pick][1], fits[pick][2]
     else:
         rev = _norm(lastp) < _norm(first)
         h0 = 0
@@ -299,7 +353,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     for slot, row in enumerate(order):
         if row >= 0:
             labels[row] = slot
-    score = e["score"] - p["out"] * (valid.sum() - 1)
+    score = scores[pick] - p["out"] * (valid.sum() - 1)
     return Labeling(order, labels, score, True, FrameStatus.OK)
 
 
