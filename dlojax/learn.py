@@ -203,7 +203,8 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         p0 = pts[cur]
         d = pts - p0
         rho = safe_norm(d)
-        # The walk's two tangent rules: cone of the last chord (2 points), circle (3+).
+        # The walk's two tangent rules: cone of the last chord (2 points, or right after
+        # a step over hidden markers), circle (3+).
         chord = p0 - pts[prev]
         cn = safe_norm(chord)
         prev_arc = arcl[rel[t]] - arcl[rel[tm1]]
@@ -211,7 +212,8 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         cone = F.cone_theta(safe_div(chord, cn), a1, d, rho)
         tan = F.circle_tangent(pts[prev2], pts[prev], p0)
         circ = safe_arccos(safe_div(d @ tan, rho))
-        theta = jnp.where(t >= 2, circ, cone)
+        gap1 = jnp.where(rel[t] > 0, arcl[rel[t]] - arcl[jnp.maximum(rel[t] - 1, 0)], 0.0)
+        theta = jnp.where((t >= 2) & ~(prev_arc > 1.5 * gap1), circ, cone)
         mask = valid & (rank > t)
         g1, k1 = F.candidate_gain(rho, theta, mask, rel[t], arcl, params, max_skip)
         g0, k0 = F.candidate_gain(rho, None, mask, 0, arcl, params, max_skip)

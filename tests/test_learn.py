@@ -171,6 +171,39 @@ def test_selection_term_is_a_softmax_over_walk_logits(data):
         np.testing.assert_allclose(float(sel[t]), -float(logp), rtol=1e-4, atol=1e-5)
 
 
+def test_selection_after_a_skip_uses_the_walks_cone_rule(data):
+    """Right after a step over a hidden marker the walk judges the next candidate by the
+    cone of the last chord; the selection term must score that step the same way."""
+    p = F.default_params(SPEC)
+    arcl = np.asarray(SPEC.arclengths)
+    order_np = np.asarray(data.order)
+    found = 0
+    for b in range(order_np.shape[0]):
+        slots = np.flatnonzero(order_np[b] >= 0)
+        rows = order_np[b][slots]
+        ts = [t for t in range(2, len(slots) - 1) if slots[t] - slots[t - 1] > 1]
+        if not ts:
+            continue
+        t = ts[0]
+        pts = data.points[b]
+        sel, sw, _, _ = jax.jit(L.frame_loss_terms)(pts, data.order[b], SPEC, p)
+        valid = np.all(np.isfinite(np.asarray(pts)), -1)
+        rel = slots - slots[0]
+        mask = jnp.asarray(valid & ~np.isin(np.arange(pts.shape[0]), rows[: t + 1]))
+        prev_arcs = jnp.asarray([arcl[rel[t - 1]] - arcl[rel[t - 2]],
+                                 arcl[rel[t]] - arcl[rel[t - 1]]])
+        g, _ = _step_logits(pts[rows[t - 2:t + 1]], jnp.nan_to_num(pts), mask, SPEC, p,
+                            int(rel[t]), prev_arcs)
+        null = F.null_logit(p, N - 1 - int(rel[t]))
+        logp = jax.nn.log_softmax(jnp.concatenate([g, null[None]]))[int(rows[t + 1])]
+        assert float(sw[t]) == 1.0
+        np.testing.assert_allclose(float(sel[t]), -float(logp), rtol=1e-4, atol=1e-5)
+        found += 1
+        if found == 2:
+            break
+    assert found == 2
+
+
 def test_check_grads_small_case(data):
     order = data.order[:3]
     with jax.enable_x64(True):
