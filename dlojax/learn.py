@@ -666,7 +666,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
            prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
            batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
            max_skip: int = 8, density_weight: float = 0.0, same_skip: bool = True,
-           refit: str = "consistent", calibrate: bool = True,
+           refit: str = "ok", calibrate: bool = True,
            label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
@@ -679,14 +679,17 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     prior, nats per step) changed by less than ``rtol`` relative to the previous round's,
     or after ``rounds`` rounds.
 
-    Which frames are refitted (``refit``): ``"consistent"`` (default) keeps the frames
-    whose labeling is consistent with the cable: every slot filled or every detection
-    on the chain. A labeling that leaves a slot empty *and* a detection unexplained says
-    that a marker is hidden while a ghost appears in its place; far more often it is a
-    chain the walk broke off (measured: on looped cables nearly all wrong labelings are
-    of this kind, the right ones never), and refitting to it teaches the field that
-    breaking chains is cheap, which hard EM then confirms round after round. ``"ok"``
-    keeps every frame the labeling could label.
+    Which frames are refitted (``refit``): ``"ok"`` (default) keeps every frame the
+    labeling could label. ``"consistent"`` keeps only the frames whose labeling is
+    consistent with the cable: every slot filled or every detection on the chain (a
+    labeling that leaves a slot empty *and* a detection unexplained is more often a chain
+    the walk broke off than a hidden marker beside a ghost). The filter is not the
+    default because it can select a biased subset: when the start labels many frames
+    with one interior marker left out (a narrow field), the consistent frames are mostly
+    complete chains on looped cables, wrong ones among them, and the field fitted to
+    them narrows further; measured on experiments/learn_noise.py's training frames, the
+    filter then collapsed to labelling 11 % of clean frames right, where ``"ok"`` reaches
+    100 %.
 
     Calibration (``calibrate``, default on): the first round's M-step fits the full NLL
     (selection and density, whatever ``density_weight``), so that Sigma is first set from

@@ -13,7 +13,7 @@
 A frame counts when every detection row has its true label (-1 for ghosts, merged and
 empty rows). Also prints accuracy and time against the beam width K at N = 16.
 
-    PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 1] [--starts 8]
+    PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 1] [--starts 8|all]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
 """
@@ -30,7 +30,7 @@ import numpy as np
 
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
-from dlojax.labeling import label
+from dlojax.labeling import DEFAULT_STARTS, label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
 
@@ -68,12 +68,15 @@ def main():
     ap.add_argument("--frames", type=int, default=500)
     ap.add_argument("--beam", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--starts", type=int, default=None, help="n_starts (default: all)")
+    ap.add_argument("--starts", default=str(DEFAULT_STARTS),
+                    help=f"n_starts, or 'all' (default: the library's, {DEFAULT_STARTS})")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
     args = ap.parse_args()
+    args.starts = None if args.starts == "all" else int(args.starts)
+    starts = "every detection" if args.starts is None else f"{args.starts} starts"
     lines = [f"## Label accuracy: frames with every detection right (%), {args.frames} "
-             f"frames per cell, PCLG beam K = {args.beam}", "",
+             f"frames per cell, PCLG beam K = {args.beam}, {starts}", "",
              "| scenario | N | PCLG | naive | PCLG - naive | bar |",
              "|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)

@@ -275,7 +275,7 @@ def test_em_stops_by_its_rule(data):
         prev = res.history[-2]["loss"]
         assert abs(last["loss"] - prev) <= 0.05 * abs(prev)
     assert all(np.isfinite(h["loss"]) for h in res.history)
-    # Every M-step runs to convergence, on the consistent labelings only.
+    # Every M-step runs to convergence, on the frames the labeling could label.
     assert all(h["stopped"] in ("converged", "no decrease", "skipped") for h in res.history)
     assert all(0 < h["used"] <= h["ok"] for h in res.history)
     with pytest.raises(ValueError):
@@ -304,10 +304,17 @@ def test_em_from_far_off_recovers_the_labels(data):
     assert a_sup > 0.9, a_sup
     for factor in (5.0, 0.2):
         off = L.scale_params(F.default_params(SPEC, noise_std=NOISE), factor)
-        em = L.fit_em(pts, SPEC, off, rounds=4, label_kwargs=dict(anchor=anchor))
+        a_off = acc(off)
+        # On these frames (a ghost in most) the consistency filter keeps the labelings
+        # that do not trade a marker for a ghost, and EM reaches the supervised fit.
+        em = L.fit_em(pts, SPEC, off, rounds=4, refit="consistent",
+                      label_kwargs=dict(anchor=anchor))
         assert em.history[0]["stopped"] == "converged"
-        a_off, a_em = acc(off), acc(em.params)
+        a_em = acc(em.params)
         assert a_em >= a_sup - 0.03, (factor, a_off, a_em, a_sup)
+        # Refitting every labelled frame (the default) ends no worse than it started.
+        a_ok = acc(L.fit_em(pts, SPEC, off, rounds=4, label_kwargs=dict(anchor=anchor)).params)
+        assert a_ok >= a_off, (factor, a_off, a_ok)
 
 
 def test_bad_input():
@@ -364,3 +371,4 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", "0.1", "--supervised",
                          "--out", str(out)]) == 2
     assert "needs" in capsys.readouterr().err
+
