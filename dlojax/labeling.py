@@ -335,10 +335,7 @@ def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
     else:
         rev = safe_norm(last) < safe_norm(first)
         h0 = 0
-    i = jnp.arange(n) - h0
-    src = jnp.where(rev, last_slot - i, i)
-    ok = (i >= 0) & (i <= last_slot)
-    return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
+    return _place(order_rel, last_slot, rev, h0)
 
 
 def _end_theta(pe, p1, p2, arc1, npts, q, tangent):

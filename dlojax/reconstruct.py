@@ -112,9 +112,13 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
         # section, by the same continuation as the start (measured closer than the
         # straightened end on smooth random and hanging cables, experiments/
         # reconstruction_accuracy.py).
-        x = jnp.where(_observed_span(mask)[..., None], x,
-                      sp.evaluate(sp.fit(s, x, _observed_span(mask)), s,
-                                  extrapolate=extrapolate))
+        span = _observed_span(mask)
+        # Frames with both ends observed keep x; the continuation is not differentiated
+        # for them (its unused branch need not have a finite gradient).
+        ends_hidden = ~jnp.all(span, axis=-1)[:, None, None]
+        xc = jnp.where(ends_hidden, x, jax.lax.stop_gradient(x))
+        x = jnp.where(span[..., None], x,
+                      sp.evaluate(sp.fit(s, xc, span), s, extrapolate=extrapolate))
         spl = sp.fit(s, x)
         curve, _, total = sp.resample(spl, samples)
         *diag, _ = jax.vmap(residuals)(x, p, mask)

@@ -123,16 +123,19 @@ def test_finite_gradients_on_straight_cable_with_hidden_markers():
     spec = DLOSpec(n_markers=6, spacing=0.1)
     s = np.asarray(spec.arclengths)
     pts = jnp.asarray(np.stack([s, 0 * s, 0 * s], -1)[None], jnp.float32)
-    order = jnp.array([[-1, 1, -1, 3, 4, -1]])
+    pts = jnp.concatenate([pts, pts])
+    # hidden ends (predicted again after refinement); both ends seen, gaps inside
+    order = jnp.array([[-1, 1, -1, 3, 4, -1], [0, -1, 2, -1, -1, 5]])
     params = RefineParams(steps=5)
 
     @jax.jit
-    def f(pts, w):
+    def f(pts, w, spacing):
         p = RefineParams(bending_weight=w, steps=5)
-        m, c, _ = reconstruct(pts, order, spec, samples=16, refine_params=p)
+        m, c, _ = reconstruct(pts, order, DLOSpec(6, spacing), samples=16, refine_params=p)
         return jnp.sum(c[..., 1] ** 2 + c[..., 0]) + jnp.sum(m)
 
-    g = jax.grad(f, argnums=(0, 1))(pts, jnp.float32(params.bending_weight))
+    g = jax.grad(f, argnums=(0, 1, 2))(pts, jnp.float32(params.bending_weight),
+                                       jnp.float32(0.1))
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(g))
 
 
