@@ -27,8 +27,9 @@ import jax
 import jax.numpy as jnp
 
 from dlojax import spline as sp
-from dlojax.refine import RefineParams, energy_terms, spline_basis
+from dlojax.refine import RefineParams, spline_basis
 from dlojax.refine import refine as _refine
+from dlojax.refine import residuals as _residuals
 from dlojax.spec import DLOSpec, FrameStatus
 
 __all__ = ["Reconstruction", "reconstruct", "gather_slots"]
@@ -97,11 +98,8 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
     basis = spline_basis(s, params.nodes)
 
     def residuals(xx, pp, mm):
-        t = energy_terms(xx, pp, mm, s, params, basis)
-        n_obs = jnp.maximum(jnp.sum(mm), 1)
-        e = t["data"] + t["length"] + t["bending"]
-        return (jnp.sqrt(jnp.sum(t["sq"]) / n_obs), jnp.sum(t["lengths"]) - (s[-1] - s[0]),
-                jnp.sqrt(jnp.mean((t["lengths"] - jnp.diff(s)) ** 2)), t["bending_raw"], e)
+        r = _residuals(xx, pp, mm, s, params, basis)
+        return (r["data_rms"], r["length_error"], r["span_rms"], r["bending"], r["energy"])
 
     if refine:
         res = _refine(x0, p, mask, s, params)

@@ -62,6 +62,7 @@ __all__ = [
     "RefineResult",
     "SplineBasis",
     "energy_terms",
+    "residuals",
     "spline_basis",
     "refine",
     "refine_frame",
@@ -277,17 +278,31 @@ def refine_frame(x0, p, mask, s, params: RefineParams = RefineParams(),
     # end a hair worse than it began. Keep the better of start and end.
     e0, e1 = loss(z0), loss(z)
     x = jnp.where(e1 <= e0, x, x0)
+    r = residuals(x, p, mask, s, params, basis)
+    diag = dict(data_rms=r["data_rms"], length_error=r["length_error"],
+                span_rms=r["span_rms"], bending=r["bending"], loss_start=e0,
+                loss_end=r["energy"])
+    return x, diag
+
+
+def residuals(x, p, mask, s, params: RefineParams, basis: SplineBasis | None = None):
+    """How far one frame's markers are from each constraint (shapes as in
+    :func:`energy_terms`).
+
+    Returns a dict of scalars: ``data_rms`` (RMS distance of observed markers from their
+    detections, m), ``length_error`` (spline length minus the known length, m),
+    ``span_rms`` (RMS of span length minus gap, m), ``bending`` (integral of kappa^2 ds,
+    1/m) and ``energy`` (E).
+    """
     t = energy_terms(x, p, mask, s, params, basis)
     n_obs = jnp.maximum(jnp.sum(mask), 1)
-    diag = dict(
+    return dict(
         data_rms=jnp.sqrt(jnp.sum(t["sq"]) / n_obs),
         length_error=jnp.sum(t["lengths"]) - (s[-1] - s[0]),
         span_rms=jnp.sqrt(jnp.mean((t["lengths"] - jnp.diff(s)) ** 2)),
         bending=t["bending_raw"],
-        loss_start=e0,
-        loss_end=t["data"] + t["length"] + t["bending"],
+        energy=t["data"] + t["length"] + t["bending"],
     )
-    return x, diag
 
 
 def refine(x0, points, mask, s, params: RefineParams | None = None) -> RefineResult:
