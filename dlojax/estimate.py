@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from dlojax.parallel import map_slices
 from dlojax.reconstruct import reconstruct
@@ -39,20 +38,12 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
         curve (B, S, 3), score (B,), ok (B,), status (B,) (the labeling's reason where it
         failed, else the reconstruction's). Without a batch axis for (M, 3) input.
     """
-    from dlojax.labeling import label  # its own module; imported late to keep this light
+    # labeling's own module; imported late to keep this light
+    from dlojax.labeling import _check_inputs, label
 
-    points = points if isinstance(points, jax.Array) else np.asarray(points)
-    single = points.ndim == 2
-    if single:
-        points = points[None]
-    if anchor is not None:
-        anchor = anchor if isinstance(anchor, jax.Array) else np.asarray(anchor)
-        if anchor.shape == (3,) and points.ndim == 3:
-            anchor = (jnp if isinstance(anchor, jax.Array) else np).broadcast_to(
-                anchor, (points.shape[0], 3))
-        if points.ndim == 3 and anchor.shape != (points.shape[0], 3):
-            raise ValueError(f"anchor must have shape (3,) or ({points.shape[0]}, 3), "
-                             f"got {anchor.shape}")
+    # the labeling's boundary checks, once: (B, M, 3) float points and (B, 3) anchors
+    points, a, has_anchor, single = _check_inputs(points, spec, anchor)
+    anchor = a if has_anchor else None
 
     def run(pts, anc):
         lab = label(pts, spec, params, anc, **label_kw)
