@@ -51,6 +51,7 @@ __all__ = [
     "reflect",
     "circle_tangent",
     "cone_theta",
+    "stepped_over_hidden",
     "step_logits",
     "null_logit",
 ]
@@ -246,6 +247,17 @@ def circle_tangent(a, b, c):
     return safe_normalize(reflect(m, u2))
 
 
+def stepped_over_hidden(prev_arc, gap):
+    """Whether the last step (arc length ``prev_arc``) skipped hidden markers, given the
+    gap ``gap`` of one slot before the current point (metres; any shapes that broadcast).
+
+    Right after such a step the walk takes the next angle from the cone of the last chord
+    rather than the circle through the last three points (that circle would assume one
+    curvature across the unseen span).
+    """
+    return prev_arc > 1.5 * gap
+
+
 def cone_theta(prev_dir, prev_half_angle, d, rho):
     """theta of chords ``d`` (..., 3) (lengths ``rho``) from the cone of tangents.
 
@@ -328,7 +340,7 @@ def step_logits(
         gap1 = jnp.where(s > 0, jnp.take(arcl, jnp.clip(s, 0, n - 1))
                          - jnp.take(arcl, jnp.clip(s - 1, 0, n - 1)), 0.0)
         circ = safe_arccos(safe_div(jnp.sum(d * tan, -1), rho))
-        theta = jnp.where(prev_arcs[-1] > 1.5 * gap1, cone, circ)
+        theta = jnp.where(stepped_over_hidden(prev_arcs[-1], gap1), cone, circ)
     else:
         theta = cone
     return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)

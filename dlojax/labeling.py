@@ -189,7 +189,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         # would assume one curvature across the unseen span and the chord before it; the
         # cone of the last chord assumes only the constant-curvature arc it spans.
         gap1 = _pick(arcl, b.slot) - _pick(arcl, b.slot - 1)
-        skipped = b.arc_last > 1.5 * gap1
+        skipped = F.stepped_over_hidden(b.arc_last, gap1)
         use_cone = (b.npts < 3) | skipped if tangent != "chord" else jnp.array(True)
         t = jnp.where(use_cone, u1, b.tan)
         c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)

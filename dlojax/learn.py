@@ -213,7 +213,7 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         tan = F.circle_tangent(pts[prev2], pts[prev], p0)
         circ = safe_arccos(safe_div(d @ tan, rho))
         gap1 = jnp.where(rel[t] > 0, arcl[rel[t]] - arcl[jnp.maximum(rel[t] - 1, 0)], 0.0)
-        theta = jnp.where((t >= 2) & ~(prev_arc > 1.5 * gap1), circ, cone)
+        theta = jnp.where((t >= 2) & ~F.stepped_over_hidden(prev_arc, gap1), circ, cone)
         mask = valid & (rank > t)
         g1, k1 = F.candidate_gain(rho, theta, mask, rel[t], arcl, params, max_skip)
         g0, k0 = F.candidate_gain(rho, None, mask, 0, arcl, params, max_skip)
