@@ -99,6 +99,26 @@ def pclg(points, spec, anchor, samples=128, **label_kw):
     return np.asarray(lab.order), markers, curve, np.asarray(lab.ok) & np.asarray(diag.ok)
 
 
+def plain_spline(points, order, s, samples=257):
+    """The oracle's curve: scipy's natural ``CubicSpline`` in arc length through each
+    frame's observed slots, evaluated at ``samples`` parameters from ``s[0]`` to ``s[-1]``
+    (past a hidden end, the spline's own end cubic continues), frame by frame in Python.
+
+    points (B, M, 3), order int (B, N) (-1 hidden), s (N,) -> (B, samples, 3), NaN for
+    frames with fewer than two observed slots.
+    """
+    from scipy.interpolate import CubicSpline
+
+    pts, order, s = np.asarray(points), np.asarray(order), np.asarray(s)
+    q = np.linspace(s[0], s[-1], samples)
+    out = np.full((len(pts), samples, 3), np.nan)
+    for i, o in enumerate(order):
+        keep = o >= 0
+        if keep.sum() >= 2:
+            out[i] = CubicSpline(s[keep], pts[i, o[keep]], bc_type="natural")(q)
+    return out
+
+
 def pm(s, scale=1.0, digits=2):
     """'mean ± std' of a metrics.summarize dict."""
     return f"{s['mean'] * scale:.{digits}f} ± {s['std'] * scale:.{digits}f}"

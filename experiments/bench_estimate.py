@@ -18,12 +18,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from dlojax import shapes
 from dlojax.reconstruct import reconstruct
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec
+from experiments._common import plain_spline
 
 try:
     from dlojax.labeling import label as _label
@@ -42,17 +42,13 @@ def timed(fn, repeats=2):
 
 
 def scipy_frames(points, order, s, samples, limit=500):
-    """Per-frame scipy: gather, natural spline on observed slots, evaluate at S params."""
-    pts, order = np.asarray(points), np.asarray(order)
-    q = np.linspace(s[0], s[-1], samples)
-    b = min(len(pts), limit)
+    """Seconds per frame of scipy, frame by frame: gather, natural spline on the observed
+    slots, evaluate at S parameters (:func:`experiments._common.plain_spline`)."""
+    b = min(len(points), limit)
+    pts, order = np.asarray(points)[:b], np.asarray(order)[:b]
+    plain_spline(pts[:1], order[:1], s, samples)  # scipy's import is not per frame
     t = time.perf_counter()
-    for i in range(b):
-        o = order[i]
-        keep = o >= 0
-        if keep.sum() < 2:
-            continue
-        CubicSpline(s[keep], pts[i, o[keep]], bc_type="natural")(q)
+    plain_spline(pts, order, s, samples)
     return (time.perf_counter() - t) / b
 
 

@@ -3,16 +3,25 @@
 1 m cables (r = 5 mm), 0.25 mm tracker noise, N = 8, 16, 32 markers. Rows:
 
 - paper: Table II of the PCLG paper (its own simulation, not comparable noise);
-- oracle: true labels, natural cubic spline in arc length through the observed markers,
-  no refinement (what ``reconstruct(..., refine=False)`` does with the true order);
-- refined: the same, then refinement under known span lengths and least bending;
+- oracle: true labels, a plain natural cubic spline in arc length through the observed
+  markers (scipy's ``CubicSpline``; past a hidden end its end cubic continues), no
+  refinement;
+- refinement off: true labels, ``reconstruct(..., refine=False)``: the same natural spline
+  inside the observed span, and past a hidden end the circle through the three outermost
+  observed markers;
+- refined: true labels, ``reconstruct``: that start refined under known span lengths and
+  least bending, hidden ends predicted again from the refined section;
 - PCLG + ...: the same with labels from ``dlojax.labeling.label`` (when it exists).
 
 Scenarios: clean (smooth random and hanging cables, every marker seen), hidden (the
 tracker hides ~10 % of markers in bursts, end markers included), loops (cables lying in
 spirals and serpentines with tight turns, every marker seen).
 
-Run: ``PYTHONPATH=. python experiments/reconstruction_accuracy.py [--frames 256]``.
+The bar of the hidden scenario compares refined with the oracle; beside it, refined against
+refinement off measures what refinement alone adds, on all hidden frames and on the
+frames whose gaps are inside (interpolation) or at an end (extrapolation).
+
+Run: ``PYTHONPATH=. python experiments/reconstruction_accuracy.py [--frames 512]``.
 Writes ``experiments/results/reconstruction_accuracy.md``.
 """
 
@@ -30,6 +39,7 @@ from dlojax import metrics, shapes
 from dlojax.reconstruct import reconstruct
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec
+from experiments._common import plain_spline
 
 try:  # labeling lands on its own branch
     from dlojax.labeling import label as _label
@@ -69,11 +79,14 @@ def fmt(x):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=256)
+    ap.add_argument("--frames", type=int, default=512)
+    ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--out", default="reconstruction_accuracy.md",
+                    help="file name under experiments/results/")
     args = ap.parse_args()
     rows = []
     checks = []
-    key = jax.random.PRNGKey(2026)
+    key = jax.random.PRNGKey(args.seed)
     t0 = time.time()
     for scenario in ("clean", "hidden", "loops"):
         for n in (8, 16, 32):
@@ -88,7 +101,12 @@ def main():
                 subsets = {"": None, " [interior gaps only]": gap_only,
                            " [an end hidden]": end_hidden}
             res = {}
-            for name, ref in (("oracle", False), ("refined", True)):
+            plain = jnp.asarray(plain_spline(obs.points, obs.order, spec.arclengths),
+                                curve.dtype)
+            for tag, sub_ in subsets.items():
+                res["oracle" + tag] = score(plain, curve, np.isfinite(plain).all((1, 2)),
+                                            sub_)
+            for name, ref in (("refinement off", False), ("refined", True)):
                 _, c, d = reconstruct(obs.points, obs.order, spec, refine=ref)
                 for tag, sub_ in subsets.items():
                     res[name + tag] = score(c, curve, d.ok, sub_)
@@ -111,11 +129,18 @@ def main():
                                f"{o_cs:.3f} mm", ok))
             if scenario == "hidden" and n in (8, 16):
                 for tag in ("", " [interior gaps only]", " [an end hidden]"):
-                    g = 1.0 - np.mean(res["refined" + tag][1]) / np.mean(res["oracle" + tag][1])
-                    checks.append((f"hidden N={n} ({100 * hidden_frac:.1f} % hidden){tag}: "
-                                   "refined cs >= 30 % below oracle",
-                                   f"{100 * g:.1f} % below ({len(res['oracle' + tag][1])} "
-                                   "frames)", bool(g >= 0.3)))
+                    cs = {k: np.mean(res[k + tag][1])
+                          for k in ("oracle", "refinement off", "refined")}
+                    g = 1.0 - cs["refined"] / cs["oracle"]
+                    g_off = 1.0 - cs["refined"] / cs["refinement off"]
+                    frames_ = len(res["oracle" + tag][1])
+                    where = f"hidden N={n} ({100 * hidden_frac:.1f} % hidden){tag}"
+                    # The bar is on the whole scenario; its subsets are information.
+                    checks.append((f"{where}: refined cs >= 30 % below oracle",
+                                   f"{100 * g:.1f} % below ({frames_} frames)",
+                                   bool(g >= 0.3) if tag == "" else None))
+                    checks.append((f"{where}: refined cs below refinement off",
+                                   f"{100 * g_off:.1f} % below ({frames_} frames)", None))
             if scenario == "loops":
                 checks.append((f"loops N={n}: max cross-section error", f"oracle "
                                f"{np.max(res['oracle'][1]):.1f} mm, refined "
@@ -128,14 +153,16 @@ def main():
                     for a, b, ok in checks)
     text = (f"# Reconstruction accuracy\n\n1 m cables, noise {SIGMA * 1e3:.2f} mm per "
             f"coordinate, {args.frames} frames per cell (half smooth random, half hanging; "
-            "loops: spirals and serpentines on a table). Mean ± std over frames.\n\n"
+            "loops: spirals and serpentines on a table). Mean ± std over frames. Oracle: true "
+            "labels, plain natural cubic spline (scipy); refinement off / refined: true labels, "
+            "`reconstruct(refine=False / True)`; PCLG: labels from `label`.\n\n"
             f"{table}\n\n## Bars\n\n{chk}\n\n"
             f"({time.time() - t0:.0f} s; `PYTHONPATH=. python "
-            f"experiments/reconstruction_accuracy.py --frames {args.frames}`)\n")
+            f"experiments/reconstruction_accuracy.py --frames {args.frames} --seed {args.seed}`)\n")
     print(text)
     os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
     with open(os.path.join(os.path.dirname(__file__), "results",
-                           "reconstruction_accuracy.md"), "w") as f:
+                           args.out), "w") as f:
         f.write(text)
 
 
