@@ -59,8 +59,33 @@ def frames(key, n, scenario, batch):
     return spec, obs, markers[:, 0]
 
 
+def frame_exact(res, obs):
+    return np.asarray(label_accuracy(res.labels, obs.labels).frame_exact)
+
+
 def exact(res, obs):
-    return 100.0 * float(np.mean(np.asarray(label_accuracy(res.labels, obs.labels).frame_exact)))
+    return 100.0 * float(np.mean(frame_exact(res, obs)))
+
+
+# Share of a frame's markers hidden: bins (lo, hi], the first one exactly 0.
+HIDDEN_BINS = ((-1.0, 0.0), (0.0, 0.15), (0.15, 0.25), (0.25, 0.4), (0.4, 1.0))
+
+
+def by_hidden_share(rows):
+    """Markdown rows: frames and % exact per bin of the hidden share, per N.
+
+    rows: list of (N, hidden share (B,), PCLG exact bool (B,), naive exact bool (B,)).
+    """
+    out = []
+    for n, share, p, q in rows:
+        for lo, hi in HIDDEN_BINS:
+            m = (share > lo) & (share <= hi)
+            what = ("none" if hi == 0 else f"up to {100 * hi:.0f} %" if lo == 0 else
+                    f"over {100 * lo:.0f} %" if hi == 1 else f"{100 * lo:.0f}-{100 * hi:.0f} %")
+            if m.any():
+                out.append(f"| {n} | {what} | {int(m.sum())} | {100 * p[m].mean():.1f} | "
+                           f"{100 * q[m].mean():.1f} |")
+    return out
 
 
 def main():
@@ -80,17 +105,30 @@ def main():
              "| scenario | N | PCLG | naive | PCLG - naive | bar |",
              "|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
+    hidden_rows = []
     for si, scen in enumerate(SCENARIOS):
         for n in (8, 16, 32):
             key = jax.random.PRNGKey(1000 * args.seed + 10 * si + n)
             spec, obs, anchor = frames(key, n, scen, args.frames)
-            p = exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
-                            n_starts=args.starts), obs)
-            q = exact(label_naive(obs.points, spec, anchor=anchor), obs)
+            pe = frame_exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
+                                   n_starts=args.starts), obs)
+            qe = frame_exact(label_naive(obs.points, spec, anchor=anchor), obs)
+            p, q = 100.0 * float(np.mean(pe)), 100.0 * float(np.mean(qe))
+            if scen.startswith("hidden"):
+                share = 1.0 - np.asarray(obs.visible).mean(-1)
+                hidden_rows.append((n, share, pe, qe))
             row = (f"| {scen} | {n} | {p:.1f} | {q:.1f} | {p - q:+.1f} | "
                    f"{'>=' if p >= BARS[scen] else '<'} {BARS[scen]} |")
             lines.append(row)
             print(row, flush=True)
+    split = ["", "## Hidden scenario by the share of each frame's markers hidden", "",
+             "The tracker hides each slot with probability 0.1 in runs of mean length 2, so "
+             "the share hidden varies from frame to frame: frames with most markers gone "
+             "are in the scenario's mean too.", "",
+             "| N | hidden in the frame | frames | PCLG | naive |", "|---|---|---|---|---|"]
+    split += by_hidden_share(hidden_rows)
+    print("\n".join(split), flush=True)
+    lines += split
     sweep = ["", "## Against the beam width K (N = 16; time per frame at this batch, "
              "after compiling, shared 2-core CPU: provisional)", "",
              "| K | " + " | ".join(SCENARIOS) + " | ms/frame |",
