@@ -2,7 +2,7 @@
 
     dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
-               [--rounds 8] [--refit ok|consistent] [--no-calibrate]
+               [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate]
                [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
 
 ``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
@@ -54,8 +54,9 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=256, help="frames per Adam minibatch")
     p.add_argument("--lr", type=float, default=0.05, help="Adam step size (log-parameters)")
     p.add_argument("--rounds", type=int, default=8, help="most hard-EM rounds")
-    p.add_argument("--refit", choices=("consistent", "ok"),
-                   default="ok", help="which labelings hard EM refits to")
+    p.add_argument("--refit", choices=("spans", "ok", "consistent"),
+                   default="spans", help="which labelings hard EM refits to (spans: those "
+                   "whose spline spans match the spacing)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="hard EM: do not fit the first round to the full NLL")
     p.add_argument("--rtol", type=float, default=1e-3,

@@ -86,6 +86,7 @@ __all__ = [
     "fit_supervised",
     "fit_em",
     "consistent_frames",
+    "span_consistent",
     "Prior",
     "default_prior",
     "log_prior",
@@ -135,7 +136,8 @@ class EMResult(NamedTuple):
             its labels), ``changed`` (fraction of frames whose order changed against the
             previous round), ``ok`` (fraction of frames labelled), ``used`` (fraction
             refitted), ``losses`` (the objective per iteration of the round's fit),
-            ``stopped`` (why the round's fit stopped).
+            ``stopped`` (why the round's fit stopped), ``params`` (the parameters after
+            the round's fit; absent from a skipped last round).
         stopped: why it stopped: ``"labels unchanged"``, ``"relative loss change"`` or
             ``"max rounds"``.
     """
@@ -650,6 +652,29 @@ def _fit_adam(pts, o, spec, params, steps, batch_size, learning_rate, seed, max_
                      "max iterations", steps)
 
 
+def span_consistent(points, order, spec: DLOSpec):
+    """(B,) bool: the spline through the labelled detections has the cable's spacing.
+
+    A labeling that puts a detection at the wrong slot (a step to another part of a
+    looped cable, a marker traded for a ghost) makes at least one span of the natural
+    spline through the labelled detections, in slot order and known arc lengths, miss its
+    gap by about a spacing or more; a correct one misses by the sensor noise and the
+    spline's model error. The decision is the midpoint: one span off by half a spacing,
+    an RMS over the N - 1 spans of ``delta / (2 sqrt(N - 1))`` (``delta`` the mean
+    spacing). Independent of the field's parameters.
+
+    Args:
+        points: (B, M, 3) metres, NaN rows empty; order: (B, N) int, -1 where hidden.
+        spec: :class:`DLOSpec`.
+    """
+    from dlojax.reconstruct import reconstruct
+
+    _, _, rec = reconstruct(points, order, spec, samples=2, refine=False)
+    n = spec.n_markers
+    lim = float(spec.mean_spacing) / (2.0 * math.sqrt(max(n - 1, 1)))
+    return rec.ok & (rec.span_rms <= lim)
+
+
 def consistent_frames(points, order):
     """(B,) bool: the labeling fills every slot or puts every detection on the chain.
 
@@ -666,7 +691,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
            prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
            batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
            max_skip: int = 8, density_weight: float = 0.0, same_skip: bool = True,
-           refit: str = "ok", calibrate: bool = True,
+           refit: str = "spans", calibrate: bool = True,
            label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
@@ -679,17 +704,26 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     prior, nats per step) changed by less than ``rtol`` relative to the previous round's,
     or after ``rounds`` rounds.
 
-    Which frames are refitted (``refit``): ``"ok"`` (default) keeps every frame the
-    labeling could label. ``"consistent"`` keeps only the frames whose labeling is
-    consistent with the cable: every slot filled or every detection on the chain (a
-    labeling that leaves a slot empty *and* a detection unexplained is more often a chain
-    the walk broke off than a hidden marker beside a ghost). The filter is not the
-    default because it can select a biased subset: when the start labels many frames
-    with one interior marker left out (a narrow field), the consistent frames are mostly
-    complete chains on looped cables, wrong ones among them, and the field fitted to
-    them narrows further; measured on experiments/learn_noise.py's training frames, the
-    filter then collapsed to labelling 11 % of clean frames right, where ``"ok"`` reaches
-    100 %.
+    Which frames are refitted (``refit``): ``"spans"`` (default) keeps the labelled
+    frames whose labeling reconstructs a cable of the known spacing
+    (:func:`span_consistent`: the natural spline through the labelled detections misses
+    no span's gap by about half a spacing or more). The test is independent of the field,
+    so a labeling the current parameters got wrong is not refitted as if it were right:
+    on looped cables a wrong labeling steps between side-by-side parts, its steps lie far
+    off the field's locus, and refitting them as true steps widened Sigma round after
+    round (measured on experiments/learn_noise.py's training frames from parameters 5x
+    too wide: ``sqrt(Sigma_rr)`` 0.11 against 0.013 for the supervised fit, and looped
+    cables labelled worse than the hand-set defaults). It keeps the frames where the
+    field is too narrow and breaks chains off (a short chain, the rest hidden, has
+    consistent spans), so the evidence against a narrow field stays in the refit.
+    ``"ok"`` keeps every frame the labeling could label (the former default).
+    ``"consistent"`` keeps only the frames whose labeling fills every slot or puts every
+    detection on the chain (a labeling that leaves a slot empty *and* a detection
+    unexplained is more often a chain the walk broke off than a hidden marker beside a
+    ghost). It selects a biased subset: it drops exactly the broken-off chains of a field
+    too narrow, the field fitted to the rest narrows further, and measured on
+    experiments/learn_noise.py's training frames it collapsed to labelling 11 % of clean
+    frames right, where ``"ok"`` and ``"spans"`` reach 100 %.
 
     Calibration (``calibrate``, default on): the first round's M-step fits the full NLL
     (selection and density, whatever ``density_weight``), so that Sigma is first set from
@@ -704,7 +738,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         spec, params, steps, tol, prior, prior_weight, method, batch_size, learning_rate,
             seed, max_skip, density_weight, same_skip: as :func:`fit_supervised` (per
             round).
-        refit: ``"consistent"`` or ``"ok"``, see above.
+        refit: ``"spans"``, ``"ok"`` or ``"consistent"``, see above.
         calibrate: fit the first round's M-step to the full NLL, see above.
         label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
 
@@ -718,8 +752,8 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         raise ValueError(f"points must have shape (B, M, 3), got {pts.shape}")
     if int(rounds) < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
-    if refit not in ("consistent", "ok"):
-        raise ValueError(f"refit must be 'consistent' or 'ok', got {refit!r}")
+    if refit not in ("spans", "ok", "consistent"):
+        raise ValueError(f"refit must be 'spans', 'ok' or 'consistent', got {refit!r}")
     if params is None:
         params = F.default_params(spec)
     kw = dict(label_kwargs or {})
@@ -734,7 +768,9 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         changed = 1.0 if prev_order is None else float(jnp.mean(
             jnp.any(order != prev_order, axis=1)))
         keep = lab.ok
-        if refit == "consistent":
+        if refit == "spans":
+            keep = keep & span_consistent(pts, order, spec)
+        elif refit == "consistent":
             keep = keep & consistent_frames(pts, order)
         fit_order = jnp.where(keep[:, None], order, -1)
         if prev_order is not None and changed == 0.0:
@@ -752,7 +788,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         loss = float(res.loss[-1]) if method == "newton" else res.final_loss
         history.append(dict(round=r, loss=loss, changed=changed,
                             ok=float(jnp.mean(lab.ok)), used=float(jnp.mean(keep)),
-                            losses=res.loss,
+                            losses=res.loss, params=params,
                             stopped=res.stopped))
         # The calibrating round's objective (with the density) is not comparable.
         comparable = not (calibrate and r == 1)

@@ -305,16 +305,51 @@ def test_em_from_far_off_recovers_the_labels(data):
     for factor in (5.0, 0.2):
         off = L.scale_params(F.default_params(SPEC, noise_std=NOISE), factor)
         a_off = acc(off)
+        # The default refits the labelings whose spans match the spacing.
+        em = L.fit_em(pts, SPEC, off, rounds=4, label_kwargs=dict(anchor=anchor))
+        assert em.history[0]["stopped"] == "converged"
+        assert all(0 < h["used"] <= h["ok"] for h in em.history)
+        fitted = [h["params"] for h in em.history if "params" in h]
+        assert np.allclose(np.asarray(fitted[-1].sigma_chol), np.asarray(em.params.sigma_chol))
+        # On these arcs (ghosts and hidden bursts, no side-by-side parts) the wrong
+        # labelings of the narrow start keep the spacing and the span test keeps them:
+        # EM ends as when refitting every labelled frame, no worse than it started.
+        a_em = acc(em.params)
+        assert a_em >= a_off, (factor, a_off, a_em)
         # On these frames (a ghost in most) the consistency filter keeps the labelings
         # that do not trade a marker for a ghost, and EM reaches the supervised fit.
-        em = L.fit_em(pts, SPEC, off, rounds=4, refit="consistent",
-                      label_kwargs=dict(anchor=anchor))
-        assert em.history[0]["stopped"] == "converged"
-        a_em = acc(em.params)
-        assert a_em >= a_sup - 0.03, (factor, a_off, a_em, a_sup)
-        # Refitting every labelled frame (the default) ends no worse than it started.
-        a_ok = acc(L.fit_em(pts, SPEC, off, rounds=4, label_kwargs=dict(anchor=anchor)).params)
-        assert a_ok >= a_off, (factor, a_off, a_ok)
+        em_c = L.fit_em(pts, SPEC, off, rounds=4, refit="consistent",
+                        label_kwargs=dict(anchor=anchor))
+        a_c = acc(em_c.params)
+        assert a_c >= a_sup - 0.03, (factor, a_off, a_c, a_sup)
+
+
+def test_span_consistent_rejects_the_walks_wrong_labelings_on_loops():
+    """On looped cables (side-by-side parts closer than a spacing) the labelings the walk
+    gets wrong, checked against the true order, do not reconstruct a cable of the known
+    spacing; the right ones do."""
+    from dlojax.labeling import label
+
+    n = 16
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    curve = shapes.loops(jax.random.PRNGKey(3), 32, spacing=float(spec.mean_spacing))
+    obs = sensor.observe(jax.random.PRNGKey(4), shapes.markers_on(curve, spec.arclengths),
+                         sensor.TrackerModel())
+    lab = label(obs.points, spec, F.default_params(spec), anchor=curve[:, 0])
+    order = jnp.where(lab.ok[:, None], lab.order, -1)
+    right = np.asarray(jnp.all(order == obs.order, axis=1))
+    assert 0.1 < right.mean() < 0.9, right.mean()  # both kinds occur on these frames
+    keep = np.asarray(L.span_consistent(obs.points, order, spec))
+    assert keep[right].mean() >= 0.95, keep[right].mean()
+    assert keep[~right].mean() <= 0.25, keep[~right].mean()
+    # A chain broken off early (the rest hidden) is consistent: the spline fills the
+    # hidden slots at their arc lengths. The true chain with two rows swapped is not.
+    short = np.asarray(obs.order).copy()
+    short[:, n // 2:] = -1
+    swapped = np.asarray(obs.order).copy()
+    swapped[:, [3, 9]] = swapped[:, [9, 3]]
+    assert np.all(np.asarray(L.span_consistent(obs.points, short, spec))[right])
+    assert np.mean(np.asarray(L.span_consistent(obs.points, swapped, spec))) <= 0.1
 
 
 def test_bad_input():
