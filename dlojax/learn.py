@@ -655,13 +655,16 @@ def _fit_adam(pts, o, spec, params, steps, batch_size, learning_rate, seed, max_
 def span_consistent(points, order, spec: DLOSpec):
     """(B,) bool: the spline through the labelled detections has the cable's spacing.
 
-    A labeling that puts a detection at the wrong slot (a step to another part of a
-    looped cable, a marker traded for a ghost) makes at least one span of the natural
-    spline through the labelled detections, in slot order and known arc lengths, miss its
-    gap by about a spacing or more; a correct one misses by the sensor noise and the
-    spline's model error. The decision is the midpoint: one span off by half a spacing,
-    an RMS over the N - 1 spans of ``delta / (2 sqrt(N - 1))`` (``delta`` the mean
-    spacing). Independent of the field's parameters.
+    A labeling that puts detections at the wrong slots (a step to a side-by-side part of
+    a looped cable, markers out of order) makes spans of the natural spline through the
+    labelled detections, in slot order at their known arc lengths, miss their gaps by a
+    good part of a spacing; a correct one misses by the sensor noise and the spline's
+    model error. The decision is the midpoint for one span: the RMS over the N - 1 spans
+    that one span off by half a spacing gives, ``delta / (2 sqrt(N - 1))`` (``delta`` the
+    mean spacing). Independent of the field's parameters. Labelings wrong in a way that
+    keeps the spacing pass: a chain broken off early (the spline fills the hidden slots at
+    their arc lengths), a ghost taken for a marker it lies next to. A correct labeling of
+    a turn tighter than the spline through the markers can follow fails.
 
     Args:
         points: (B, M, 3) metres, NaN rows empty; order: (B, N) int, -1 where hidden.
@@ -706,16 +709,22 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
 
     Which frames are refitted (``refit``): ``"spans"`` (default) keeps the labelled
     frames whose labeling reconstructs a cable of the known spacing
-    (:func:`span_consistent`: the natural spline through the labelled detections misses
-    no span's gap by about half a spacing or more). The test is independent of the field,
-    so a labeling the current parameters got wrong is not refitted as if it were right:
-    on looped cables a wrong labeling steps between side-by-side parts, its steps lie far
-    off the field's locus, and refitting them as true steps widened Sigma round after
-    round (measured on experiments/learn_noise.py's training frames from parameters 5x
-    too wide: ``sqrt(Sigma_rr)`` 0.11 against 0.013 for the supervised fit, and looped
-    cables labelled worse than the hand-set defaults). It keeps the frames where the
+    (:func:`span_consistent`: the spline through the labelled detections misses the gaps
+    by less than one span off by half a spacing would). The test is independent of the
+    field, so a labeling the current parameters got wrong is not refitted as if it were
+    right: on looped cables a wrong labeling steps between side-by-side parts, those
+    steps lie off the field's locus, and refitting them as true steps widened Sigma round
+    after round (measured on experiments/learn_noise.py's training frames from parameters
+    5x too wide: ``sqrt(Sigma_rr)`` 0.11 against 0.013 for the supervised fit, and looped
+    cables labelled worse than with the hand-set defaults). It keeps the frames where the
     field is too narrow and breaks chains off (a short chain, the rest hidden, has
-    consistent spans), so the evidence against a narrow field stays in the refit.
+    consistent spans), so the evidence against a narrow field stays in the refit. On those
+    training frames hard EM from 5x too wide and too narrow then reached 92 % and 99 % of
+    the supervised fit's accuracy gain (refitting every labelled frame: 62 % and 97 %),
+    at ``sqrt(Sigma_rr)`` 0.047 and 0.043, with occlusion and outlier penalties below the
+    derived ones (0.5-0.7 and 1.5-2.1 nats): the refitted frames are the ones the field
+    already labels, which do not need the narrower field and dearer stops of the
+    supervised fit.
     ``"ok"`` keeps every frame the labeling could label (the former default).
     ``"consistent"`` keeps only the frames whose labeling fills every slot or puts every
     detection on the chain (a labeling that leaves a slot empty *and* a detection

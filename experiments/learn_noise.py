@@ -19,8 +19,9 @@ Prints markdown tables and writes ``experiments/results/learn_noise.md`` and
    reaches.
 3. Labeling accuracy on held-out frames (clean, occluded, looped cables), side by side on
    the same frames: hand-set defaults, the starts, the supervised fits, hard EM on the
-   same training frames without their labels; differences to the defaults with their
-   paired standard error.
+   same training frames without their labels (refitting the labelings whose spans match
+   the spacing, the default, and every labelled frame); differences to the defaults with
+   their paired standard error.
 4. Time per optimisation step on 10 000 frames.
 """
 
@@ -251,7 +252,7 @@ def main():
                      f"{r[6]} |")
     default = F.default_params(SPEC)
     cand = {"hand-set defaults": default}
-    em = {}
+    em, em_ok = {}, {}
     em_time = {}
     for factor in (5.0, 0.2):
         off = L.scale_params(default, factor)
@@ -266,6 +267,9 @@ def main():
                               label_kwargs=dict(anchor=anchors))
         em_time[factor] = time.perf_counter() - t0
         cand[f"x{factor:g} -> unsupervised hard EM"] = em[factor].params
+        em_ok[factor] = L.fit_em(points, SPEC, off, rounds=EM_ROUNDS, refit="ok",
+                                 label_kwargs=dict(anchor=anchors))
+        cand[f"x{factor:g} -> hard EM, every labelled frame refitted"] = em_ok[factor].params
     ex = {name: exact(p, test) for name, p in cand.items()}
     kinds = list(test)
     ns = ", ".join(f"{N_TEST[k]} {k}" for k in kinds)
@@ -288,17 +292,25 @@ def main():
         base = means[f"x{factor:g} off (start)"]
         g_sup = means[f"x{factor:g} -> supervised, selection NLL"] - base
         g_em = means[f"x{factor:g} -> unsupervised hard EM"] - base
+        g_ok = means[f"x{factor:g} -> hard EM, every labelled frame refitted"] - base
         ratio = g_em / g_sup if abs(g_sup) > 1e-12 else float("nan")
+        r_ok = g_ok / g_sup if abs(g_sup) > 1e-12 else float("nan")
         r = em[factor]
         lines += ["", f"From x{factor:g}: accuracy gain over the start (mean of the three "
                   f"kinds): supervised {g_sup:+.3f}, unsupervised {g_em:+.3f}, ratio "
-                  f"{ratio:.2f}. Hard EM {len(r.history)} rounds, stopped by "
+                  f"{ratio:.2f} (refitting every labelled frame: {g_ok:+.3f}, ratio "
+                  f"{r_ok:.2f}). Hard EM {len(r.history)} rounds, stopped by "
                   f"'{r.stopped}', {em_time[factor]:.1f} s; per round (objective / "
-                  "fraction of orders changed / fraction refitted; round 0 fits the full "
-                  "NLL to calibrate Sigma, its objective is on another scale): " + ", ".join(
-                      f"{h['loss']:.4f} / {h['changed']:.3f} / {h['used']:.3f}"
+                  "fraction of orders changed / fraction refitted / sqrt(Sigma_rr) after "
+                  "the round; round 0 fits the full NLL to calibrate Sigma, its objective "
+                  "is on another scale): " + ", ".join(
+                      f"{h['loss']:.4f} / {h['changed']:.3f} / {h['used']:.3f} / "
+                      + (f"{float(jnp.sqrt(F.covariance(h['params'])[0, 0])):.4f}"
+                         if "params" in h else "-")
                       for h in r.history) + ".", "",
-                  f"Fitted from x{factor:g}, hard EM: " + fmt_params(r.params)]
+                  f"Fitted from x{factor:g}, hard EM: " + fmt_params(r.params), "",
+                  f"Fitted from x{factor:g}, hard EM refitting every labelled frame: "
+                  + fmt_params(em_ok[factor].params)]
     lines += ["", "Hand-set defaults: " + fmt_params(default)]
     ts = step_time(jax.random.fold_in(key, 3))
     lines += ["", "## Speed: one optimisation step on 10 000 frames, N = "
