@@ -722,9 +722,11 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     training frames hard EM from 5x too wide and too narrow then reached 92 % and 99 % of
     the supervised fit's accuracy gain (refitting every labelled frame: 62 % and 97 %),
     at ``sqrt(Sigma_rr)`` 0.047 and 0.043, with occlusion and outlier penalties below the
-    derived ones (0.5-0.7 and 1.5-2.1 nats): the refitted frames are the ones the field
-    already labels, which do not need the narrower field and dearer stops of the
-    supervised fit.
+    derived ones (0.55-0.74 and 1.5-2.1 nats; supervised: 2.8 and 14.7). The stops of
+    broken-off chains pull the penalties down; they are also the evidence against a field
+    too narrow: leaving the stop step of such labelings out of the refit brought the
+    penalties and Sigma to the supervised values on some training frames, and on others
+    kept a field 5x too narrow where it started (measured while choosing).
     ``"ok"`` keeps every frame the labeling could label (the former default).
     ``"consistent"`` keeps only the frames whose labeling fills every slot or puts every
     detection on the chain (a labeling that leaves a slot empty *and* a detection
