@@ -52,6 +52,7 @@ __all__ = [
     "circle_tangent",
     "cone_theta",
     "stepped_over_hidden",
+    "skip_of",
     "step_logits",
     "null_logit",
 ]
@@ -346,6 +347,26 @@ def step_logits(
     return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
 
 
+def skip_of(arc, arc_k, kmax, reach: bool = False):
+    """Steps in slots, int32 in ``1..kmax``, whose arc length best explains ``arc``.
+
+    Args:
+        arc: the arc length a candidate asks for, metres (any shape): ``rho / sinc(theta)``
+            for a chord ``rho`` at angle ``theta``; non-finite means "as far as possible".
+        arc_k: (S,) arc lengths of steps of 1..S slots from the current one; entries
+            past ``kmax`` are ignored.
+        kmax: the longest step left (int scalar).
+        reach: if true, the shortest step whose arc length reaches ``arc``; else the one
+            nearest ``arc`` (thresholds half-way between consecutive steps), which for an
+            even spacing is ``round(arc / spacing)``.
+    """
+    lo, hi = arc_k[:-1], arc_k[1:]
+    thr = lo if reach else 0.5 * (lo + hi)
+    a = jnp.where(jnp.isfinite(arc), arc, jnp.inf)[..., None]
+    above = (jnp.arange(1, arc_k.shape[0]) < kmax) & (thr < a)
+    return (1 + jnp.sum(above, -1)).astype(jnp.int32)
+
+
 def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_skip: int):
     """Gains of candidates at chord lengths ``rho`` (metres) and angles ``theta``.
 
@@ -361,17 +382,16 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
     n = arclengths.shape[0]
     slot = jnp.asarray(slot)
     s0 = jnp.take(arclengths, jnp.clip(slot, 0, n - 1))
-    gap = jnp.take(arclengths, jnp.clip(slot + 1, 0, n - 1)) - s0
-    gap = jnp.where(gap > 0, gap, 1.0)
     sl = slack(params)
-    if theta is None:
-        kf = jnp.ceil(rho / (gap * (1.0 + sl)))
-    else:
-        kf = jnp.round(safe_div(rho, gap * sinc_arc(theta)))
-    # A step never runs past the last slot: a candidate whose rounded skip would, is
-    # judged as the longest step left (rounding by a poor tangent must not veto it).
+    # A step never runs past the last slot: a candidate whose skip would, is judged as
+    # the longest step left (rounding by a poor tangent must not veto it).
     kmax = jnp.clip(n - 1 - slot, 1, max_skip)
-    k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, max_skip), 1, kmax).astype(jnp.int32)
+    arc_k = (jnp.take(arclengths, jnp.clip(slot + jnp.arange(1, max_skip + 1), 0, n - 1))
+             - s0)
+    if theta is None:
+        k = skip_of(rho / (1.0 + sl), arc_k, kmax, reach=True)
+    else:
+        k = skip_of(safe_div(rho, sinc_arc(theta)), arc_k, kmax)
     arc = jnp.take(arclengths, jnp.clip(slot + k, 0, n - 1)) - s0
     arc_ok = (slot + k) <= n - 1
     arc = jnp.where(arc > 0, arc, 1.0)
@@ -414,21 +434,27 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
 
     The same quantity with fewer transcendental functions: ``sin`` and ``cos`` of theta
     come from the chord's dot product, the arc length of each skip from a per-entry
-    table ``arc_k`` (max_skip,) (``arc_k[k-1]`` = arc length of a step of k slots), and
-    ``kmax`` (the longest step left) is a per-entry scalar.
+    table ``arc_k`` (max_skip,) (``arc_k[k-1]`` = arc length of a step of k slots; ``None``
+    for an even spacing, where a step of k slots spans ``k * gap``: no table lookup in the
+    inner loop), and ``kmax`` (the longest step left) is a per-entry scalar.
     """
-    max_skip = arc_k.shape[-1]
     small = theta < 1e-4
     th = jnp.where(small, 1.0, theta)
     t2 = theta * theta
     sinc = jnp.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, sin_t / th)
     dsinc = jnp.where(theta < 1e-3, -theta / 3.0, (th * cos_t - sin_t) / (th * th))
-    kf = jnp.round(safe_div(rho, gap * sinc))
-    k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, max_skip), 1, kmax).astype(jnp.int32)
-    onehot = k[..., None] == jnp.arange(1, max_skip + 1)
-    arc = jnp.sum(jnp.where(onehot, arc_k, 0.0), -1)
-    logk = jnp.sum(jnp.where(onehot, jnp.log(jnp.arange(1, max_skip + 1.0)), 0.0), -1)
+    if arc_k is None:
+        kf = jnp.round(safe_div(rho, gap * sinc))
+        k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, kmax), 1, kmax).astype(jnp.int32)
+    else:
+        k = skip_of(safe_div(rho, sinc), arc_k, kmax)
     kk = k.astype(rho.dtype)
+    logk = jnp.log(kk)
+    if arc_k is None:
+        arc = kk * gap
+    else:
+        onehot = k[..., None] == jnp.arange(1, arc_k.shape[-1] + 1)
+        arc = jnp.sum(jnp.where(onehot, arc_k, 0.0), -1)
     arc_ok = arc > 0
     arc = jnp.where(arc_ok, arc, 1.0)
     r = rho / arc

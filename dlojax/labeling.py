@@ -43,7 +43,7 @@ from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 
 __all__ = ["label", "label_frame", "TANGENTS"]
 
-TANGENTS = ("circle", "chord", "reflect")
+TANGENTS = ("circle", "chord", "reflect", "either")
 
 # First steps kept per start by the greedy walk (K = 1): the first step has no tangent,
 # so the nearest detection on the locus may be a neighbouring turn of a loop; the true
@@ -174,6 +174,9 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         gain0=jnp.where(is_stop, 0.0, gain0[jnp.clip(idx, 0, m - 1)]),
     )
 
+    uniform = jnp.ndim(spec.spacing) == 0
+    spacing = jnp.asarray(spec.spacing, dt)
+
     def entry_gains(b: _Beam):
         """Gains (M,) of every candidate for one beam entry, and their skips, thetas."""
         pc = _pick(pts, b.cur)
@@ -200,19 +203,42 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
         sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
         mask = valid & ~b.visited & b.alive
-        s0 = _pick(arcl, b.slot)
-        ks = b.slot + jnp.arange(1, max_skip + 1)
-        hot = (ks[:, None] == jnp.arange(n)[None, :])
-        arc_k = jnp.where(ks <= n - 1, jnp.sum(jnp.where(hot, arcl, 0.0), -1) - s0, 0.0)
         kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
-        g, k = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, arc_k[0], kmax, params)
+        if uniform:
+            # k slots span k spacings; past the last slot nothing is reachable.
+            arc_k, gap = None, jnp.where(b.slot < n - 1, spacing, 0.0)
+        else:
+            s0 = _pick(arcl, b.slot)
+            ks = b.slot + jnp.arange(1, max_skip + 1)
+            hot = (ks[:, None] == jnp.arange(n)[None, :])
+            arc_k = jnp.where(ks <= n - 1, jnp.sum(jnp.where(hot, arcl, 0.0), -1) - s0, 0.0)
+            gap = arc_k[0]
+        if tangent == "either":
+            # Two hypotheses for the tangent at the current point: the curvature of the
+            # last two spans continues (circle), or it changes at this marker and the
+            # tangent is anywhere on the cone of the last chord; each candidate takes
+            # the better. Where the cone rule applies anyway both rows are the same.
+            c2 = jnp.clip(safe_div(jnp.sum(d * u1, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
+            sn2 = jnp.sqrt(1.0 - c2 * c2)
+            th2 = jnp.abs(_fast_arccos(c2) - a1)
+            cc = jnp.stack([cos_t, c2 * ca + sn2 * sa])
+            ss = jnp.stack([sin_t, jnp.abs(sn2 * ca - c2 * sa)])
+            tt = jnp.stack([theta, th2])
+            g2, k2 = F.fast_gain(jnp.stack([rho, rho]), cc, ss, tt, mask, arc_k, gap, kmax,
+                                 params)
+            better = g2[1] > g2[0]
+            g = jnp.where(better, g2[1], g2[0])
+            k = jnp.where(better, k2[1], k2[0])
+            theta = jnp.where(better, th2, theta)
+        else:
+            g, k = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params)
         return g, k, theta, a1, u1
 
     def new_tangent(b: _Beam, j, a1, u1):
         """Tangent at the new point j, reached from b.cur (npts after the step >= 3)."""
         pc = _pick(pts, b.cur)
         q = _pick(pts, j)
-        if tangent == "circle":
+        if tangent in ("circle", "either"):
             return F.circle_tangent(_pick(pts, b.prev), pc, q)
         if tangent == "reflect":
             d = q - pc
@@ -596,7 +622,9 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         beam: K, partial chains kept per start and step (1 = the paper's greedy walk).
         max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
         tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
-            the last chord) or ``"reflect"`` (the paper's reflection rule).
+            the last chord), ``"either"`` (each candidate judged by the better of the two:
+            the curvature continues, or it changes at the current marker) or
+            ``"reflect"`` (the paper's reflection rule).
         n_starts: walks from that many of the most end-like detections (see
             :func:`end_scores`; with an anchor the detection nearest it is always one);
             None walks from every detection. The default, :data:`DEFAULT_STARTS`.

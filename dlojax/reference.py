@@ -99,14 +99,16 @@ def _gain(rho, theta, mask, slot, arcl, p, max_skip):
     """Candidate gains and skips (see dlojax.field.candidate_gain)."""
     n = arcl.shape[0]
     s0 = arcl[min(max(slot, 0), n - 1)]
-    gap = arcl[min(slot + 1, n - 1)] - s0
-    gap = gap if gap > 0 else 1.0
-    if theta is None:
-        kf = np.ceil(rho / (gap * (1.0 + p["slack"])))
-    else:
-        kf = np.round(_div(rho, gap * _sinc(theta)))
     kmax = min(max(n - 1 - slot, 1), max_skip)
-    k = np.clip(np.where(np.isfinite(kf), kf, max_skip), 1, kmax).astype(int)
+    # arc lengths of steps of 1..kmax slots; the step is the one whose arc length is
+    # nearest the arc the candidate asks for (first step: the shortest that reaches it)
+    arc_k = arcl[slot + 1:slot + kmax + 1] - s0
+    if theta is None:
+        want, thr = rho / (1.0 + p["slack"]), arc_k[:-1]
+    else:
+        want, thr = _div(rho, _sinc(theta)), 0.5 * (arc_k[:-1] + arc_k[1:])
+    want = np.where(np.isfinite(want), want, np.inf)
+    k = 1 + (thr[None, :] < want[:, None]).sum(-1)
     arc = arcl[np.clip(slot + k, 0, n - 1)] - s0
     arc_ok = slot + k <= n - 1
     arc = np.where(arc > 0, arc, 1.0)
@@ -164,12 +166,17 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                 cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
                 gap1 = arcl[e["slot"]] - arcl[max(e["slot"] - 1, 0)] if e["slot"] > 0 else 0.0
                 skipped = e["arc_last"] > 1.5 * gap1
+                mask = valid & ~e["visited"] & e["alive"]
                 if tangent == "chord" or e["npts"] < 3 or skipped:
                     theta = cone
                 else:
                     theta = _acos(_div(d @ e["tan"], rho))
-                mask = valid & ~e["visited"] & e["alive"]
                 g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
+                if tangent == "either":  # per candidate, the better of circle and cone
+                    gc, kc, _ = _gain(rho, cone, mask, e["slot"], arcl, p, max_skip)
+                    better = gc > g
+                    g, k = np.where(better, gc, g), np.where(better, kc, k)
+                    theta = np.where(better, cone, theta)
                 stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
                 cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
             opts = np.concatenate([c[0] for c in cands])
@@ -191,7 +198,7 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                 _, g, k, theta, a1, u1 = cands[par]
                 kk = int(k[j])
                 pc, q = pts[e["cur"]], pts[j]
-                if tangent == "circle":
+                if tangent in ("circle", "either"):
                     tan = _circle_tangent(pts[e["prev"]], pc, q)
                 elif tangent == "reflect":
                     u2 = _div(q - pc, _norm(q - pc))

@@ -152,3 +152,19 @@ def test_defaults_trace_with_the_spacing():
         np.testing.assert_allclose(a, b, rtol=1e-6)
     g = jax.grad(lambda s: F.covariance(F.default_params(DLOSpec(8, s)))[0, 0])(0.1)
     assert np.isfinite(g) and g < 0  # more spacing, less relative noise
+
+
+def test_skip_of_nearest_and_reaching_step():
+    even = 0.1 * jnp.arange(1, 9)
+    arc = jnp.array([0.04, 0.14, 0.26, 0.349, 0.351, 5.0, jnp.inf, jnp.nan])
+    # even spacing: round(arc / spacing) in 1..kmax; non-finite: the longest step left
+    np.testing.assert_array_equal(F.skip_of(arc, even, 8), [1, 1, 3, 3, 4, 8, 8, 8])
+    np.testing.assert_array_equal(F.skip_of(arc, even, 3), [1, 1, 3, 3, 3, 3, 3, 3])
+    # gaps 0.1, 0.3, 0.1, 0.4: the step whose arc length is nearest the asked one
+    uneven = jnp.array([0.1, 0.4, 0.5, 0.9])
+    np.testing.assert_array_equal(F.skip_of(jnp.array([0.2, 0.3, 0.44, 0.46]), uneven, 4),
+                                  [1, 2, 2, 3])
+    # reach: the shortest step whose arc length is at least the asked one
+    np.testing.assert_array_equal(
+        F.skip_of(jnp.array([0.05, 0.1, 0.11, 0.45, 2.0]), uneven, 4, reach=True),
+        [1, 1, 2, 3, 4])

@@ -125,7 +125,7 @@ def test_beam_and_tangent_modes_on_line():
     rng = np.random.default_rng(5)
     pts, lab, _ = S.observe(rng, S.arc(N, SPACING, 2.0), m_rows=M)
     for kw in (dict(beam=1, tangent="reflect"), dict(beam=2, tangent="chord"),
-               dict(beam=1, n_starts=3)):
+               dict(beam=2, tangent="either"), dict(beam=1, n_starts=3)):
         r = label(pts, SPEC, anchor=np.zeros(3), **kw)
         np.testing.assert_array_equal(r.labels[0], lab, err_msg=str(kw))
 
@@ -167,3 +167,22 @@ def test_fast_arccos_matches_numpy():
     x = np.linspace(-1.0, 1.0, 20001).astype(np.float32)  # compared at the same inputs
     got = np.asarray(_fast_arccos(jnp.asarray(x)), np.float64)
     np.testing.assert_allclose(got, np.arccos(x.astype(np.float64)), atol=1e-6)
+
+
+def test_uneven_spacing_and_spacing_given_per_gap():
+    # Markers at uneven arc lengths on a circle arc (curvature 3 /m), a skip inside.
+    rng = np.random.default_rng(9)
+    gaps = np.array([0.10, 0.16, 0.12, 0.20, 0.14, 0.11, 0.17])
+    s = np.concatenate([[0.0], np.cumsum(gaps)])
+    mk = np.stack([np.sin(3.0 * s) / 3.0, (1.0 - np.cos(3.0 * s)) / 3.0, 0 * s], -1)
+    pts, lab, _ = S.observe(rng, mk, m_rows=M, hide=(3,))
+    uneven = label(pts, DLOSpec(N, gaps), anchor=mk[0])
+    np.testing.assert_array_equal(uneven.labels[0], lab)
+    # An even spacing given per gap takes the table path of the walk; the scalar one
+    # computes k spacings directly: the same labeling and score.
+    pts, lab, _ = S.observe(rng, S.arc(N, SPACING, 3.0), m_rows=M, hide=(2, 3))
+    a = label(pts, SPEC, anchor=np.zeros(3))
+    b = label(pts, DLOSpec(N, np.full(N - 1, SPACING)), anchor=np.zeros(3))
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.labels[0], lab)
+    np.testing.assert_allclose(a.score, b.score, rtol=1e-5)

@@ -1,8 +1,14 @@
-"""Spirals on a table whose turns run 0.2-0.6 spacings apart (fixed seeds).
+"""Cables lying on a table in loops (fixed seeds).
 
-The first step of a walk has no tangent, so from the spiral's end the nearest detection
-on the locus may be a marker of the neighbouring turn; the greedy walk keeps two first
-steps per start. With one, frames 4, 5, 12 and 16 of this set went wrong.
+Spirals whose turns run 0.2-0.6 spacings apart: the first step of a walk has no tangent,
+so from the spiral's end the nearest detection on the locus may be a marker of the
+neighbouring turn; the greedy walk keeps two first steps per start. With one, frames 4,
+5, 12 and 16 of this set went wrong.
+
+Serpentines whose legs run 1.0-1.5 spacings apart: straight legs and half-turns of about
+two gaps, so the curvature changes at markers and the circle through the last three
+points points the wrong way there; ``tangent="either"`` also tries the cone of the last
+chord (with ``"circle"``, frames 7 and 17 of this set went wrong).
 """
 
 import jax
@@ -41,3 +47,21 @@ def test_tight_spirals_agree_with_reference(spirals):
     got = label(pts[sel], SPEC, anchor=anchors[sel])
     ref = label_reference(pts[sel], SPEC, anchor=anchors[sel])
     np.testing.assert_array_equal(np.asarray(got.order), ref.order)
+
+
+@pytest.fixture(scope="module")
+def serpentines():
+    c = shapes.loops(jax.random.PRNGKey(7), 24, spacing=1.0 / (N - 1), spiral=0.0,
+                     gap=(1.0, 1.5))
+    mk = shapes.markers_on(c, SPEC.arclengths)
+    ob = sensor.observe(jax.random.PRNGKey(8), mk, sensor.TrackerModel())
+    return np.asarray(ob.points), np.asarray(ob.labels), np.asarray(mk[:, 0])
+
+
+def test_serpentines_either_tangent(serpentines):
+    pts, labels, anchors = serpentines
+    res = label(pts, SPEC, anchor=anchors, tangent="either")
+    assert np.all(np.asarray(res.labels) == labels)
+    sel = [7, 17]
+    ref = label_reference(pts[sel], SPEC, anchor=anchors[sel], tangent="either")
+    np.testing.assert_array_equal(np.asarray(res.order)[sel], ref.order)

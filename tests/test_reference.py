@@ -29,7 +29,8 @@ def frames():
 
 
 @pytest.mark.parametrize("kw", [dict(beam=1), dict(beam=3), dict(beam=2, tangent="reflect"),
-                                dict(beam=1, tangent="chord", anchor=False)])
+                                dict(beam=1, tangent="chord", anchor=False),
+                                dict(beam=1, tangent="either")])
 def test_agrees_with_numpy_reference(frames, kw):
     pts, anchors = frames
     kw = dict(kw)
