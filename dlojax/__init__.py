@@ -16,7 +16,7 @@ from dlojax.field import FieldParams, default_params, null_logit, step_logits
 from dlojax.io import read_estimate, read_points, write_estimate, write_points
 from dlojax.labeling import label
 from dlojax.learn import (Prior, consistent_frames, default_prior, fit_em, fit_supervised,
-                          load_fit, load_params, log_prior, save_params)
+                          load_fit, load_params, log_prior, save_params, span_consistent)
 from dlojax.reconstruct import Reconstruction, reconstruct
 from dlojax.reference import label_reference
 from dlojax.refine import RefineParams, RefineResult
@@ -62,6 +62,7 @@ __all__ = [
     "sensor",
     "shapes",
     "sim",
+    "span_consistent",
     "status_summary",
     "step_logits",
     "write_estimate",

@@ -7,6 +7,7 @@ environment variable ``DLOJAX_DEBUG=1`` to see the traceback of an unexpected er
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import sys
@@ -42,6 +43,10 @@ def _warn(msg: str) -> None:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+# dlojax.labeling.TANGENTS, here so that --help does not import JAX (a test checks both).
+TANGENTS = ("circle", "chord", "reflect", "either")
 
 
 def _estimator():
@@ -170,6 +175,8 @@ def cmd_label(args) -> int:
 
     _check_scale(rec, float(gaps.mean()), args.units)
     estimate = _estimator()
+    if args.tangent != "circle":
+        estimate = functools.partial(estimate, tangent=args.tangent)
     writer = io.open_estimate_writer(
         args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, args.units, rec.rate
     )
@@ -323,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="centerline samples (128)")
     lab.add_argument("--no-refine", action="store_true",
                      help="skip the refinement under length and bending (faster)")
+    lab.add_argument("--tangent", choices=TANGENTS, default="circle",
+                     help="tangent rule of the labeling walk (circle); 'either' also tries "
+                     "the cone of the last chord at every marker, for coils and serpentines "
+                     "whose curvature changes at markers, at 1.5-2x the labeling time")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")
     lab.add_argument("--units", choices=sorted(io.UNITS), default="m",

@@ -1,5 +1,6 @@
 """Loops on a table, by family: spirals and serpentines, at side-by-side gaps of
-0.2-0.6 spacings (the hard case of issue 2) and 1.0-1.5 spacings, PCLG beside naive.
+0.2-0.6 spacings (the hard case of issue 2) and 1.0-1.5 spacings, PCLG (default tangent,
+and ``tangent="either"``) beside naive.
 
     PYTHONPATH=. python experiments/label_loops.py [--frames 200]
 
@@ -30,7 +31,8 @@ def main():
     args = ap.parse_args()
     lines = [f"## Loops on a table by family: frames with every detection right (%), "
              f"{args.frames} frames per cell, K = {args.beam}", "",
-             "| N | family | gap (spacings) | PCLG | naive |", "|---|---|---|---|---|"]
+             "| N | family | gap (spacings) | PCLG | PCLG, tangent='either' | naive |",
+             "|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
     for n in (8, 16, 32):
         spec = DLOSpec(n, 1.0 / (n - 1))
@@ -43,8 +45,12 @@ def main():
                 acc = [100 * float(np.mean(np.asarray(
                     label_accuracy(f(ob.points, spec, anchor=mk[:, 0]).labels,
                                    ob.labels).frame_exact)))
-                       for f in (lambda *a, **k: label(*a, beam=args.beam, **k), label_naive)]
-                lines.append(f"| {n} | {fam} | {gap[0]}-{gap[1]} | {acc[0]:.1f} | {acc[1]:.1f} |")
+                       for f in (lambda *a, **k: label(*a, beam=args.beam, **k),
+                                 lambda *a, **k: label(*a, beam=args.beam, tangent="either",
+                                                       **k),
+                                 label_naive)]
+                lines.append(f"| {n} | {fam} | {gap[0]}-{gap[1]} | {acc[0]:.1f} | "
+                             f"{acc[1]:.1f} | {acc[2]:.1f} |")
                 print(lines[-1], flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

@@ -202,6 +202,20 @@ def test_chunked_and_unchunked_runs_agree(runs, chunked):
         np.testing.assert_allclose(chunked[k], w[k], rtol=1e-5, atol=1e-7)
 
 
+def test_tangent_rule_reaches_the_labeling(runs, chunked):
+    from dlojax import cli
+    from dlojax.labeling import TANGENTS
+
+    assert cli.TANGENTS == TANGENTS
+    d = runs[0]
+    assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
+                 "--chunk", "5", "--anchor", "0", "0", "0", "--tangent", "either",
+                 "--no-refine", "--out", str(d / "either.npz")]) == 0
+    e = io.read_estimate(d / "either.npz")
+    # a circle arc: both hypotheses of the tangent agree on it
+    np.testing.assert_array_equal(e["order"], chunked["order"])
+
+
 def test_each_output_format_holds_the_same_estimate(runs, chunked):
     d = runs[0]
     base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
