@@ -89,8 +89,9 @@ def main():
     where = ["", "## Where the time goes (B = 1000, frames/s)", "",
              f"| N | default: K=1, {DEFAULT_STARTS} starts, {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, 1 core | K=1, all starts, 1 core | "
-             f"K=4, {DEFAULT_STARTS} starts, {workers()} cores |",
-             "|---|---|---|---|---|"]
+             f"K=4, {DEFAULT_STARTS} starts, {workers()} cores | "
+             f"K=1, {DEFAULT_STARTS} starts, tangent='either', {workers()} cores |",
+             "|---|---|---|---|---|---|"]
     for n in (8, 16, 32):
         spec, pts, anc = data(n, max(sizes))
         nref = args.ref_frames
@@ -121,12 +122,13 @@ def main():
         print(lat[-1], flush=True)
         cells = []
         bb = min(1000, max(sizes))
-        cases = ((1, DEFAULT_STARTS, None), (1, DEFAULT_STARTS, "1"), (1, None, "1"),
-                 (4, DEFAULT_STARTS, None))
-        for kk, ns, threads in cases:
-            def run2(kk=kk, ns=ns):
-                label(pts[:bb], spec, anchor=anc[:bb], beam=kk,
-                      n_starts=ns).labels.block_until_ready()
+        cases = ((1, DEFAULT_STARTS, None, "circle"), (1, DEFAULT_STARTS, "1", "circle"),
+                 (1, None, "1", "circle"), (4, DEFAULT_STARTS, None, "circle"),
+                 (1, DEFAULT_STARTS, None, "either"))
+        for kk, ns, threads, tan in cases:
+            def run2(kk=kk, ns=ns, tan=tan):
+                label(pts[:bb], spec, anchor=anc[:bb], beam=kk, n_starts=ns,
+                      tangent=tan).labels.block_until_ready()
             with _threads(threads):
                 cells.append(f"{bb / timed(run2):,.0f}")
         where.append(f"| {n} | " + " | ".join(cells) + " |")
