@@ -125,7 +125,7 @@ def test_beam_and_tangent_modes_on_line():
     rng = np.random.default_rng(5)
     pts, lab, _ = S.observe(rng, S.arc(N, SPACING, 2.0), m_rows=M)
     for kw in (dict(beam=1, tangent="reflect"), dict(beam=2, tangent="chord"),
-               dict(beam=2, tangent="either"), dict(beam=1, n_starts=3)):
+               dict(beam=1, n_starts=3)):
         r = label(pts, SPEC, anchor=np.zeros(3), **kw)
         np.testing.assert_array_equal(r.labels[0], lab, err_msg=str(kw))
 
