@@ -24,13 +24,18 @@ N = 16
 SPEC = DLOSpec(N, 1.0 / (N - 1))
 
 
+def _on_table(seed, spiral, gap):
+    """24 cables on a table, seen by the default tracker: points, true labels, anchors."""
+    c = shapes.loops(jax.random.PRNGKey(seed), 24, spacing=1.0 / (N - 1), spiral=spiral,
+                     gap=gap)
+    mk = shapes.markers_on(c, SPEC.arclengths)
+    ob = sensor.observe(jax.random.PRNGKey(seed + 1), mk, sensor.TrackerModel())
+    return np.asarray(ob.points), np.asarray(ob.labels), np.asarray(mk[:, 0])
+
+
 @pytest.fixture(scope="module")
 def spirals():
-    c = shapes.loops(jax.random.PRNGKey(5), 24, spacing=1.0 / (N - 1), spiral=1.0,
-                     gap=(0.2, 0.6))
-    mk = shapes.markers_on(c, SPEC.arclengths)
-    ob = sensor.observe(jax.random.PRNGKey(6), mk, sensor.TrackerModel())
-    return np.asarray(ob.points), np.asarray(ob.labels), np.asarray(mk[:, 0])
+    return _on_table(5, 1.0, (0.2, 0.6))
 
 
 def test_tight_spirals(spirals):
@@ -51,11 +56,7 @@ def test_tight_spirals_agree_with_reference(spirals):
 
 @pytest.fixture(scope="module")
 def serpentines():
-    c = shapes.loops(jax.random.PRNGKey(7), 24, spacing=1.0 / (N - 1), spiral=0.0,
-                     gap=(1.0, 1.5))
-    mk = shapes.markers_on(c, SPEC.arclengths)
-    ob = sensor.observe(jax.random.PRNGKey(8), mk, sensor.TrackerModel())
-    return np.asarray(ob.points), np.asarray(ob.labels), np.asarray(mk[:, 0])
+    return _on_table(7, 0.0, (1.0, 1.5))
 
 
 def test_serpentines_either_tangent(serpentines):
