@@ -43,7 +43,12 @@ def test_estimate_single_frame_and_bad_frame(scene):
     curve, obs, anchor, est = scene
     one = estimate(obs.points[0], SPEC, anchor=anchor[0], samples=32)
     np.testing.assert_allclose(one.curve, est.curve[0], atol=1e-5)
-    empty = np.full((2,) + obs.points.shape[1:], np.nan, np.float32)
-    bad = estimate(empty, SPEC, samples=32)
-    assert not np.any(bad.ok)
-    assert np.all(np.asarray(bad.status) != FrameStatus.OK)
+    # the batch's own shape (no new compile): one frame empty, the others untouched
+    pts = np.array(obs.points)
+    pts[2] = np.nan
+    bad = estimate(pts, SPEC, anchor=anchor, samples=32)
+    assert not bad.ok[2] and bad.status[2] != FrameStatus.OK
+    keep = np.arange(6) != 2
+    np.testing.assert_array_equal(np.asarray(bad.order)[keep], np.asarray(est.order)[keep])
+    np.testing.assert_allclose(np.asarray(bad.curve)[keep], np.asarray(est.curve)[keep],
+                               atol=1e-6)
