@@ -14,6 +14,7 @@ A frame counts when every detection row has its true label (-1 for ghosts, merge
 empty rows). Also prints accuracy and time against the beam width K at N = 16.
 
     PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 1] [--starts 8|all]
+        [--tangent circle|either|chord|reflect] [--out FILE]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
 """
@@ -30,7 +31,7 @@ import numpy as np
 
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
-from dlojax.labeling import DEFAULT_STARTS, label
+from dlojax.labeling import DEFAULT_STARTS, TANGENTS, label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
 
@@ -95,13 +96,16 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--starts", default=str(DEFAULT_STARTS),
                     help=f"n_starts, or 'all' (default: the library's, {DEFAULT_STARTS})")
+    ap.add_argument("--tangent", default="circle", choices=TANGENTS,
+                    help="the walk's tangent rule (default: the library's, circle)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
     args = ap.parse_args()
     args.starts = None if args.starts == "all" else int(args.starts)
     starts = "every detection" if args.starts is None else f"{args.starts} starts"
     lines = [f"## Label accuracy: frames with every detection right (%), {args.frames} "
-             f"frames per cell, PCLG beam K = {args.beam}, {starts}", "",
+             f"frames per cell, PCLG beam K = {args.beam}, {starts}"
+             + ("" if args.tangent == "circle" else f", tangent '{args.tangent}'"), "",
              "| scenario | N | PCLG | naive | PCLG - naive | bar |",
              "|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
@@ -111,7 +115,7 @@ def main():
             key = jax.random.PRNGKey(1000 * args.seed + 10 * si + n)
             spec, obs, anchor = frames(key, n, scen, args.frames)
             pe = frame_exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
-                                   n_starts=args.starts), obs)
+                                   n_starts=args.starts, tangent=args.tangent), obs)
             qe = frame_exact(label_naive(obs.points, spec, anchor=anchor), obs)
             p, q = 100.0 * float(np.mean(pe)), 100.0 * float(np.mean(qe))
             if scen.startswith("hidden"):
