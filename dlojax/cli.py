@@ -333,7 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     lab.add_argument("--tangent", choices=TANGENTS, default="circle",
                      help="tangent rule of the labeling walk (circle); 'either' also tries "
                      "the cone of the last chord at every marker, for coils and serpentines "
-                     "whose curvature changes at markers, at 1.6-2x the labeling time")
+                     "whose curvature changes at markers, at 1.6-2x the labeling time and "
+                     "less robust to line-of-sight merges")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")
     lab.add_argument("--units", choices=sorted(io.UNITS), default="m",
