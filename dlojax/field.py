@@ -392,7 +392,7 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
         k = skip_of(rho / (1.0 + sl), arc_k, kmax, reach=True)
     else:
         k = skip_of(safe_div(rho, sinc_arc(theta)), arc_k, kmax)
-    arc = jnp.take(arclengths, jnp.clip(slot + k, 0, n - 1)) - s0
+    arc = jnp.take(arc_k, k - 1)
     arc_ok = (slot + k) <= n - 1
     arc = jnp.where(arc > 0, arc, 1.0)
     r = rho / arc
@@ -446,15 +446,14 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
     if arc_k is None:
         kf = jnp.round(safe_div(rho, gap * sinc))
         k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, kmax), 1, kmax).astype(jnp.int32)
-    else:
-        k = skip_of(safe_div(rho, sinc), arc_k, kmax)
-    kk = k.astype(rho.dtype)
-    logk = jnp.log(kk)
-    if arc_k is None:
+        kk = k.astype(rho.dtype)
         arc = kk * gap
     else:
+        k = skip_of(safe_div(rho, sinc), arc_k, kmax)
+        kk = k.astype(rho.dtype)
         onehot = k[..., None] == jnp.arange(1, arc_k.shape[-1] + 1)
         arc = jnp.sum(jnp.where(onehot, arc_k, 0.0), -1)
+    logk = jnp.log(kk)
     arc_ok = arc > 0
     arc = jnp.where(arc_ok, arc, 1.0)
     r = rho / arc

@@ -421,10 +421,7 @@ def _full_loss(params, points, order, spec, weights, max_skip, same_skip=False):
 # ---------------------------------------------------------------------------------------
 # The prior and the full-batch Newton fit
 
-# Which leaves the fit moves: the slack is a hard gate (zero gradient) and is set from Sigma.
-_FREE = ("sigma_chol", "log_occlusion", "log_outlier", "log_bend")
-
-
+# The fit moves these six coordinates; the slack is a hard gate (zero gradient), held.
 def _to_vec(p: F.FieldParams):
     return jnp.concatenate([p.sigma_chol, p.log_occlusion[None], p.log_outlier[None],
                             p.log_bend[None]])
@@ -475,10 +472,14 @@ def default_prior(spec: DLOSpec | None = None, noise_std: float = F.NOISE_STD,
     return Prior(center=c.astype(jnp.float32), scale=s)
 
 
+def _prior_nll(vec, center, scale):
+    z = (vec - center) / scale
+    return 0.5 * jnp.sum(z * z)
+
+
 def log_prior(params: F.FieldParams, prior: Prior):
     """Negative log-density (nats, up to a constant) of ``params`` under ``prior``."""
-    z = (_to_vec(params) - prior.center) / prior.scale
-    return 0.5 * jnp.sum(z * z)
+    return _prior_nll(_to_vec(params), prior.center, prior.scale)
 
 
 @functools.partial(jax.jit, static_argnames=("max_skip", "same_skip"))
@@ -486,8 +487,7 @@ def _objective(vec, log_slack, points, order, spec, weights, center, scale, n_st
                max_skip, same_skip):
     p = _from_vec(vec, log_slack)
     s, d = _batch_terms(points, order, spec, p, max_skip, same_skip)
-    z = (vec - center) / scale
-    return weights[0] * s + weights[1] * d + 0.5 * jnp.sum(z * z) / n_steps, (s, d)
+    return weights[0] * s + weights[1] * d + _prior_nll(vec, center, scale) / n_steps, (s, d)
 
 
 @functools.partial(jax.jit, static_argnames=("max_skip", "same_skip"))
@@ -495,12 +495,12 @@ def _newton_parts(vec, log_slack, points, order, spec, weights, center, scale, n
                   max_skip, same_skip):
     def f(v):
         return _objective(v, log_slack, points, order, spec, weights, center, scale,
-                          n_steps, max_skip, same_skip)[0]
+                          n_steps, max_skip, same_skip)
 
-    g_fn = jax.grad(f)
-    val, (s, d) = _objective(vec, log_slack, points, order, spec, weights, center, scale,
-                             n_steps, max_skip, same_skip)
-    return val, s, d, g_fn(vec), jax.jacfwd(g_fn)(vec)
+    # value and gradient from one forward pass; the Hessian by forward over reverse
+    (val, (s, d)), g = jax.value_and_grad(f, has_aux=True)(vec)
+    h = jax.jacfwd(jax.grad(lambda v: f(v)[0]))(vec)
+    return val, s, d, g, h
 
 
 def _newton_step(g, h, max_step):
