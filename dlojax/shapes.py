@@ -31,6 +31,7 @@ __all__ = [
     "smooth",
     "hanging",
     "loops",
+    "crossing_loops",
     "markers_on",
     "arclength",
     "random_rotation",
@@ -400,6 +401,106 @@ def loops(key, batch, spacing=1.0 / 15, gap=(0.2, 0.6), diameter=CABLE_DIAMETER,
     origin = origin.at[:, 2].set(table_height)
     curve = integrate_tangents(t, jnp.full((batch,), length, float), origin)
     flip = jax.random.bernoulli(jax.random.fold_in(key, 7), 0.5, (batch, 1, 1))
+    return jnp.where(flip, curve[:, ::-1], curve)
+
+
+# ---------------------------------------------------------------------------------------
+# Cables lying on a table in loops that cross over themselves
+
+
+def _loop_heading(s, starts, lengths, signs, skew):
+    """Heading (rad) of loops laid one after another: loop j turns by signs_j x 2 pi over
+    the arc lengths [starts_j, starts_j + lengths_j] at the curvature
+    (2 pi / l_j)(1 - skew_j cos 2 pi u), u the fraction of the loop done. A skew of 0 is a
+    circle, whose end would retrace its start; a positive skew opens the loop, so that its
+    exit crosses its entry (the exit lies l J1(skew) further along the entry line).
+    Shapes: s (P-1,), the rest (B, L) -> (B, P-1)."""
+    u = jnp.clip((s[None, None, :] - starts[..., None]) / lengths[..., None], 0.0, 1.0)
+    turn = 2 * jnp.pi * u - skew[..., None] * jnp.sin(2 * jnp.pi * u)
+    return jnp.sum(signs[..., None] * turn, axis=1)
+
+
+def _ride_over(planar, s, diameter, ramp, min_separation, depth):
+    """Height (B, P), metres, of a cable laid on a table part by part: where a part passes
+    over one laid before it (closer than 1.5 diameters in plan and at least
+    ``min_separation`` earlier along it) it rides one diameter above that part, on smooth
+    ramps ``ramp`` long each side. ``depth`` bounds how many parts may stack."""
+    xy = planar[..., :2]
+    d = safe_norm(xy[:, :, None, :] - xy[:, None, :, :])
+    over = ((s[:, None] - s[None, :]) >= min_separation)[None] & (d < 1.5 * diameter)
+    near = jnp.abs(s[:, None] - s[None, :])
+
+    def widen(level):  # each crossing's level held a ramp's length either side
+        return jnp.max(jnp.where((near <= ramp)[None], level[:, None, :], 0.0), axis=-1)
+
+    # level of each point: one above the highest earlier part it passes over, that part's
+    # ramps included
+    held = jnp.zeros(planar.shape[:-1], planar.dtype)
+    for _ in range(depth):
+        held = widen(jnp.max(jnp.where(over, held[:, None, :] + 1.0, 0.0), axis=-1))
+    # round the edges with a raised-cosine window
+    win = jnp.cos(0.5 * jnp.pi * jnp.minimum(near / ramp, 1.0)) ** 2
+    return diameter * (held @ win.T) / jnp.sum(win, axis=-1)
+
+
+@partial(jax.jit, static_argnames=("batch", "n_points", "max_loops"))
+def crossing_loops(key, batch, spacing=1.0 / 15, per_loop=(6.0, 12.0), skew=(0.2, 0.8),
+                   max_loops=3, diameter=CABLE_DIAMETER, length=1.0, n_points=257,
+                   wander=0.5, ramp=0.03, table_height=0.0, extent=0.3):
+    """Cables lying on a table in one to ``max_loops`` loops that cross over themselves.
+
+    Each loop turns the cable by a full turn, left or right at random, over an arc length
+    of ``per_loop`` x ``spacing`` (so the number of markers on a loop, not its size, is
+    what is drawn; the loops fill at most 85 % of the length, as many as fit), at the
+    curvature of :func:`_loop_heading` with its skew drawn from ``skew``; the smallest
+    radius of curvature is l / (2 pi (1 + skew)). Straight leads of random lengths join
+    the loops and the ends, and a smooth random heading of amplitude ``wander`` (rad)
+    bends the whole cable gently. Where the cable passes over a part laid before it (at
+    each loop's neck, and wherever loops overlap), it rides over it: lifted by one
+    ``diameter`` on ramps ``ramp`` long (slopes up to ~ pi diameter / (4 ramp)). The arc
+    length is ``length`` exactly. Markers of the two passes at a crossing come as close
+    as the marker phases allow, down to about one diameter.
+
+    Returns:
+        (B, P, 3), metres; point 0 is either end at random.
+    """
+    _check_batch(batch)
+    _check_points(n_points)
+    ks = jax.random.split(key, 9)
+    ds = length / (n_points - 1)
+    s_mid = length * (jnp.arange(n_points - 1) + 0.5) / (n_points - 1)
+    c = jax.random.uniform(ks[0], (batch, 1), minval=per_loop[0], maxval=per_loop[1])
+    loop_len = c * spacing
+    n_loops = jnp.clip(jnp.floor(0.85 * length / loop_len), 1, max_loops)
+    loop_len = jnp.minimum(loop_len, 0.85 * length / n_loops)
+    j = jnp.arange(max_loops)[None, :]
+    active = j < n_loops
+    lengths = jnp.where(active, loop_len, 1.0)
+    # the leads before, between and after the loops share what the loops leave
+    w = jax.random.uniform(ks[1], (batch, max_loops + 1), minval=0.2, maxval=1.0)
+    w = jnp.where(jnp.arange(max_loops + 1)[None, :] <= n_loops, w, 0.0)
+    leads = w / jnp.sum(w, -1, keepdims=True) * (length - n_loops * loop_len)
+    starts = jnp.cumsum(leads[:, :max_loops], -1) + j * loop_len
+    signs = jnp.where(jax.random.uniform(ks[2], (batch, max_loops)) < 0.5, -1.0, 1.0)
+    signs = jnp.where(active, signs, 0.0)
+    sk = jax.random.uniform(ks[3], (batch, max_loops), minval=skew[0], maxval=skew[1])
+    u = s_mid / length
+    phi = _loop_heading(s_mid, starts, lengths, signs, sk)
+    phi = phi + _random_profile(ks[4], 3, u, jnp.full((batch,), wander))
+    phi = phi + jax.random.uniform(ks[5], (batch, 1), maxval=2 * jnp.pi)
+    origin = jax.random.uniform(ks[6], (batch, 3), minval=-extent, maxval=extent)
+    origin = origin.at[:, 2].set(table_height)
+    lengths_b = jnp.full((batch,), length, float)
+    flat = jnp.stack([jnp.cos(phi), jnp.sin(phi), jnp.zeros_like(phi)], -1)
+    planar = integrate_tangents(flat, lengths_b, origin)
+    s_pts = jnp.arange(n_points) * ds
+    z = _ride_over(planar, s_pts, diameter, ramp, 5.0 * diameter, depth=max_loops + 1)
+    # the heights as slopes of the tangent, so that the arc length stays exact
+    slope = jnp.diff(z, axis=-1) / ds
+    ca, sa = jnp.cos(jnp.arctan(slope)), jnp.sin(jnp.arctan(slope))
+    t = jnp.stack([jnp.cos(phi) * ca, jnp.sin(phi) * ca, sa], -1)
+    curve = integrate_tangents(t, lengths_b, origin)
+    flip = jax.random.bernoulli(ks[7], 0.5, (batch, 1, 1))
     return jnp.where(flip, curve[:, ::-1], curve)
 
 

@@ -7,8 +7,10 @@
 - ghosts: exactly 2 spurious reflections within 5 cm of the cable;
 - merges: in every frame two markers on nearly the same camera ray seen as one
   detection at their mean (it must get -1, both markers count as hidden);
-- loops: cables lying on a table in spirals and serpentines whose non-neighbouring
-  parts run 0.2-0.6 spacings apart.
+- loops: cables lying on a table, half in spirals whose turns run 0.2-0.6 spacings
+  apart, half in one to three loops that cross over themselves (6-12 markers a loop),
+  where markers of the two passes come within 0.2-0.5 spacings. Serpentine folds are
+  measured apart, in label_loops.
 
 A frame counts when every detection row has its true label (-1 for ghosts, merged and
 empty rows). Also prints accuracy and time against the beam width K at N = 16.
@@ -51,7 +53,10 @@ def frames(key, n, scenario, batch):
     spec = DLOSpec(n, 1.0 / (n - 1))
     k1, k2, k3 = jax.random.split(key, 3)
     if scenario == "loops on a table":
-        curve = shapes.loops(k1, batch, spacing=1.0 / (n - 1))
+        half = batch // 2
+        curve = jnp.concatenate([
+            shapes.loops(k1, half, spacing=1.0 / (n - 1), spiral=1.0),
+            shapes.crossing_loops(k3, batch - half, spacing=1.0 / (n - 1))])
     else:
         curve = jnp.concatenate([shapes.smooth(k1, batch // 2),
                                  shapes.hanging(k3, batch - batch // 2)])

@@ -5,6 +5,10 @@ so from the spiral's end the nearest detection on the locus may be a marker of t
 neighbouring turn; the greedy walk keeps two first steps per start. With one, frames 4,
 5, 12 and 16 of this set went wrong.
 
+Loops that cross over themselves: at the crossing, markers of the two passes come within
+a fraction of a spacing, in plan and a cable diameter apart in height; the nearest
+neighbour chain jumps between the passes.
+
 Serpentines whose legs run 1.0-1.5 spacings apart: straight legs and half-turns of about
 two gaps, so the curvature changes at markers and the circle through the last three
 points points the wrong way there; ``tangent="either"`` also tries the cone of the last
@@ -16,6 +20,7 @@ import numpy as np
 import pytest
 
 from dlojax import sensor, shapes
+from dlojax.baselines import label_naive
 from dlojax.labeling import label
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
@@ -24,10 +29,13 @@ N = 16
 SPEC = DLOSpec(N, 1.0 / (N - 1))
 
 
-def _on_table(seed, spiral, gap):
-    """24 cables on a table, seen by the default tracker: points, true labels, anchors."""
-    c = shapes.loops(jax.random.PRNGKey(seed), 24, spacing=1.0 / (N - 1), spiral=spiral,
-                     gap=gap)
+def _on_table(seed, spiral=None, gap=None):
+    """24 cables on a table, seen by the default tracker: points, true labels, anchors.
+    Spirals or serpentines (``spiral`` their probability), or without ``spiral`` loops
+    that cross over themselves."""
+    key = jax.random.PRNGKey(seed)
+    c = (shapes.crossing_loops(key, 24, spacing=1.0 / (N - 1)) if spiral is None else
+         shapes.loops(key, 24, spacing=1.0 / (N - 1), spiral=spiral, gap=gap))
     mk = shapes.markers_on(c, SPEC.arclengths)
     ob = sensor.observe(jax.random.PRNGKey(seed + 1), mk, sensor.TrackerModel())
     return np.asarray(ob.points), np.asarray(ob.labels), np.asarray(mk[:, 0])
@@ -66,3 +74,16 @@ def test_serpentines_either_tangent(serpentines):
     sel = [7, 17]
     ref = label_reference(pts[sel], SPEC, anchor=anchors[sel], tangent="either")
     np.testing.assert_array_equal(np.asarray(res.order)[sel], ref.order)
+
+
+@pytest.fixture(scope="module")
+def crossings():
+    return _on_table(9)
+
+
+def test_loops_that_cross_over_themselves(crossings):
+    pts, labels, anchors = crossings
+    exact = np.all(np.asarray(label(pts, SPEC, anchor=anchors).labels) == labels, axis=1)
+    naive = np.all(np.asarray(label_naive(pts, SPEC, anchor=anchors).labels) == labels,
+                   axis=1)
+    assert exact.sum() >= 22 and naive.sum() <= 4, (exact, naive)

@@ -1,4 +1,5 @@
-"""Shapes: exact arc length, analytic curvature, physically plausible table loops."""
+"""Shapes: exact arc length, analytic curvature, physically plausible table loops and
+crossings."""
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,7 @@ def _discrete_curvature(c, m=1):
 
 @pytest.fixture(scope="module")
 def families():
-    ks = jax.random.split(KEY, 3)
+    ks = jax.random.split(KEY, 4)
     return {
         "line": shapes.line(2, length=0.7),
         "arc": shapes.arc(jnp.array([0.0, 3.0, -12.0]), length=0.7),
@@ -35,10 +36,12 @@ def families():
         "smooth": shapes.smooth(ks[0], 6, length=0.7),
         "hanging": shapes.hanging(ks[1], 6, length=0.7),
         "loops": shapes.loops(ks[2], 6, spacing=0.7 / 15, length=0.7),
+        "crossing_loops": shapes.crossing_loops(ks[3], 6, spacing=0.7 / 15, length=0.7),
     }
 
 
-@pytest.mark.parametrize("name", ["line", "arc", "helix", "smooth", "hanging", "loops"])
+@pytest.mark.parametrize("name", ["line", "arc", "helix", "smooth", "hanging", "loops",
+                                  "crossing_loops"])
 def test_every_family_has_exact_evenly_spaced_length(families, name):
     c = np.asarray(families[name])
     assert c.shape[1:] == (257, 3) and np.isfinite(c).all()
@@ -114,6 +117,28 @@ def test_loops_meet_the_proximity_band_and_never_intersect(n_markers):
     assert np.abs(z - z.mean(1, keepdims=True)).max() < 1e-3  # lies on the table
 
 
+@pytest.mark.parametrize("n_markers", [8, 32])
+def test_crossing_loops_ride_over_themselves(n_markers):
+    spacing = 1.0 / (n_markers - 1)
+    d = shapes.CABLE_DIAMETER
+    c = shapes.crossing_loops(jax.random.fold_in(KEY, n_markers), 16, spacing=spacing)
+    flat = np.asarray(c).copy()
+    z = flat[..., 2].copy()
+    flat[..., 2] = 0.0
+    # every cable crosses itself in plan (a loop's exit passes over its entry) ...
+    assert (np.asarray(shapes.nonlocal_min_distance(jnp.asarray(flat), 5 * d)) < d).all()
+    # ... and rides over: a tube of diameter d that never passes through itself, lying
+    # on the table (z = 0) except where it is lifted over a crossing
+    assert (np.asarray(shapes.nonlocal_min_distance(c, np.pi * d / 2)) >= 0.95 * d).all()
+    assert _discrete_curvature(c).max() <= 2 / d
+    assert z.min() > -1e-5 and z.max() < 3.01 * d
+    assert (np.mean(z < 1e-4, axis=1) > 0.5).all()
+    # the passes bring markers of non-neighbouring slots within a fraction of a spacing
+    mk = shapes.markers_on(c, jnp.linspace(0.0, 1.0, n_markers))
+    close = np.asarray(shapes.nonlocal_min_distance(mk, 1.5 * spacing)) / spacing
+    assert np.median(close) < 0.6, close
+
+
 def test_markers_on_line_and_arc():
     s = jnp.array([0.0, 0.1, 0.55, 1.0])
     x = np.asarray(shapes.markers_on(shapes.line(2), s))
@@ -150,5 +175,5 @@ def test_bad_arguments_raise():
 
 
 def test_empty_batches():
-    for f in (shapes.smooth, shapes.hanging, shapes.loops):
+    for f in (shapes.smooth, shapes.hanging, shapes.loops, shapes.crossing_loops):
         assert f(KEY, 0).shape == (0, 257, 3)
