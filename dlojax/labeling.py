@@ -18,6 +18,16 @@ and the chain of highest score wins; among chains within ``tie_margin`` nats of 
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
 
+Early exit (greedy walks from ranked starts, the default): the starts are walked in
+groups of :data:`EARLY_STARTS`, most end-like first, one group a ``lax.while_loop``
+pass. When every start of the first group finds the same chain, and that chain labels
+all N markers with every detection, it has been found from both of its ends and the
+other groups are skipped: a clean frame costs a quarter of the walks. Any doubt (a
+hidden marker, a ghost, a merge, two ends that disagree) walks every start, and the
+choice among the chains is then exactly the one without the shortcut. One frame at a
+time (``lax.map``, as :func:`label` runs), each frame stops when it can; under a user's
+``vmap`` of :func:`label_frame` the loop runs as long as the batch's most doubtful frame.
+
 Orientation: with an ``anchor`` (where slot 0 sits, e.g. the clamp) the anchor is scored
 as a point of the cable: seen from either chain end with that end's tangent, h hidden
 slots away, under the same field (see :func:`_anchor_fit`); the fit joins every chain's
@@ -56,6 +66,10 @@ looks like an end without being one (a ghost beside the cable, a merged detectio
 far side of a hidden burst). On the accuracy table (experiments/label_accuracy.py) 8
 starts label the same frames as walks from every detection at N = 8, 16, 32, and cost a
 quarter of them at N = 32 (experiments/bench_label.py)."""
+
+EARLY_STARTS = 2
+"""Starts walked first with ``early_exit``: the two most end-like detections (with an
+anchor, the one nearest it and the most end-like other)."""
 
 # Counts traces of the batched core (a test checks a second call does not retrace).
 _TRACES = {"n": 0}
@@ -465,21 +479,23 @@ def end_scores(pts, valid, spacing):
 
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
-                max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0):
+                max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
+                early_exit=True):
     """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
     order (N,), labels (M,), score (), ok (), status ().
     """
     m = points.shape[0]
+    n = spec.n_markers
     pts, valid, bad = _sanitize(points)
     arcl = spec.arclengths.astype(pts.dtype)
     n_valid = jnp.sum(valid)
     k_beam = int(min(beam, m + 1))
 
-    if n_starts is None or n_starts >= m:
+    ranked = not (n_starts is None or n_starts >= m)
+    if not ranked:
         starts = jnp.arange(m)
-        start_ok = valid
     else:
         es = end_scores(pts, valid, spec.mean_spacing.astype(pts.dtype))
         if anchor is not None:
@@ -487,41 +503,91 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
             es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
         _, starts = jax.lax.top_k(es, n_starts)
-        start_ok = valid[starts]
 
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
                              k_beam=k_beam, max_skip=max_skip, tangent=tangent)
-    if k_beam == 1:
-        # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
-        ranks = jnp.arange(min(FIRST_STEPS, m + 1))
-        beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(starts)
-        beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]), beams)
-    else:
-        beams = jax.vmap(lambda s: walk(start=s))(starts)  # each leaf (S, K, ...)
-    score = jnp.where(start_ok[:, None], beams.score, -jnp.inf).reshape(-1)
-    bend = beams.bend.reshape(-1)
-    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
     a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
-    if anchor is not None:
-        # The anchor is a point of the cable at slot 0: each chain is also judged by how
-        # well it explains it (h = 0 always can, so the fit is finite for every chain).
-        afit, arev, ah0 = jax.vmap(
-            lambda b: _anchor_fit(pts, b, a, arcl, params, tangent))(flat)
-        explained = jnp.isfinite(afit)
-        score = score + jnp.where(explained, afit, 0.0)
-    best = jnp.max(score)
-    near = score >= best - tie_margin
-    pick = jnp.argmin(jnp.where(near, bend, jnp.inf))
-    order_rel = flat.order[pick]
-    last_slot = flat.slot[pick]
-    npts = flat.npts[pick]
-    chain_score = score[pick] - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
-
     tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
-    order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
-    if anchor is not None:
-        order = jnp.where(explained[pick],
-                          _place(order_rel, last_slot, arev[pick], ah0[pick]), order)
+
+    def chains(sub, use):
+        """Every chain walked from the starts ``sub`` (those with ``use``), flat, scored
+        (the anchor's fit included): (beams, score, (anchor fit, reversed, hidden
+        before))."""
+        if k_beam == 1:
+            # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
+            ranks = jnp.arange(min(FIRST_STEPS, m + 1))
+            beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(sub)
+            beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]),
+                                           beams)
+        else:
+            beams = jax.vmap(lambda s: walk(start=s))(sub)  # each leaf (S, K, ...)
+        score = jnp.where(use[:, None], beams.score, -jnp.inf).reshape(-1)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
+        if anchor is None:
+            fit = (jnp.full(score.shape, -jnp.inf, pts.dtype), jnp.zeros(score.shape, bool),
+                   jnp.zeros(score.shape, jnp.int32))
+        else:
+            # The anchor is a point of the cable at slot 0: each chain is also judged by
+            # how well it explains it (h = 0 always can, so the fit is finite).
+            fit = jax.vmap(lambda b: _anchor_fit(pts, b, a, arcl, params, tangent))(flat)
+            score = score + jnp.where(jnp.isfinite(fit[0]), fit[0], 0.0)
+        return flat, score, fit
+
+    def placed(c, i):
+        """Final (N,) order of chain i of ``chains``' output, oriented and shifted."""
+        flat, _, (afit, arev, ah0) = c
+        order = _orient(flat.order[i], flat.slot[i], pts, a, arcl, anchor is not None, tol)
+        if anchor is not None:
+            order = jnp.where(jnp.isfinite(afit[i]),
+                              _place(flat.order[i], flat.slot[i], arev[i], ah0[i]), order)
+        return order
+
+    def choose(score, bend):
+        """The best chain; least bending among those within ``tie_margin`` nats."""
+        best = jnp.max(score)
+        return jnp.argmin(jnp.where(score >= best - tie_margin, bend, jnp.inf)), best
+
+    if early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS:
+        # The starts in groups of EARLY_STARTS, one group a loop pass, most end-like
+        # first. When each start of the first group finds the same chain, one that
+        # labels every detection and leaves no marker hidden, that chain has been found
+        # from both of its ends and the other groups are not walked. Otherwise every
+        # group is, and the choice among all chains is the same as in one pass.
+        e = EARLY_STARTS
+        groups = -(-n_starts // e)
+        padded = jnp.concatenate([starts, jnp.zeros((groups * e - n_starts,), starts.dtype)])
+        w = e * min(FIRST_STEPS, m + 1)
+
+        def walk_group(carry):
+            g, score, bend, npts, orders, _ = carry
+            slot = g * e + jnp.arange(e)
+            sub = padded[slot]
+            c = chains(sub, valid[sub] & (slot < n_starts))
+            mine = jax.vmap(lambda i: placed(c, i))(jnp.arange(w))
+            at = g * w
+            score = jax.lax.dynamic_update_slice(score, c[1], (at,))
+            bend = jax.lax.dynamic_update_slice(bend, c[0].bend, (at,))
+            npts = jax.lax.dynamic_update_slice(npts, c[0].npts, (at,))
+            orders = jax.lax.dynamic_update_slice(orders, mine, (at, 0))
+            pick, _ = choose(c[1], c[0].bend)
+            per = c[1].reshape(e, -1)
+            own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
+            sure = (jnp.all(mine[own] == mine[pick][None]) & (c[0].npts[pick] == n)
+                    & (n_valid == n) & jnp.all(jnp.isfinite(per.max(1))))
+            return g + 1, score, bend, npts, orders, sure
+
+        init = (jnp.asarray(0, jnp.int32), jnp.full((groups * w,), -jnp.inf, pts.dtype),
+                jnp.zeros((groups * w,), pts.dtype), jnp.zeros((groups * w,), jnp.int32),
+                jnp.full((groups * w, n), -1, jnp.int32), jnp.asarray(False))
+        _, score, bend, npts_all, orders, _ = jax.lax.while_loop(
+            lambda c: (c[0] < groups) & ~((c[0] == 1) & c[5]), walk_group, init)
+        pick, best = choose(score, bend)
+        order, npts, pick_score = orders[pick], npts_all[pick], score[pick]
+    else:
+        c = chains(starts, valid[starts])
+        pick, best = choose(c[1], c[0].bend)
+        order, npts, pick_score = placed(c, pick), c[0].npts[pick], c[1][pick]
+    chain_score = pick_score - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
     labels = labels_from_order(order, m)
 
     status = jnp.where(
@@ -537,9 +603,9 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 
 
 @functools.partial(jax.jit, static_argnames=("beam", "max_skip", "tangent", "n_starts",
-                                             "has_anchor", "tie_margin"))
+                                             "has_anchor", "tie_margin", "early_exit"))
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
-                 has_anchor, tie_margin):
+                 has_anchor, tie_margin, early_exit=True):
     _TRACES["n"] += 1
     if params is None:
         # Built here rather than eagerly per call: a dozen small ops cost more than a
@@ -549,10 +615,16 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     def one(p, a):
         return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
                            max_skip=max_skip, tangent=tangent, n_starts=n_starts,
-                           tie_margin=tie_margin)
+                           tie_margin=tie_margin, early_exit=early_exit)
 
     b = points.shape[0]
     c = CHUNK
+    if c == 1:
+        # One frame at a time without a batch axis, so that the early exit's lax.cond
+        # is a real branch (under vmap it would compute both sides).
+        if b == 1:
+            return jax.tree_util.tree_map(lambda x: x[None], one(points[0], anchor[0]))
+        return jax.lax.map(lambda x: one(*x), (points, anchor))
     if b <= c:
         return jax.vmap(one)(points, anchor)
     # Frames in chunks (see CHUNK): a chunk's intermediates stay in cache.
@@ -610,7 +682,8 @@ def _check_inputs(points, spec, anchor):
 
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
           beam: int = 1, max_skip: int = 8, tangent: str = "circle",
-          n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0) -> Labeling:
+          n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
+          early_exit: bool = True) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 
     Args:
@@ -630,6 +703,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             :func:`end_scores`; with an anchor the detection nearest it is always one);
             None walks from every detection. The default, :data:`DEFAULT_STARTS`.
         tie_margin: nats within which the least-bending chain wins.
+        early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
+            (greedy walks, ``beam=1``); when each finds the same chain, one that labels
+            every detection with no marker hidden, it was found from both of its ends
+            and the other starts are skipped (a clean frame then costs a quarter of the
+            walks). Otherwise every start is walked and the choice is as with False.
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
@@ -656,7 +734,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     core = functools.partial(
         _label_batch, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
-        has_anchor=has_anchor, tie_margin=float(tie_margin))
+        has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit))
     return map_slices(core, pts, a)
 
 

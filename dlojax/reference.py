@@ -18,6 +18,7 @@ from dlojax.spec import DLOSpec, FrameStatus, Labeling
 __all__ = ["label_reference"]
 
 FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
+EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
 
 
 def _p(params):
@@ -306,7 +307,8 @@ def _end_scores(pts, valid, spacing):
     return out
 
 
-def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margin, spacing):
+def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margin, spacing,
+           early_exit):
     m, n = points.shape[0], arcl.shape[0]
     empty = np.all(np.isnan(points), axis=1)
     valid = np.all(np.isfinite(points), axis=1)
@@ -325,37 +327,69 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
             da = np.where(valid, _norm(pts - anchor), np.inf)
             es[int(np.argmin(da))] = np.inf
         starts = np.argsort(-es, kind="stable")[:n_starts]
-    entries = []
-    for s in starts:
-        bm = _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent)
-        for e in bm:
-            if not valid[s]:
-                e = dict(e, score=-np.inf)
-            entries.append(e)
-    scores = np.array([e["score"] for e in entries])
-    if anchor is not None:
-        fits = [_anchor_fit(pts, e, anchor, arcl, p, tangent) for e in entries]
-        scores = scores + np.array([f[0] for f in fits])
-    best = scores.max()
+
+    def chains(sub):
+        entries = []
+        for s in sub:
+            for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent):
+                entries.append(e if valid[s] else dict(e, score=-np.inf))
+        scores = np.array([e["score"] for e in entries])
+        fits = None
+        if anchor is not None:
+            fits = [_anchor_fit(pts, e, anchor, arcl, p, tangent) for e in entries]
+            scores = scores + np.array([f[0] for f in fits])
+        return entries, scores, fits
+
+    def placed(c, i):
+        entries, _, fits = c
+        order_rel, last = entries[i]["order"], entries[i]["slot"]
+        if anchor is not None:
+            rev, h0 = fits[i][1], fits[i][2]
+        else:
+            rev = _norm(pts[order_rel[last]]) < _norm(pts[order_rel[0]])
+            h0 = 0
+        order = -np.ones(n, int)
+        for k in range(n):
+            r = k - h0
+            if 0 <= r <= last:
+                order[k] = order_rel[last - r if rev else r]
+        return order
+
+    def choose(c):
+        entries, scores, _ = c
+        best = scores.max()
+        bends = np.array([e["bend"] for e in entries])
+        pick = int(np.argmin(np.where(scores >= best - tie_margin, bends, np.inf)))
+        return pick, best
+
+    starts = list(starts)
+    c = None
+    if (early_exit and n_starts is not None and n_starts < m and k_beam == 1
+            and n_starts > EARLY_STARTS and valid.sum() == n):
+        # the early exit of dlojax.labeling.label_frame: done when each of the first
+        # starts' best chains is the chosen one, labelling every detection
+        first = chains(starts[:EARLY_STARTS])
+        pick, best = choose(first)
+        per = first[1].reshape(EARLY_STARTS, -1)
+        mine = placed(first, pick)
+        same = all(np.array_equal(placed(first, int(np.argmax(per[q])) + q * per.shape[1]),
+                                  mine) for q in range(EARLY_STARTS))
+        if (same and first[0][pick]["npts"] == n and np.isfinite(per.max(1)).all()):
+            c = first
+        else:
+            rest = chains(starts[EARLY_STARTS:])
+            c = (first[0] + rest[0], np.concatenate([first[1], rest[1]]),
+                 None if anchor is None else first[2] + rest[2])
+    if c is None:
+        c = chains(starts)
+    pick, best = choose(c)
     if not np.isfinite(best):
         return fail._replace(status=FrameStatus.NO_CHAIN)
-    bends = np.array([e["bend"] for e in entries])
-    pick = int(np.argmin(np.where(scores >= best - tie_margin, bends, np.inf)))
-    e = entries[pick]
+    e = c[0][pick]
     if e["npts"] < 2:
         return fail._replace(status=FrameStatus.NO_CHAIN)
-    order_rel, last = e["order"], e["slot"]
-    first, lastp = pts[order_rel[0]], pts[order_rel[last]]
-    if anchor is not None:
-        rev, h0 = fits[pick][1], fits[pick][2]
-    else:
-        rev = _norm(lastp) < _norm(first)
-        h0 = 0
-    order = -np.ones(n, int)
-    for i in range(n):
-        r = i - h0
-        if 0 <= r <= last:
-            order[i] = order_rel[last - r if rev else r]
+    order = placed(c, pick)
+    scores = c[1]
     labels = -np.ones(m, int)
     for slot, row in enumerate(order):
         if row >= 0:
@@ -365,7 +399,8 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
 
 
 def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=8,
-                    tangent="circle", n_starts=8, tie_margin=1.0) -> Labeling:
+                    tangent="circle", n_starts=8, tie_margin=1.0,
+                    early_exit=True) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
@@ -386,7 +421,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
     res = [
         _frame(pts[i], arcl, p, None if anchors is None else anchors[i], beam, max_skip,
-               tangent, n_starts, tie_margin, spacing)
+               tangent, n_starts, tie_margin, spacing, early_exit)
         for i in range(b)
     ]
     return Labeling(

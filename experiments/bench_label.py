@@ -3,8 +3,10 @@
 Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 for
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
-the latency of one jitted frame (median, 99th percentile); the compile time; and where
-the time goes (beam width K, number of starts, one core or all).
+the latency of one jitted frame (median, 99th percentile); the compile time; where
+the time goes (beam width K, number of starts, one core or all, the early exit); and the
+rate on frames that leave the early exit in doubt (hidden markers, ghosts, loops), with
+and without it.
 
     PYTHONPATH=. python experiments/bench_label.py [--beam 4] [--sizes 1,1000,10000]
 
@@ -23,10 +25,14 @@ import jax
 import numpy as np
 
 from dlojax import sensor, shapes
-from dlojax.labeling import DEFAULT_STARTS, label
+from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label
 from dlojax.parallel import workers
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from experiments.label_accuracy import frames
+
+# scenarios of experiments/label_accuracy.py whose frames often fail the early exit's test
+HARD = ("hidden 10% (bursts)", "2 ghosts within 5 cm", "loops on a table")
 
 
 # frames/s of the paper's published C++ on one core of this kind of machine (issue text)
@@ -90,8 +96,13 @@ def main():
              f"| N | default: K=1, {DEFAULT_STARTS} starts, {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, 1 core | K=1, all starts, 1 core | "
              f"K=4, {DEFAULT_STARTS} starts, {workers()} cores | "
-             f"K=1, {DEFAULT_STARTS} starts, tangent='either', {workers()} cores |",
-             "|---|---|---|---|---|---|"]
+             f"K=1, {DEFAULT_STARTS} starts, tangent='either', {workers()} cores | "
+             f"K=1, {DEFAULT_STARTS} starts, no early exit, {workers()} cores |",
+             "|---|---|---|---|---|---|---|"]
+    hard = ["", "## Frames that leave the early exit in doubt (B = 1000, frames/s, "
+            f"{workers()} cores): walked from every start, in groups of {EARLY_STARTS}", "",
+            "| N | frames | default (early exit) | no early exit | ratio |",
+            "|---|---|---|---|---|"]
     for n in (8, 16, 32):
         spec, pts, anc = data(n, max(sizes))
         nref = args.ref_frames
@@ -122,19 +133,29 @@ def main():
         print(lat[-1], flush=True)
         cells = []
         bb = min(1000, max(sizes))
-        cases = ((1, DEFAULT_STARTS, None, "circle"), (1, DEFAULT_STARTS, "1", "circle"),
-                 (1, None, "1", "circle"), (4, DEFAULT_STARTS, None, "circle"),
-                 (1, DEFAULT_STARTS, None, "either"))
-        for kk, ns, threads, tan in cases:
-            def run2(kk=kk, ns=ns, tan=tan):
+        cases = ((1, DEFAULT_STARTS, None, "circle", True),
+                 (1, DEFAULT_STARTS, "1", "circle", True), (1, None, "1", "circle", True),
+                 (4, DEFAULT_STARTS, None, "circle", True),
+                 (1, DEFAULT_STARTS, None, "either", True),
+                 (1, DEFAULT_STARTS, None, "circle", False))
+        for kk, ns, threads, tan, ee in cases:
+            def run2(kk=kk, ns=ns, tan=tan, ee=ee):
                 label(pts[:bb], spec, anchor=anc[:bb], beam=kk, n_starts=ns,
-                      tangent=tan).labels.block_until_ready()
+                      tangent=tan, early_exit=ee).labels.block_until_ready()
             with _threads(threads):
                 cells.append(f"{bb / timed(run2):,.0f}")
         where.append(f"| {n} | " + " | ".join(cells) + " |")
         print(where[-1], flush=True)
-    text = "\n".join(out + lat + where) + "\n"
-    print("\n".join(lat + where))
+        for scen in HARD:
+            _, obs, anchor = frames(jax.random.PRNGKey(n), n, scen, bb)
+            hp, ha = np.asarray(obs.points), np.asarray(anchor)
+            fps = [bb / timed(lambda ee=ee: label(hp, spec, anchor=ha, early_exit=ee)
+                              .labels.block_until_ready()) for ee in (True, False)]
+            hard.append(f"| {n} | {scen} | {fps[0]:,.0f} | {fps[1]:,.0f} | "
+                        f"{fps[0] / fps[1]:.2f} |")
+            print(hard[-1], flush=True)
+    text = "\n".join(out + lat + where + hard) + "\n"
+    print("\n".join(lat + where + hard))
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         f.write(text)

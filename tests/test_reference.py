@@ -30,7 +30,8 @@ def frames():
 
 @pytest.mark.parametrize("kw", [dict(beam=1), dict(beam=3), dict(beam=2, tangent="reflect"),
                                 dict(beam=1, tangent="chord", anchor=False),
-                                dict(beam=1, tangent="either")])
+                                dict(beam=1, tangent="either"),
+                                dict(beam=1, early_exit=False)])
 def test_agrees_with_numpy_reference(frames, kw):
     pts, anchors = frames
     kw = dict(kw)
@@ -42,3 +43,14 @@ def test_agrees_with_numpy_reference(frames, kw):
     np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
     ok = ref.ok
     np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4, atol=1e-3)
+
+
+def test_early_exit_changes_no_label(frames):
+    """The early exit (walks from two starts, when both find the same full chain) labels
+    as walking from every start does: clean frames take it, the others walk on."""
+    pts, anchors = frames
+    for a in (anchors, None):
+        quick = label(pts, SPEC, anchor=a)
+        full = label(pts, SPEC, anchor=a, early_exit=False)
+        np.testing.assert_array_equal(np.asarray(quick.labels), np.asarray(full.labels))
+        np.testing.assert_allclose(np.asarray(quick.score), np.asarray(full.score), rtol=1e-6)
