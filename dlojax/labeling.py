@@ -21,10 +21,11 @@ label -1; hidden markers get order -1.
 Early exit (greedy walks from ranked starts, the default): the starts are walked in
 groups of :data:`EARLY_STARTS`, most end-like first, one group a ``lax.while_loop``
 pass. When every start of the first group finds the same chain, and that chain labels
-all N markers with every detection, it has been found from both of its ends and the
-other groups are skipped: a clean frame costs a quarter of the walks. Any doubt (a
-hidden marker, a ghost, a merge, two ends that disagree) walks every start, and the
-choice among the chains is then exactly the one without the shortcut. One frame at a
+all N markers (detections it leaves out are outliers), it has been found from both of
+its ends and the other groups are skipped: a clean frame costs a quarter of the walks.
+Any doubt (a hidden marker, a merge, two ends that disagree) walks every start, and
+the choice among the chains is then exactly the one without the shortcut. On the
+frames of experiments/label_accuracy.py the labels are the same with and without it. One frame at a
 time (``lax.map``, as :func:`label` runs), each frame stops when it can; under a user's
 ``vmap`` of :func:`label_frame` the loop runs as long as the batch's most doubtful frame.
 
@@ -550,8 +551,10 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     if early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS:
         # The starts in groups of EARLY_STARTS, one group a loop pass, most end-like
         # first. When each start of the first group finds the same chain, one that
-        # labels every detection and leaves no marker hidden, that chain has been found
-        # from both of its ends and the other groups are not walked. Otherwise every
+        # leaves no marker hidden, that chain has been found from both of its ends and
+        # the other groups are not walked. (A hidden marker keeps the doubt: a merged
+        # detection taken as a marker beside a hidden one can outscore leaving it out,
+        # from both ends, when only a walk from elsewhere finds the better chain.) Otherwise every
         # group is, and the choice among all chains is the same as in one pass.
         e = EARLY_STARTS
         groups = -(-n_starts // e)
@@ -573,7 +576,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             per = c[1].reshape(e, -1)
             own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
             sure = (jnp.all(mine[own] == mine[pick][None]) & (c[0].npts[pick] == n)
-                    & (n_valid == n) & jnp.all(jnp.isfinite(per.max(1))))
+                    & jnp.all(jnp.isfinite(per.max(1))))
             return g + 1, score, bend, npts, orders, sure
 
         init = (jnp.asarray(0, jnp.int32), jnp.full((groups * w,), -jnp.inf, pts.dtype),
@@ -704,10 +707,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             None walks from every detection. The default, :data:`DEFAULT_STARTS`.
         tie_margin: nats within which the least-bending chain wins.
         early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
-            (greedy walks, ``beam=1``); when each finds the same chain, one that labels
-            every detection with no marker hidden, it was found from both of its ends
-            and the other starts are skipped (a clean frame then costs a quarter of the
-            walks). Otherwise every start is walked and the choice is as with False.
+            (greedy walks, ``beam=1``); when each finds the same chain, one with no
+            marker hidden, it was found from both of its ends and the other starts are
+            skipped (a clean frame then costs a quarter of the walks). Otherwise every
+            start is walked, in groups, and the choice is as with False (which walks
+            them all at once: faster on frames with hidden markers or loops).
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame

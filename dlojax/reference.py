@@ -365,9 +365,9 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     starts = list(starts)
     c = None
     if (early_exit and n_starts is not None and n_starts < m and k_beam == 1
-            and n_starts > EARLY_STARTS and valid.sum() == n):
+            and n_starts > EARLY_STARTS):
         # the early exit of dlojax.labeling.label_frame: done when each of the first
-        # starts' best chains is the chosen one, labelling every detection
+        # starts' best chains is the chosen one, with all N markers labelled
         first = chains(starts[:EARLY_STARTS])
         pick, best = choose(first)
         per = first[1].reshape(EARLY_STARTS, -1)
