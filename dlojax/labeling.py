@@ -461,18 +461,29 @@ def _place(order_rel, last_slot, rev, h0):
     return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
 
 
+END_NEIGHBOURS = 10
+"""Detections per row that :func:`end_scores` pairs up: the nearest within its ring."""
+
+
 def end_scores(pts, valid, spacing):
     """How end-like each detection is (M,), higher = more end-like.
 
     An interior marker has detections at about one spacing on both sides; an end has
     them on one side only. The score is minus the best "opposite pair": the most negative
-    cosine between the directions to two detections within 1.3 spacings. Used to restrict
-    the starts of the walk.
+    cosine between the directions to two detections within 0.3-1.3 spacings (of those,
+    the :data:`END_NEIGHBOURS` nearest: a ring holds a few, so the pairs cost O(M) rather
+    than O(M^2) per row). Used to restrict the starts of the walk.
     """
+    m = pts.shape[0]
     d = pts[None, :, :] - pts[:, None, :]
     rho = safe_norm(d)
-    u = safe_div(d, rho[..., None])
     near = valid[None, :] & valid[:, None] & (rho > 0.3 * spacing) & (rho < 1.3 * spacing)
+    if m - 1 > END_NEIGHBOURS:
+        _, idx = jax.lax.top_k(jnp.where(near, -rho, -jnp.inf), END_NEIGHBOURS)
+        d = jnp.take_along_axis(d, idx[..., None], axis=1)
+        rho = jnp.take_along_axis(rho, idx, axis=1)
+        near = jnp.take_along_axis(near, idx, axis=1)
+    u = safe_div(d, rho[..., None])
     c = jnp.sum(u[:, :, None, :] * u[:, None, :, :], -1)
     pair = near[:, :, None] & near[:, None, :]
     worst = jnp.min(jnp.where(pair, c, 1.0), axis=(1, 2))

@@ -19,6 +19,7 @@ __all__ = ["label_reference"]
 
 FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
 EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
+END_NEIGHBOURS = 10  # see dlojax.labeling.END_NEIGHBOURS
 
 
 def _p(params):
@@ -302,6 +303,9 @@ def _end_scores(pts, valid, spacing):
         rho = _norm(d)
         u = d / np.where(rho > 1e-12, rho, 1.0)[:, None]
         near = valid & (rho > 0.3 * spacing) & (rho < 1.3 * spacing)
+        if m - 1 > END_NEIGHBOURS:  # the nearest of the ring, as dlojax.labeling
+            keep = np.argsort(np.where(near, rho, np.inf), kind="stable")[:END_NEIGHBOURS]
+            near = near & np.isin(np.arange(m), keep)
         c = u[near] @ u[near].T
         out[i] = c.min() if c.size else 1.0
     return out
