@@ -186,3 +186,28 @@ def test_uneven_spacing_and_spacing_given_per_gap():
     np.testing.assert_array_equal(a.labels, b.labels)
     np.testing.assert_array_equal(a.labels[0], lab)
     np.testing.assert_allclose(a.score, b.score, rtol=1e-5)
+
+
+def test_end_scores_find_the_ends_and_match_every_pair():
+    from dlojax.labeling import END_NEIGHBOURS, end_scores
+
+    line = np.stack([np.arange(20.0), np.zeros(20), np.zeros(20)], -1)
+    es = np.asarray(end_scores(jnp.asarray(line), jnp.ones(20, bool), 1.0))
+    np.testing.assert_allclose(es[[0, -1]], 1.0)  # no opposite pair at an end
+    np.testing.assert_allclose(es[1:-1], -1.0, atol=1e-6)
+    # a cloud whose rings (0.3-1.3 spacings) hold at most END_NEIGHBOURS detections:
+    # pairing the nearest of each ring is pairing all of it
+    pts = np.random.default_rng(5).uniform(0.0, 2.5, size=(16, 3))
+    valid = np.ones(16, bool)
+    valid[3] = False
+    d = pts[None] - pts[:, None]
+    rho = np.linalg.norm(d, axis=-1)
+    ring = valid[None] & valid[:, None] & (rho > 0.3) & (rho < 1.3)
+    assert ring.sum(1).max() <= END_NEIGHBOURS < 15
+    u = d / np.where(rho > 0, rho, 1.0)[..., None]
+    want = np.array([min([u[i, j] @ u[i, k] for j in np.flatnonzero(ring[i])
+                          for k in np.flatnonzero(ring[i])], default=1.0)
+                     for i in range(16)])
+    got = np.asarray(end_scores(jnp.asarray(pts, jnp.float32), jnp.asarray(valid), 1.0))
+    np.testing.assert_allclose(got[valid], want[valid], atol=1e-5)
+    assert np.isneginf(got[3])
