@@ -332,8 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="skip the refinement under length and bending (faster)")
     lab.add_argument("--tangent", choices=TANGENTS, default="circle",
                      help="tangent rule of the labeling walk (circle); 'either' also tries "
-                     "the cone of the last chord at every marker, for coils and serpentines "
-                     "whose curvature changes at markers, at 1.6-2x the labeling time and "
+                     "the cone of the last chord at every marker, for cables laid in serpentines "
+                     "whose curvature changes at markers, at up to 2x the labeling time and "
                      "less robust to line-of-sight merges")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")

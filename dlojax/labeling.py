@@ -710,9 +710,10 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
         tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
             the last chord), ``"either"`` (each candidate judged by the better of the two:
-            the curvature continues, or it changes at the current marker: better on coils
-            and serpentines, less robust to line-of-sight merges, 1.6-2x the time) or
-            ``"reflect"`` (the paper's reflection rule).
+            the curvature continues, or it changes at the current marker: better on
+            serpentines whose legs run a spacing or more apart, less robust to
+            line-of-sight merges, up to 2x the time) or ``"reflect"`` (the paper's
+            reflection rule).
         n_starts: walks from that many of the most end-like detections (see
             :func:`end_scores`; with an anchor the detection nearest it is always one);
             None walks from every detection. The default, :data:`DEFAULT_STARTS`.

@@ -5,8 +5,8 @@ N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
 the latency of one jitted frame (median, 99th percentile); the compile time; where
 the time goes (beam width K, number of starts, one core or all, the early exit); and the
-rate on frames that leave the early exit in doubt (hidden markers, ghosts, loops), with
-and without it.
+rate on frames that may leave the early exit in doubt (hidden markers, ghosts, loops),
+with and without it.
 
     PYTHONPATH=. python experiments/bench_label.py [--beam 4] [--sizes 1,1000,10000]
 
@@ -31,7 +31,7 @@ from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
 from experiments.label_accuracy import frames
 
-# scenarios of experiments/label_accuracy.py whose frames often fail the early exit's test
+# scenarios of experiments/label_accuracy.py whose frames often leave the early exit in doubt
 HARD = ("hidden 10% (bursts)", "2 ghosts within 5 cm", "loops on a table")
 
 
@@ -99,8 +99,9 @@ def main():
              f"K=1, {DEFAULT_STARTS} starts, tangent='either', {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, no early exit, {workers()} cores |",
              "|---|---|---|---|---|---|---|"]
-    hard = ["", "## Frames that leave the early exit in doubt (B = 1000, frames/s, "
-            f"{workers()} cores): walked from every start, in groups of {EARLY_STARTS}", "",
+    hard = ["", "## Frames with hidden markers, ghosts, loops (B = 1000, frames/s, "
+            f"{workers()} cores): the early exit where both ends agree on a chain with no "
+            f"marker hidden, else every start, in groups of {EARLY_STARTS}", "",
             "| N | frames | default (early exit) | no early exit | ratio |",
             "|---|---|---|---|---|"]
     for n in (8, 16, 32):
