@@ -25,9 +25,10 @@ all N markers (detections it leaves out are outliers), it has been found from bo
 its ends and the other groups are skipped: a clean frame costs a quarter of the walks.
 Any doubt (a hidden marker, a merge, two ends that disagree) walks every start, and
 the choice among the chains is then exactly the one without the shortcut. On the
-frames of experiments/label_accuracy.py the labels are the same with and without it. One frame at a
-time (``lax.map``, as :func:`label` runs), each frame stops when it can; under a user's
-``vmap`` of :func:`label_frame` the loop runs as long as the batch's most doubtful frame.
+frames of experiments/label_accuracy.py the labels are the same with and without it.
+One frame at a time (``lax.map``, as :func:`label` runs), each frame stops when it can;
+under a user's ``vmap`` of :func:`label_frame` the loop runs as long as the batch's most
+doubtful frame.
 
 Orientation: with an ``anchor`` (where slot 0 sits, e.g. the clamp) the anchor is scored
 as a point of the cable: seen from either chain end with that end's tangent, h hidden
@@ -563,10 +564,11 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         # The starts in groups of EARLY_STARTS, one group a loop pass, most end-like
         # first. When each start of the first group finds the same chain, one that
         # leaves no marker hidden, that chain has been found from both of its ends and
-        # the other groups are not walked. (A hidden marker keeps the doubt: a merged
-        # detection taken as a marker beside a hidden one can outscore leaving it out,
-        # from both ends, when only a walk from elsewhere finds the better chain.) Otherwise every
-        # group is, and the choice among all chains is the same as in one pass.
+        # the other groups are not walked. Otherwise every group is, and the choice
+        # among all chains is the same as in one pass. (A hidden marker keeps the
+        # doubt: both ends may take a merged detection for the marker beside a hidden
+        # one, where only a walk from elsewhere finds the better chain that leaves it
+        # out.)
         e = EARLY_STARTS
         groups = -(-n_starts // e)
         padded = jnp.concatenate([starts, jnp.zeros((groups * e - n_starts,), starts.dtype)])
