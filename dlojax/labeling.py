@@ -633,30 +633,13 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
                            max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                            tie_margin=tie_margin, early_exit=early_exit)
 
-    b = points.shape[0]
-    c = CHUNK
-    if c == 1:
-        # One frame at a time without a batch axis, so that the early exit's lax.cond
-        # is a real branch (under vmap it would compute both sides).
-        if b == 1:
-            return jax.tree_util.tree_map(lambda x: x[None], one(points[0], anchor[0]))
-        return jax.lax.map(lambda x: one(*x), (points, anchor))
-    if b <= c:
-        return jax.vmap(one)(points, anchor)
-    # Frames in chunks (see CHUNK): a chunk's intermediates stay in cache.
-    nb = -(-b // c)
-    pad = nb * c - b
-    pp = jnp.concatenate([points, jnp.full((pad,) + points.shape[1:], jnp.nan, points.dtype)])
-    aa = jnp.concatenate([anchor, jnp.zeros((pad, 3), anchor.dtype)])
-    res = jax.lax.map(lambda x: jax.vmap(one)(*x),
-                      (pp.reshape((nb, c) + points.shape[1:]), aa.reshape(nb, c, 3)))
-    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[:b], res)
-
-
-# Frames per vmapped chunk of the batched core. Measured on a 2-core CPU: one frame at a
-# time under lax.map (the starts and beam vmapped inside) runs 3-4x faster than a vmap
-# over all frames, whose batched gathers and big intermediates dominate.
-CHUNK = 1
+    # One frame at a time under lax.map, the starts and beam vmapped inside: on a 2-core
+    # CPU 3-4x faster than a vmap over all frames, whose batched gathers and big
+    # intermediates dominate; and without a batch axis the early exit's loop stops per
+    # frame (under vmap it would run as long as the batch's most doubtful frame).
+    if points.shape[0] == 1:  # no loop around a single frame (latency)
+        return jax.tree_util.tree_map(lambda x: x[None], one(points[0], anchor[0]))
+    return jax.lax.map(lambda x: one(*x), (points, anchor))
 
 
 def _asarray(x):

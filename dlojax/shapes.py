@@ -320,6 +320,14 @@ def hanging(key, batch, length=1.0, n_points=257, relax=(0.05, 1.5), catenary=0.
 # Cables lying on a table in spirals and serpentines
 
 
+def _table_tangents(phi, slope):
+    """Unit tangents (..., 3) of a cable on a table: heading ``phi`` (rad) in the table's
+    plane, rising at ``slope`` (dz/ds) out of it."""
+    lean = jnp.arctan(slope)
+    return jnp.stack([jnp.cos(phi) * jnp.cos(lean), jnp.sin(phi) * jnp.cos(lean),
+                      jnp.sin(lean)], -1)
+
+
 def _spiral_heading(s, r0, g):
     """Heading (rad) at arc length s along an Archimedean spiral of turn gap g outward from
     radius r0: the area swept, pi (r^2 - r0^2) ~ g s, gives r(s); the curvature is 1 / r(s),
@@ -394,9 +402,7 @@ def loops(key, batch, spacing=1.0 / 15, gap=(0.2, 0.6), diameter=CABLE_DIAMETER,
     phi = phi + jax.random.uniform(ks[6], (batch, 1), maxval=2 * jnp.pi)
     u = (jnp.arange(n_points - 1) + 0.5) / (n_points - 1)
     zprof = _random_profile(ks[7], 4, u, jnp.full((batch,), z_noise))
-    slope = jnp.gradient(zprof, ds, axis=-1)
-    ca, sa = jnp.cos(jnp.arctan(slope)), jnp.sin(jnp.arctan(slope))
-    t = jnp.stack([jnp.cos(phi) * ca, jnp.sin(phi) * ca, sa], -1)
+    t = _table_tangents(phi, jnp.gradient(zprof, ds, axis=-1))
     origin = jax.random.uniform(ks[8], (batch, 3), minval=-extent, maxval=extent)
     origin = origin.at[:, 2].set(table_height)
     curve = integrate_tangents(t, jnp.full((batch,), length, float), origin)
@@ -496,10 +502,8 @@ def crossing_loops(key, batch, spacing=1.0 / 15, per_loop=(6.0, 12.0), skew=(0.2
     s_pts = jnp.arange(n_points) * ds
     z = _ride_over(planar, s_pts, diameter, ramp, 5.0 * diameter, depth=max_loops + 1)
     # the heights as slopes of the tangent, so that the arc length stays exact
-    slope = jnp.diff(z, axis=-1) / ds
-    ca, sa = jnp.cos(jnp.arctan(slope)), jnp.sin(jnp.arctan(slope))
-    t = jnp.stack([jnp.cos(phi) * ca, jnp.sin(phi) * ca, sa], -1)
-    curve = integrate_tangents(t, lengths_b, origin)
+    curve = integrate_tangents(_table_tangents(phi, jnp.diff(z, axis=-1) / ds), lengths_b,
+                               origin)
     flip = jax.random.bernoulli(ks[7], 0.5, (batch, 1, 1))
     return jnp.where(flip, curve[:, ::-1], curve)
 
