@@ -1,7 +1,8 @@
 """PCLG labeling: order unordered marker detections along the cable.
 
-One frame at a time (:func:`label_frame`), batched with ``vmap`` at the public edge
-(:func:`label`), a batch cut over the CPU's cores (:mod:`dlojax.parallel`). For every
+One frame at a time (:func:`label_frame`), batched at the public edge (:func:`label`: frames
+one at a time under ``lax.map``, or in vmapped chunks of :func:`chunk_frames` frames), a
+batch cut over the CPU's cores (:mod:`dlojax.parallel`). For every
 start (the most end-like detections, :data:`DEFAULT_STARTS` of them, or all) a beam of the
 K best partial chains walks ``N - 1`` steps under ``lax.scan`` (K = 1: one greedy walk
 for each of the ``FIRST_STEPS`` best first steps, a choice no tangent informs); each step
@@ -26,9 +27,9 @@ its ends and the other groups are skipped: a clean frame costs a quarter of the 
 Any doubt (a hidden marker, a merge, two ends that disagree) walks every start, and
 the choice among the chains is then exactly the one without the shortcut. On the
 frames of experiments/label_accuracy.py the labels are the same with and without it.
-One frame at a time (``lax.map``, as :func:`label` runs), each frame stops when it can;
-under a user's ``vmap`` of :func:`label_frame` the loop runs as long as the batch's most
-doubtful frame.
+Under a ``vmap`` (a chunk of frames in :func:`label`, or a user's ``vmap`` of
+:func:`label_frame`) the loop runs as long as the most doubtful frame needs, and a frame
+that is done keeps its result: the labels do not depend on the other frames.
 
 Orientation: with an ``anchor`` (where slot 0 sits, e.g. the clamp) the anchor is scored
 as a point of the cable: seen from either chain end with that end's tangent, h hidden
@@ -116,6 +117,14 @@ def _pick(x, i):
     return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=0).astype(x.dtype)
 
 
+def _lookup(table, idx):
+    """``table[clip(idx)]`` for a 1-D table and indices of any shape, as a one-hot sum
+    (for the same reason as :func:`_pick`: under a vmap over frames a gather is slow)."""
+    n = table.shape[0]
+    hot = jnp.clip(idx, 0, n - 1)[..., None] == jnp.arange(n)
+    return jnp.sum(jnp.where(hot, table, jnp.zeros((), table.dtype)), axis=-1)
+
+
 # arccos(x) = sqrt(1 - x) * P(x) on [0, 1], |error| <= 2e-8 rad (Abramowitz & Stegun
 # 4.4.46): a square root and a polynomial vectorise, where XLA's arccos (an atan2) runs
 # element by element and was the costliest piece of a walk step.
@@ -143,12 +152,12 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
     dt = pts.dtype
 
     # First step: no tangent; theta is the angle that puts the candidate on the locus.
-    p0 = pts[start]
+    p0 = _pick(pts, start)
     rho0 = safe_norm(pts - p0)
     mask0 = valid & (jnp.arange(m) != start)
     gain0, k0 = F.candidate_gain(rho0, None, mask0, 0, arcl, params, max_skip)
-    theta0 = F.inv_sinc(rho0 / jnp.where(arcl[jnp.clip(k0, 0, n - 1)] > 0,
-                                         arcl[jnp.clip(k0, 0, n - 1)], 1.0))
+    arc0 = _lookup(arcl, k0)
+    theta0 = F.inv_sinc(rho0 / jnp.where(arc0 > 0, arc0, 1.0))
     # Options: K extensions or stop right away (a lone detection: score 0).
     # The first step has no tangent: every detection within reach fits the locus, and
     # the choice is only judged once the chain has more points (see _rescore_first).
@@ -163,18 +172,19 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         top, idx = _pick(top, rank)[None], _pick(idx, rank)[None]
     is_stop = idx == m
     j = jnp.where(is_stop, start, idx)
-    kk = jnp.where(is_stop, 0, k0[jnp.clip(idx, 0, m - 1)])
+    kk = jnp.where(is_stop, 0, _lookup(k0, idx))
     # A second "stop" option would duplicate the first: only the first stop lives.
     first_stop = jnp.cumsum(is_stop) <= 1
     score = jnp.where(is_stop & ~first_stop, -jnp.inf, top)
-    visited = jnp.zeros((k_beam, m), bool).at[:, start].set(True)
-    visited = visited.at[jnp.arange(k_beam), j].set(True)
-    order = jnp.full((k_beam, n), -1, jnp.int32).at[:, 0].set(start)
-    order = order.at[jnp.arange(k_beam), kk].set(j.astype(jnp.int32))
-    arc_last = jnp.where(is_stop, 1.0, arcl[jnp.clip(kk, 0, n - 1)])
+    rows = jnp.arange(m)[None, :]
+    visited = (rows == start) | (rows == j[:, None])
+    slots = jnp.arange(n)[None, :]
+    order = jnp.where(slots == 0, start, jnp.where(slots == kk[:, None], j[:, None], -1))
+    order = order.astype(jnp.int32)
+    arc_last = jnp.where(is_stop, 1.0, _lookup(arcl, kk))
     beam = _Beam(
         score=score,
-        bend=jnp.where(is_stop, 0.0, theta0[jnp.clip(idx, 0, m - 1)] ** 2),
+        bend=jnp.where(is_stop, 0.0, _lookup(theta0, idx) ** 2),
         alive=~is_stop,
         cur=j.astype(jnp.int32),
         prev=jnp.full((k_beam,), start, jnp.int32),
@@ -185,9 +195,9 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         tan=jnp.zeros((k_beam, 3), dt),
         visited=visited,
         order=order,
-        head=jnp.full((k_beam, 4), -1, jnp.int32).at[:, 0].set(start).at[:, 1].set(
-            jnp.where(is_stop, -1, j).astype(jnp.int32)),
-        gain0=jnp.where(is_stop, 0.0, gain0[jnp.clip(idx, 0, m - 1)]),
+        head=jnp.stack([jnp.full((k_beam,), start), jnp.where(is_stop, -1, j),
+                        jnp.full((k_beam,), -1), jnp.full((k_beam,), -1)], 1).astype(jnp.int32),
+        gain0=jnp.where(is_stop, 0.0, _lookup(gain0, idx)),
     )
 
     uniform = jnp.ndim(spec.spacing) == 0
@@ -338,16 +348,15 @@ def _rescore_first(pts, b: _Beam, arcl, params, tangent):
     looking backwards (circle through points 3, 2, 1, or the cone of chord 2 -> 1), and
     the first point is scored with it, as a walk from the other end would.
     """
-    h = jnp.clip(b.head, 0, pts.shape[0] - 1)
-    p0, p1, p2, p3 = pts[h[0]], pts[h[1]], pts[h[2]], pts[h[3]]
+    p0, p1, p2, p3 = (_pick(pts, jnp.clip(b.head[i], 0, pts.shape[0] - 1)) for i in range(4))
     k0 = jnp.argmax(b.order == b.head[1]).astype(jnp.int32)  # slot of the second point
     d = p0 - p1
     rho = safe_norm(d)
-    arc = jnp.where(k0 > 0, arcl[jnp.clip(k0, 0, arcl.shape[0] - 1)], 1.0)
+    arc = jnp.where(k0 > 0, _pick(arcl, k0), 1.0)
     chord = p1 - p2
     cn = safe_norm(chord)
     s2 = jnp.argmax(b.order == b.head[2])
-    a1 = F.inv_sinc(safe_div(cn, arcl[jnp.clip(s2, 0, arcl.shape[0] - 1)] - arc))
+    a1 = F.inv_sinc(safe_div(cn, _pick(arcl, s2) - arc))
     theta = F.cone_theta(safe_div(chord, cn), a1, d, rho)
     if tangent != "chord":
         tb = F.circle_tangent(p3, p2, p1)
@@ -361,8 +370,8 @@ def _rescore_first(pts, b: _Beam, arcl, params, tangent):
 def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
     """Final (N,) order from relative slots 0..last_slot, oriented and shifted."""
     n = order_rel.shape[0]
-    first = pts[order_rel[0]]
-    last = pts[order_rel[jnp.clip(last_slot, 0, n - 1)]]
+    first = _pick(pts, order_rel[0])
+    last = _pick(pts, _pick(order_rel, jnp.clip(last_slot, 0, n - 1)))
     if has_anchor:
         d0 = safe_norm(first - anchor)
         d1 = safe_norm(last - anchor)
@@ -459,7 +468,7 @@ def _place(order_rel, last_slot, rev, h0):
     i = jnp.arange(n) - h0
     src = jnp.where(rev, last_slot - i, i)
     ok = (i >= 0) & (i <= last_slot)
-    return jnp.where(ok, order_rel[jnp.clip(src, 0, n - 1)], -1)
+    return jnp.where(ok, _lookup(order_rel, src), -1)
 
 
 END_NEIGHBOURS = 10
@@ -546,14 +555,20 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             score = score + jnp.where(jnp.isfinite(fit[0]), fit[0], 0.0)
         return flat, score, fit
 
-    def placed(c, i):
-        """Final (N,) order of chain i of ``chains``' output, oriented and shifted."""
-        flat, _, (afit, arev, ah0) = c
-        order = _orient(flat.order[i], flat.slot[i], pts, a, arcl, anchor is not None, tol)
+    def placed(order_rel, last_slot, afit, arev, ah0):
+        """Final (N,) order of one chain of ``chains``' output, oriented and shifted."""
+        order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
         if anchor is not None:
-            order = jnp.where(jnp.isfinite(afit[i]),
-                              _place(flat.order[i], flat.slot[i], arev[i], ah0[i]), order)
+            order = jnp.where(jnp.isfinite(afit), _place(order_rel, last_slot, arev, ah0),
+                              order)
         return order
+
+    def all_placed(c):
+        """(chains, N) final orders of ``chains``' output."""
+        flat, _, fit = c
+        return jax.vmap(placed)(flat.order, flat.slot, *fit)
+
+    pick_rows = jax.vmap(_pick, (None, 0))
 
     def choose(score, bend):
         """The best chain; least bending among those within ``tie_margin`` nats."""
@@ -577,32 +592,39 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         def walk_group(carry):
             g, score, bend, npts, orders, _ = carry
             slot = g * e + jnp.arange(e)
-            sub = padded[slot]
-            c = chains(sub, valid[sub] & (slot < n_starts))
-            mine = jax.vmap(lambda i: placed(c, i))(jnp.arange(w))
-            at = g * w
-            score = jax.lax.dynamic_update_slice(score, c[1], (at,))
-            bend = jax.lax.dynamic_update_slice(bend, c[0].bend, (at,))
-            npts = jax.lax.dynamic_update_slice(npts, c[0].npts, (at,))
-            orders = jax.lax.dynamic_update_slice(orders, mine, (at, 0))
+            sub = _pick(padded.reshape(groups, e), g)
+            c = chains(sub, pick_rows(valid, sub) & (slot < n_starts))
+            mine = all_placed(c)
+            # group g's rows written by a mask, not dynamic_update_slice: under a vmap
+            # over frames (chunks of CHUNK) g is batched, and that becomes a scatter
+            here = jnp.arange(groups) == g
+            score = jnp.where(here[:, None], c[1][None], score)
+            bend = jnp.where(here[:, None], c[0].bend[None], bend)
+            npts = jnp.where(here[:, None], c[0].npts[None], npts)
+            orders = jnp.where(here[:, None, None], mine[None], orders)
             pick, _ = choose(c[1], c[0].bend)
             per = c[1].reshape(e, -1)
             own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
-            sure = (jnp.all(mine[own] == mine[pick][None]) & (c[0].npts[pick] == n)
+            sure = (jnp.all(pick_rows(mine, own) == _pick(mine, pick)[None])
+                    & (_pick(c[0].npts, pick) == n)
                     & jnp.all(jnp.isfinite(per.max(1))))
             return g + 1, score, bend, npts, orders, sure
 
-        init = (jnp.asarray(0, jnp.int32), jnp.full((groups * w,), -jnp.inf, pts.dtype),
-                jnp.zeros((groups * w,), pts.dtype), jnp.zeros((groups * w,), jnp.int32),
-                jnp.full((groups * w, n), -1, jnp.int32), jnp.asarray(False))
+        init = (jnp.asarray(0, jnp.int32), jnp.full((groups, w), -jnp.inf, pts.dtype),
+                jnp.zeros((groups, w), pts.dtype), jnp.zeros((groups, w), jnp.int32),
+                jnp.full((groups, w, n), -1, jnp.int32), jnp.asarray(False))
         _, score, bend, npts_all, orders, _ = jax.lax.while_loop(
             lambda c: (c[0] < groups) & ~((c[0] == 1) & c[5]), walk_group, init)
+        score, bend = score.reshape(-1), bend.reshape(-1)
+        npts_all, orders = npts_all.reshape(-1), orders.reshape(-1, n)
         pick, best = choose(score, bend)
-        order, npts, pick_score = orders[pick], npts_all[pick], score[pick]
+        order, npts, pick_score = _pick(orders, pick), _pick(npts_all, pick), _pick(score, pick)
     else:
-        c = chains(starts, valid[starts])
+        c = chains(starts, pick_rows(valid, starts))
         pick, best = choose(c[1], c[0].bend)
-        order, npts, pick_score = placed(c, pick), c[0].npts[pick], c[1][pick]
+        flat, _, fit = c
+        order = placed(*(_pick(x, pick) for x in (flat.order, flat.slot) + tuple(fit)))
+        npts, pick_score = _pick(flat.npts, pick), _pick(c[1], pick)
     chain_score = pick_score - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
     labels = labels_from_order(order, m)
 
@@ -633,13 +655,51 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
                            max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                            tie_margin=tie_margin, early_exit=early_exit)
 
-    # One frame at a time under lax.map, the starts and beam vmapped inside: on a 2-core
-    # CPU 3-4x faster than a vmap over all frames, whose batched gathers and big
-    # intermediates dominate; and without a batch axis the early exit's loop stops per
-    # frame (under vmap it would run as long as the batch's most doubtful frame).
-    if points.shape[0] == 1:  # no loop around a single frame (latency)
+    b, m = points.shape[0], points.shape[1]
+    if b == 1:  # no loop around a single frame (latency)
         return jax.tree_util.tree_map(lambda x: x[None], one(points[0], anchor[0]))
-    return jax.lax.map(lambda x: one(*x), (points, anchor))
+    k = min(beam, m + 1)
+    if early_exit and n_starts is not None and n_starts < m and k == 1:
+        width = min(EARLY_STARTS, n_starts) * FIRST_STEPS
+    else:
+        width = (m if n_starts is None else min(n_starts, m)) * (FIRST_STEPS if k == 1 else k)
+    c = chunk_frames(m, width)
+    if c == 1 or b < 2 * c:
+        return jax.lax.map(lambda x: one(*x), (points, anchor))
+    # Chunks of c frames, vmapped, under lax.map; the last chunk is filled up with
+    # copies of the last frame (a copy of a real frame leaves the early exit as soon as
+    # that frame does) and the copies dropped. Under the vmap the early exit's loop runs
+    # until the chunk's most doubtful frame is done, but a frame that is done keeps its
+    # result (the loop's carry is frozen once its own condition is false): every frame
+    # gets the labels it gets alone.
+    nb = -(-b // c)
+    idx = np.minimum(np.arange(nb * c), b - 1)
+    res = jax.lax.map(lambda x: jax.vmap(one)(*x),
+                      (points[idx].reshape((nb, c) + points.shape[1:]),
+                       anchor[idx].reshape(nb, c, 3)))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[:b], res)
+
+
+CHUNK_ENTRIES = 1024
+"""Most (frame, walk, detection) entries in one step of a vmapped chunk of frames."""
+
+
+def chunk_frames(m, width):
+    """Frames the batched core vmaps together (1: one frame at a time under lax.map).
+
+    ``m`` rows a frame, ``width`` walks (or beam entries) stepped together a frame. XLA on
+    CPU runs a step of the walk as some seventy small kernels, and their launch costs
+    more than their arithmetic: a chunk of frames shares the launches. Measured on a
+    2-core CPU (experiments/bench_label.py, B = 10 000, one slice a core): with chunks
+    of 8 frames, 1.2-1.3x the frames/s at N = 16 and 1.3-1.4x at N = 32 (M = N + 2, the
+    early exit's 4 walks); none at N = 8 (M = 10), so frames of fewer than 16 rows go
+    one at a time; and 2-3x slower once a step holds more than about
+    :data:`CHUNK_ENTRIES` entries (the profile then shows XLA handing the step's
+    elementwise work to a library kernel with a high fixed cost).
+    """
+    if m < 16:
+        return 1
+    return int(max(1, min(8, CHUNK_ENTRIES // (width * m))))
 
 
 def _asarray(x):

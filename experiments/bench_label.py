@@ -4,9 +4,9 @@ Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 fo
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
 the latency of one jitted frame (median, 99th percentile); the compile time; where
-the time goes (beam width K, number of starts, one core or all, the early exit); and the
-rate on frames that may leave the early exit in doubt (hidden markers, ghosts, loops),
-with and without it.
+the time goes (beam width K, number of starts, one core or all, the early exit, frames in
+vmapped chunks or one at a time); and the rate on frames that may leave the early exit
+in doubt (hidden markers, ghosts, loops), with and without it.
 
     PYTHONPATH=. python experiments/bench_label.py [--beam 4] [--sizes 1,1000,10000]
 
@@ -24,7 +24,7 @@ import time
 import jax
 import numpy as np
 
-from dlojax import sensor, shapes
+from dlojax import labeling, sensor, shapes
 from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label
 from dlojax.parallel import workers
 from dlojax.reference import label_reference
@@ -74,6 +74,18 @@ def timed(f, repeat=1):
     return best
 
 
+def _unchunked(f):
+    """Time of ``f`` with the batched core mapping frames one at a time."""
+    old = labeling.CHUNK_ENTRIES
+    labeling.CHUNK_ENTRIES = 0  # read when the core is traced: retrace around the call
+    jax.clear_caches()
+    try:
+        return timed(f)
+    finally:
+        labeling.CHUNK_ENTRIES = old
+        jax.clear_caches()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--beam", type=int, default=1)
@@ -97,8 +109,9 @@ def main():
              f"K=1, {DEFAULT_STARTS} starts, 1 core | K=1, all starts, 1 core | "
              f"K=4, {DEFAULT_STARTS} starts, {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, tangent='either', {workers()} cores | "
-             f"K=1, {DEFAULT_STARTS} starts, no early exit, {workers()} cores |",
-             "|---|---|---|---|---|---|---|"]
+             f"K=1, {DEFAULT_STARTS} starts, no early exit, {workers()} cores | "
+             f"default, frames one at a time (no vmapped chunks) |",
+             "|---|---|---|---|---|---|---|---|"]
     hard = ["", "## Frames with hidden markers, ghosts, loops (B = 1000, frames/s, "
             f"{workers()} cores): the early exit where both ends agree on a chain with no "
             f"marker hidden, else every start, in groups of {EARLY_STARTS}", "",
@@ -145,6 +158,8 @@ def main():
                       tangent=tan, early_exit=ee).labels.block_until_ready()
             with _threads(threads):
                 cells.append(f"{bb / timed(run2):,.0f}")
+        t = _unchunked(lambda: label(pts[:bb], spec, anchor=anc[:bb]).labels.block_until_ready())
+        cells.append(f"{bb / t:,.0f}")
         where.append(f"| {n} | " + " | ".join(cells) + " |")
         print(where[-1], flush=True)
         for scen in HARD:

@@ -67,3 +67,30 @@ def test_label_cut_over_threads_equals_one_call(monkeypatch):
     cut = label(pts, spec)
     for a, c in zip(whole, cut):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+
+
+def test_label_in_vmapped_chunks_equals_frame_by_frame():
+    # 18 rows a frame: the batched core vmaps chunks of frames. Clean frames leave the
+    # early exit at once, frames with hidden markers or a ghost walk every start; mixed
+    # in one chunk, each must still get the labels it gets alone.
+    n, m, b = 16, 18, 21
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    from dlojax.labeling import EARLY_STARTS, FIRST_STEPS, chunk_frames
+    assert chunk_frames(m, EARLY_STARTS * FIRST_STEPS) > 1 and b >= 2 * chunk_frames(m, 4)
+    rng = np.random.default_rng(5)
+    frames = []
+    for i in range(b):
+        mk = S.smooth(rng, n)
+        hide = (0, 7, 8) if i % 3 == 1 else ()
+        ghosts = [mk[5] + [0.0, 0.02, 0.0]] if i % 3 == 2 else []
+        frames.append(S.observe(rng, mk, m_rows=m, hide=hide, ghosts=ghosts)[0])
+    pts = np.stack(frames).astype(np.float32)
+    pts[4] = np.nan  # an empty frame in the first chunk
+    anchor = pts[:, :1].copy()[:, 0]
+    anchor[np.isnan(anchor)] = 0.0
+    whole = label(pts, spec, anchor=anchor)
+    assert not bool(whole.ok[4]) and int(np.sum(np.asarray(whole.ok))) == b - 1
+    for i in range(b):
+        one = label(pts[i], spec, anchor=anchor[i])
+        for a, c in zip(whole, one, strict=True):
+            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(c)[0])
