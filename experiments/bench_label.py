@@ -64,7 +64,9 @@ def data(n, b, seed=0):
     return spec, np.asarray(obs.points), np.asarray(mk[:, 0])
 
 
-def timed(f, repeat=1):
+def timed(f, repeat=2):
+    """Best of ``repeat`` timed calls after a warm-up (the machine is shared: the best is
+    the least disturbed)."""
     f()  # compile / warm up
     best = np.inf
     for _ in range(repeat):
@@ -125,7 +127,7 @@ def main():
         for b in sizes:
             def run(b=b):
                 label(pts[:b], spec, anchor=anc[:b], beam=k).labels.block_until_ready()
-            t = timed(run, repeat=2 if b <= 1000 else 1)
+            t = timed(run, repeat=3)
             row = (f"| {n} | {b} | {b / t:,.0f} | {ref_fps:.2f} | {b / t / ref_fps:,.0f}x | "
                    f"{CPP[n]:,} |")
             out.append(row)
