@@ -672,12 +672,19 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     # until the chunk's most doubtful frame is done, but a frame that is done keeps its
     # result (the loop's carry is frozen once its own condition is false): every frame
     # gets the labels it gets alone.
+    # Frames are chunked in order of their detection count, so that frames that will walk
+    # every start (fewer than N detections: a marker is hidden) share chunks, and frames
+    # that can leave early share theirs (a stable sort: each count keeps its time order).
     nb = -(-b // c)
-    idx = np.minimum(np.arange(nb * c), b - 1)
+    count = jnp.sum(jnp.all(jnp.isfinite(points), axis=-1), axis=-1)
+    perm = jnp.argsort(jnp.where(count < spec.n_markers, 0, 1) + 2 * (count > spec.n_markers),
+                       stable=True)
+    idx = perm[np.minimum(np.arange(nb * c), b - 1)]
     res = jax.lax.map(lambda x: jax.vmap(one)(*x),
                       (points[idx].reshape((nb, c) + points.shape[1:]),
                        anchor[idx].reshape(nb, c, 3)))
-    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[:b], res)
+    back = jnp.argsort(perm)
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[back], res)
 
 
 CHUNK_ENTRIES = 1024
@@ -695,7 +702,11 @@ def chunk_frames(m, width):
     early exit's 4 walks); none at N = 8 (M = 10), so frames of fewer than 16 rows go
     one at a time; and 2-3x slower once a step holds more than about
     :data:`CHUNK_ENTRIES` entries (the profile then shows XLA handing the step's
-    elementwise work to a library kernel with a high fixed cost).
+    elementwise work to a library kernel with a high fixed cost). A chunk runs until
+    its most doubtful frame is done, so frames are chunked by detection count (fewer
+    than N, N, more): with hidden markers or loops chunks gain 1.25-1.35x as well, but
+    frames with more detections than markers, of which a few are in doubt, lose
+    (0.6-0.75x at N = 16, 0.9x at N = 32, with 2 ghosts a frame).
     """
     if m < 16:
         return 1
