@@ -697,16 +697,16 @@ def chunk_frames(m, width):
     ``m`` rows a frame, ``width`` walks (or beam entries) stepped together a frame. XLA on
     CPU runs a step of the walk as some seventy small kernels, and their launch costs
     more than their arithmetic: a chunk of frames shares the launches. Measured on a
-    2-core CPU (experiments/bench_label.py, B = 10 000, one slice a core): with chunks
-    of 8 frames, 1.2-1.3x the frames/s at N = 16 and 1.3-1.4x at N = 32 (M = N + 2, the
-    early exit's 4 walks); none at N = 8 (M = 10), so frames of fewer than 16 rows go
+    2-core CPU (experiments/bench_label.py, last column of "where the time goes"): with
+    chunks of 8 frames, about 1.25x the frames/s at N = 16 and 1.35x at N = 32 (M = N + 2,
+    the early exit's 4 walks); none at N = 8 (M = 10), so frames of fewer than 16 rows go
     one at a time; and 2-3x slower once a step holds more than about
     :data:`CHUNK_ENTRIES` entries (the profile then shows XLA handing the step's
     elementwise work to a library kernel with a high fixed cost). A chunk runs until
     its most doubtful frame is done, so frames are chunked by detection count (fewer
-    than N, N, more): with hidden markers or loops chunks gain 1.25-1.35x as well, but
-    frames with more detections than markers, of which a few are in doubt, lose
-    (0.6-0.75x at N = 16, 0.9x at N = 32, with 2 ghosts a frame).
+    than N, N, more): frames with a hidden marker, which walk every start, share chunks.
+    Frames with more detections than markers, of which only a few are in doubt, can be
+    slower in chunks than one at a time.
     """
     if m < 16:
         return 1
