@@ -117,6 +117,10 @@ def _pick(x, i):
     return jnp.sum(jnp.where(hot, x, jnp.zeros((), x.dtype)), axis=0).astype(x.dtype)
 
 
+# x[i] for each index of a vector i (see _pick)
+_pick_rows = jax.vmap(_pick, (None, 0))
+
+
 def _lookup(table, idx):
     """``table[clip(idx)]`` for a 1-D table and indices of any shape, as a one-hot sum
     (for the same reason as :func:`_pick`: under a vmap over frames a gather is slow)."""
@@ -296,9 +300,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         if k_step == 1:
             b, kp, thp, a1p, u1p = beam, k, theta, a1, u1
         else:
-            sel = jax.vmap(_pick, (None, 0))
-            b = jax.tree_util.tree_map(lambda x: sel(x, parent), beam)
-            kp, thp, a1p, u1p = sel(k, parent), sel(theta, parent), sel(a1, parent), sel(u1, parent)
+            b = jax.tree_util.tree_map(lambda x: _pick_rows(x, parent), beam)
+            kp, thp, a1p, u1p = (_pick_rows(x, parent) for x in (k, theta, a1, u1))
         jj = jnp.clip(choice, 0, m - 1)
         kk = jnp.where(is_stop, 0, jax.vmap(_pick)(kp, jj))
         th = jax.vmap(_pick)(thp, jj)
@@ -310,8 +313,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         visited = b.visited | hit
         at = ext_ok[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
         order = jnp.where(at, jj[:, None].astype(jnp.int32), b.order)
-        arc_new = jax.vmap(_pick, (None, 0))(arcl, new_slot) - jax.vmap(_pick, (None, 0))(
-            arcl, b.slot)
+        arc_new = _pick_rows(arcl, new_slot) - _pick_rows(arcl, b.slot)
         hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
         head = jnp.where(jnp.arange(4)[None, :] == hpos[:, None], jj[:, None].astype(jnp.int32),
                          b.head)
@@ -500,6 +502,16 @@ def end_scores(pts, valid, spacing):
     return jnp.where(valid, worst, -jnp.inf)
 
 
+def _walks_per_pass(m, beam, n_starts, early_exit):
+    """Whether a frame of ``m`` rows takes the early exit, and how many walks (or beam
+    entries) one pass steps together: the first group's with the early exit, else all."""
+    k_beam = min(beam, m + 1)
+    ranked = not (n_starts is None or n_starts >= m)
+    early = early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS
+    per_start = min(FIRST_STEPS, m + 1) if k_beam == 1 else k_beam
+    return early, (EARLY_STARTS if early else n_starts if ranked else m) * per_start
+
+
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                 max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
                 early_exit=True):
@@ -514,6 +526,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     arcl = spec.arclengths.astype(pts.dtype)
     n_valid = jnp.sum(valid)
     k_beam = int(min(beam, m + 1))
+    early, w = _walks_per_pass(m, beam, n_starts, early_exit)
 
     ranked = not (n_starts is None or n_starts >= m)
     if not ranked:
@@ -568,14 +581,12 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         flat, _, fit = c
         return jax.vmap(placed)(flat.order, flat.slot, *fit)
 
-    pick_rows = jax.vmap(_pick, (None, 0))
-
     def choose(score, bend):
         """The best chain; least bending among those within ``tie_margin`` nats."""
         best = jnp.max(score)
         return jnp.argmin(jnp.where(score >= best - tie_margin, bend, jnp.inf)), best
 
-    if early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS:
+    if early:
         # The starts in groups of EARLY_STARTS, one group a loop pass, most end-like
         # first. When each start of the first group finds the same chain, one that
         # leaves no marker hidden, that chain has been found from both of its ends and
@@ -587,13 +598,12 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         e = EARLY_STARTS
         groups = -(-n_starts // e)
         padded = jnp.concatenate([starts, jnp.zeros((groups * e - n_starts,), starts.dtype)])
-        w = e * min(FIRST_STEPS, m + 1)
 
         def walk_group(carry):
             g, score, bend, npts, orders, _ = carry
             slot = g * e + jnp.arange(e)
             sub = _pick(padded.reshape(groups, e), g)
-            c = chains(sub, pick_rows(valid, sub) & (slot < n_starts))
+            c = chains(sub, _pick_rows(valid, sub) & (slot < n_starts))
             mine = all_placed(c)
             # group g's rows written by a mask, not dynamic_update_slice: under a vmap
             # over frames (chunks of CHUNK) g is batched, and that becomes a scatter
@@ -605,7 +615,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             pick, _ = choose(c[1], c[0].bend)
             per = c[1].reshape(e, -1)
             own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
-            sure = (jnp.all(pick_rows(mine, own) == _pick(mine, pick)[None])
+            sure = (jnp.all(_pick_rows(mine, own) == _pick(mine, pick)[None])
                     & (_pick(c[0].npts, pick) == n)
                     & jnp.all(jnp.isfinite(per.max(1))))
             return g + 1, score, bend, npts, orders, sure
@@ -620,7 +630,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         pick, best = choose(score, bend)
         order, npts, pick_score = _pick(orders, pick), _pick(npts_all, pick), _pick(score, pick)
     else:
-        c = chains(starts, pick_rows(valid, starts))
+        c = chains(starts, _pick_rows(valid, starts))
         pick, best = choose(c[1], c[0].bend)
         flat, _, fit = c
         order = placed(*(_pick(x, pick) for x in (flat.order, flat.slot) + tuple(fit)))
@@ -658,12 +668,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     b, m = points.shape[0], points.shape[1]
     if b == 1:  # no loop around a single frame (latency)
         return jax.tree_util.tree_map(lambda x: x[None], one(points[0], anchor[0]))
-    k = min(beam, m + 1)
-    if early_exit and n_starts is not None and n_starts < m and k == 1:
-        width = min(EARLY_STARTS, n_starts) * FIRST_STEPS
-    else:
-        width = (m if n_starts is None else min(n_starts, m)) * (FIRST_STEPS if k == 1 else k)
-    c = chunk_frames(m, width)
+    c = chunk_frames(m, _walks_per_pass(m, beam, n_starts, early_exit)[1])
     if c == 1 or b < 2 * c:
         return jax.lax.map(lambda x: one(*x), (points, anchor))
     # Chunks of c frames, vmapped, under lax.map; the last chunk is filled up with
@@ -677,8 +682,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     # that can leave early share theirs (a stable sort: each count keeps its time order).
     nb = -(-b // c)
     count = jnp.sum(jnp.all(jnp.isfinite(points), axis=-1), axis=-1)
-    perm = jnp.argsort(jnp.where(count < spec.n_markers, 0, 1) + 2 * (count > spec.n_markers),
-                       stable=True)
+    perm = jnp.argsort(jnp.sign(count - spec.n_markers), stable=True)
     idx = perm[np.minimum(np.arange(nb * c), b - 1)]
     res = jax.lax.map(lambda x: jax.vmap(one)(*x),
                       (points[idx].reshape((nb, c) + points.shape[1:]),
