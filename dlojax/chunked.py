@@ -43,7 +43,7 @@ _UNTRACEABLE = ("ConcretizationTypeError", "TracerBoolConversionError",
 def _compiled(estimate, spec, samples, refine):
     key = (estimate, _spec_key(spec), int(samples), bool(refine))
     if key not in _COMPILED:
-        import jax
+        from dlojax import xla
 
         def run(points, anchor, params):
             return estimate(points, spec, params=params, anchor=anchor, samples=samples,
@@ -51,7 +51,7 @@ def _compiled(estimate, spec, samples, refine):
 
         if len(_COMPILED) > 16:
             _COMPILED.clear()
-        _COMPILED[key] = jax.jit(run)
+        _COMPILED[key] = xla.jit(run)
     return _COMPILED[key]
 
 

@@ -1,8 +1,8 @@
 """PCLG labeling: order unordered marker detections along the cable.
 
-One frame at a time (:func:`label_frame`), batched at the public edge (:func:`label`: frames
-one at a time under ``lax.map``, or in vmapped chunks of :func:`chunk_frames` frames), a
-batch cut over the CPU's cores (:mod:`dlojax.parallel`). For every
+One frame at a time (:func:`label_frame`), batched at the public edge (:func:`label`: the
+walks of many frames vmapped together, in chunks of :func:`chunk_frames`), a batch cut
+over the CPU's cores (:mod:`dlojax.parallel`). For every
 start (the most end-like detections, :data:`DEFAULT_STARTS` of them, or all) a beam of the
 K best partial chains walks ``N - 1`` steps under ``lax.scan`` (K = 1: one greedy walk
 for each of the ``FIRST_STEPS`` best first steps, a choice no tangent informs); each step
@@ -27,9 +27,11 @@ its ends and the other groups are skipped: a clean frame costs a quarter of the 
 Any doubt (a hidden marker, a merge, two ends that disagree) walks every start, and
 the choice among the chains is then exactly the one without the shortcut. On the
 frames of experiments/label_accuracy.py the labels are the same with and without it.
-Under a ``vmap`` (a chunk of frames in :func:`label`, or a user's ``vmap`` of
-:func:`label_frame`) the loop runs as long as the most doubtful frame needs, and a frame
-that is done keeps its result: the labels do not depend on the other frames.
+A batch (:func:`label`) keeps a queue of (frame, group) walks: the first group of every
+frame, then the other groups of each frame the first leaves in doubt, taken a chunk at a
+time, so that no chunk waits for a doubtful frame. Under a user's ``vmap`` of
+:func:`label_frame` the loop runs as long as the most doubtful frame needs, and a frame
+that is done keeps its result. Either way the labels do not depend on the other frames.
 
 Orientation: with an ``anchor`` (where slot 0 sits, e.g. the clamp) the anchor is scored
 as a point of the cable: seen from either chain end with that end's tangent, h hidden
@@ -50,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlojax import field as F
+from dlojax import xla
 from dlojax.geometry import safe_div, safe_norm
 from dlojax.parallel import map_slices
 from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
@@ -502,14 +505,138 @@ def end_scores(pts, valid, spacing):
     return jnp.where(valid, worst, -jnp.inf)
 
 
-def _walks_per_pass(m, beam, n_starts, early_exit):
-    """Whether a frame of ``m`` rows takes the early exit, and how many walks (or beam
-    entries) one pass steps together: the first group's with the early exit, else all."""
-    k_beam = min(beam, m + 1)
+class _Plan(NamedTuple):
+    """How the starts of a frame of ``m`` rows are walked (static)."""
+
+    k_beam: int  # K, entries of each start's beam
+    ranked: bool  # starts are the most end-like detections (else every row)
+    early: bool  # groups of EARLY_STARTS, the rest skipped once the first is sure
+    per_group: int  # starts a group walks together
+    groups: int
+    n_walk: int  # starts in all
+    width: int  # walks (beam entries) a group steps together
+
+
+def _plan(m, beam, n_starts, early_exit) -> _Plan:
+    k_beam = int(min(beam, m + 1))
     ranked = not (n_starts is None or n_starts >= m)
-    early = early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS
+    early = bool(early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS)
     per_start = min(FIRST_STEPS, m + 1) if k_beam == 1 else k_beam
-    return early, (EARLY_STARTS if early else n_starts if ranked else m) * per_start
+    n_walk = int(n_starts) if ranked else m
+    e = EARLY_STARTS if early else n_walk
+    return _Plan(k_beam, ranked, early, e, -(-n_walk // e), n_walk, e * per_start)
+
+
+class _Chains(NamedTuple):
+    """The chains one group of starts walked, W = plan.width of them."""
+
+    score: jax.Array  # (W,) nats, the anchor's fit included; -inf where none
+    bend: jax.Array  # (W,) sum of theta^2
+    npts: jax.Array  # (W,) int, detections on the chain
+    order: jax.Array  # (W, N) int, final order (oriented, shifted)
+    sure: jax.Array  # () bool: the early exit may skip the other groups
+
+
+def _starts(pts, valid, spec, anchor, plan: _Plan):
+    """(groups * per_group,) rows the walks start from, most end-like first (padding:
+    row 0, never walked)."""
+    m = pts.shape[0]
+    if not plan.ranked:
+        starts = jnp.arange(m)
+    else:
+        es = end_scores(pts, valid, spec.mean_spacing.astype(pts.dtype))
+        if anchor is not None:
+            # slot 0 sits at the anchor: the detection nearest it always starts a walk.
+            da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
+            es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
+        _, starts = jax.lax.top_k(es, plan.n_walk)
+    pad = plan.groups * plan.per_group - plan.n_walk
+    return jnp.concatenate([starts, jnp.zeros((pad,), starts.dtype)]).astype(jnp.int32)
+
+
+def _choose(score, bend, tie_margin):
+    """The best chain; least bending among those within ``tie_margin`` nats."""
+    best = jnp.max(score)
+    return jnp.argmin(jnp.where(score >= best - tie_margin, bend, jnp.inf)), best
+
+
+def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max_skip,
+                tangent, tie_margin) -> _Chains:
+    """Walk group ``g`` (traced) of a frame's ``starts``; every chain scored (the anchor's
+    fit included) and placed, and whether the group settles the frame (early exit)."""
+    n = spec.n_markers
+    e = plan.per_group
+    arcl = spec.arclengths.astype(pts.dtype)
+    sub = _pick(starts.reshape(plan.groups, e), g)
+    use = _pick_rows(valid, sub) & (g * e + jnp.arange(e) < plan.n_walk)
+    walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
+                             k_beam=plan.k_beam, max_skip=max_skip, tangent=tangent)
+    if plan.k_beam == 1:
+        # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
+        ranks = jnp.arange(min(FIRST_STEPS, pts.shape[0] + 1))
+        beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(sub)
+        beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]),
+                                       beams)
+    else:
+        beams = jax.vmap(lambda s: walk(start=s))(sub)  # each leaf (S, K, ...)
+    score = jnp.where(use[:, None], beams.score, -jnp.inf).reshape(-1)
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
+    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
+    tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
+    order = jax.vmap(lambda o, s: _orient(o, s, pts, a, arcl, anchor is not None, tol))(
+        flat.order, flat.slot)
+    if anchor is not None:
+        # The anchor is a point of the cable at slot 0: each chain is also judged by how
+        # well it explains it (h = 0 always can, so the fit is finite).
+        fit, rev, h0 = jax.vmap(lambda b: _anchor_fit(pts, b, a, arcl, params, tangent))(flat)
+        score = score + jnp.where(jnp.isfinite(fit), fit, 0.0)
+        order = jnp.where(jnp.isfinite(fit)[:, None],
+                          jax.vmap(_place)(flat.order, flat.slot, rev, h0), order)
+    if plan.early:
+        # Sure: each start's best chain is the group's choice, one that leaves no
+        # marker hidden, so it was found from both of its ends.
+        pick, _ = _choose(score, flat.bend, tie_margin)
+        per = score.reshape(e, -1)
+        own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
+        sure = (jnp.all(_pick_rows(order, own) == _pick(order, pick)[None])
+                & (_pick(flat.npts, pick) == n) & jnp.all(jnp.isfinite(per.max(1))))
+    else:
+        sure = jnp.asarray(True)
+    return _Chains(score, flat.bend, flat.npts, order, sure)
+
+
+def _finish(points, chains: _Chains, n, params, tie_margin) -> Labeling:
+    """The frame's labeling from all the chains walked (unwalked ones score -inf)."""
+    m = points.shape[0]
+    _, valid, bad = _sanitize(points)
+    n_valid = jnp.sum(valid)
+    pick, best = _choose(chains.score, chains.bend, tie_margin)
+    order, npts = _pick(chains.order, pick), _pick(chains.npts, pick)
+    chain_score = (_pick(chains.score, pick)
+                   - F.outlier_penalty(params) * (n_valid - 1).astype(points.dtype))
+    status = jnp.where(
+        jnp.any(bad), FrameStatus.NON_FINITE,
+        jnp.where(n_valid < 2, FrameStatus.TOO_FEW,
+                  jnp.where(~jnp.isfinite(best) | (npts < 2), FrameStatus.NO_CHAIN,
+                            FrameStatus.OK))).astype(jnp.int32)
+    ok = status == FrameStatus.OK
+    order = jnp.where(ok, order, -1).astype(jnp.int32)
+    labels = jnp.where(ok, labels_from_order(order, m), -1)
+    chain_score = jnp.where(ok, chain_score, -jnp.inf)
+    return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status)
+
+
+def _unwalked(groups, plan: _Plan, n, dtype):
+    """Chains of ``groups`` groups not walked yet: (groups, W, ...) leaves."""
+    w = plan.width
+    return _Chains(jnp.full((groups, w), -jnp.inf, dtype), jnp.zeros((groups, w), dtype),
+                   jnp.zeros((groups, w), jnp.int32), jnp.full((groups, w, n), -1, jnp.int32),
+                   jnp.zeros((groups,), bool))
+
+
+def _flat(chains: _Chains) -> _Chains:
+    """(groups, W, ...) chains as (groups * W, ...)."""
+    return _Chains(*(x.reshape((-1,) + x.shape[2:]) for x in chains[:4]), chains.sure)
 
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
@@ -520,138 +647,39 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
     order (N,), labels (M,), score (), ok (), status ().
     """
-    m = points.shape[0]
     n = spec.n_markers
-    pts, valid, bad = _sanitize(points)
-    arcl = spec.arclengths.astype(pts.dtype)
-    n_valid = jnp.sum(valid)
-    k_beam = int(min(beam, m + 1))
-    early, w = _walks_per_pass(m, beam, n_starts, early_exit)
+    plan = _plan(points.shape[0], beam, n_starts, early_exit)
+    pts, valid, _ = _sanitize(points)
+    starts = _starts(pts, valid, spec, anchor, plan)
+    group = functools.partial(_walk_group, pts, valid, starts, anchor=anchor, spec=spec,
+                              params=params, plan=plan, max_skip=max_skip, tangent=tangent,
+                              tie_margin=tie_margin)
+    if plan.groups == 1:
+        return _finish(points, group(0), n, params, tie_margin)
 
-    ranked = not (n_starts is None or n_starts >= m)
-    if not ranked:
-        starts = jnp.arange(m)
-    else:
-        es = end_scores(pts, valid, spec.mean_spacing.astype(pts.dtype))
-        if anchor is not None:
-            # slot 0 sits at the anchor: the detection nearest it always starts a walk.
-            da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
-            es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
-        _, starts = jax.lax.top_k(es, n_starts)
+    # The early exit: the groups one loop pass each, most end-like first; after the
+    # first, stop if it is sure. Otherwise every group is walked, and the choice among
+    # all chains is the same as in one pass. (A hidden marker keeps the doubt: both ends
+    # may take a merged detection for the marker beside a hidden one, where only a walk
+    # from elsewhere finds the better chain that leaves it out.)
+    def walk_next(carry):
+        g, walked, _ = carry
+        c = group(g)
+        # group g's rows written by a mask, not dynamic_update_slice: under a user's vmap
+        # g is batched, and that becomes a scatter (slow on CPU)
+        here = jnp.arange(plan.groups) == g
+        walked = jax.tree_util.tree_map(
+            lambda acc, x: jnp.where(here.reshape((-1,) + (1,) * x.ndim), x[None], acc),
+            walked, c)
+        return g + 1, walked, c.sure
 
-    walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
-                             k_beam=k_beam, max_skip=max_skip, tangent=tangent)
-    a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
-    tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
-
-    def chains(sub, use):
-        """Every chain walked from the starts ``sub`` (those with ``use``), flat, scored
-        (the anchor's fit included): (beams, score, (anchor fit, reversed, hidden
-        before))."""
-        if k_beam == 1:
-            # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
-            ranks = jnp.arange(min(FIRST_STEPS, m + 1))
-            beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(sub)
-            beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]),
-                                           beams)
-        else:
-            beams = jax.vmap(lambda s: walk(start=s))(sub)  # each leaf (S, K, ...)
-        score = jnp.where(use[:, None], beams.score, -jnp.inf).reshape(-1)
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
-        if anchor is None:
-            fit = (jnp.full(score.shape, -jnp.inf, pts.dtype), jnp.zeros(score.shape, bool),
-                   jnp.zeros(score.shape, jnp.int32))
-        else:
-            # The anchor is a point of the cable at slot 0: each chain is also judged by
-            # how well it explains it (h = 0 always can, so the fit is finite).
-            fit = jax.vmap(lambda b: _anchor_fit(pts, b, a, arcl, params, tangent))(flat)
-            score = score + jnp.where(jnp.isfinite(fit[0]), fit[0], 0.0)
-        return flat, score, fit
-
-    def placed(order_rel, last_slot, afit, arev, ah0):
-        """Final (N,) order of one chain of ``chains``' output, oriented and shifted."""
-        order = _orient(order_rel, last_slot, pts, a, arcl, anchor is not None, tol)
-        if anchor is not None:
-            order = jnp.where(jnp.isfinite(afit), _place(order_rel, last_slot, arev, ah0),
-                              order)
-        return order
-
-    def all_placed(c):
-        """(chains, N) final orders of ``chains``' output."""
-        flat, _, fit = c
-        return jax.vmap(placed)(flat.order, flat.slot, *fit)
-
-    def choose(score, bend):
-        """The best chain; least bending among those within ``tie_margin`` nats."""
-        best = jnp.max(score)
-        return jnp.argmin(jnp.where(score >= best - tie_margin, bend, jnp.inf)), best
-
-    if early:
-        # The starts in groups of EARLY_STARTS, one group a loop pass, most end-like
-        # first. When each start of the first group finds the same chain, one that
-        # leaves no marker hidden, that chain has been found from both of its ends and
-        # the other groups are not walked. Otherwise every group is, and the choice
-        # among all chains is the same as in one pass. (A hidden marker keeps the
-        # doubt: both ends may take a merged detection for the marker beside a hidden
-        # one, where only a walk from elsewhere finds the better chain that leaves it
-        # out.)
-        e = EARLY_STARTS
-        groups = -(-n_starts // e)
-        padded = jnp.concatenate([starts, jnp.zeros((groups * e - n_starts,), starts.dtype)])
-
-        def walk_group(carry):
-            g, score, bend, npts, orders, _ = carry
-            slot = g * e + jnp.arange(e)
-            sub = _pick(padded.reshape(groups, e), g)
-            c = chains(sub, _pick_rows(valid, sub) & (slot < n_starts))
-            mine = all_placed(c)
-            # group g's rows written by a mask, not dynamic_update_slice: under a vmap
-            # over frames (chunks of CHUNK) g is batched, and that becomes a scatter
-            here = jnp.arange(groups) == g
-            score = jnp.where(here[:, None], c[1][None], score)
-            bend = jnp.where(here[:, None], c[0].bend[None], bend)
-            npts = jnp.where(here[:, None], c[0].npts[None], npts)
-            orders = jnp.where(here[:, None, None], mine[None], orders)
-            pick, _ = choose(c[1], c[0].bend)
-            per = c[1].reshape(e, -1)
-            own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
-            sure = (jnp.all(_pick_rows(mine, own) == _pick(mine, pick)[None])
-                    & (_pick(c[0].npts, pick) == n)
-                    & jnp.all(jnp.isfinite(per.max(1))))
-            return g + 1, score, bend, npts, orders, sure
-
-        init = (jnp.asarray(0, jnp.int32), jnp.full((groups, w), -jnp.inf, pts.dtype),
-                jnp.zeros((groups, w), pts.dtype), jnp.zeros((groups, w), jnp.int32),
-                jnp.full((groups, w, n), -1, jnp.int32), jnp.asarray(False))
-        _, score, bend, npts_all, orders, _ = jax.lax.while_loop(
-            lambda c: (c[0] < groups) & ~((c[0] == 1) & c[5]), walk_group, init)
-        score, bend = score.reshape(-1), bend.reshape(-1)
-        npts_all, orders = npts_all.reshape(-1), orders.reshape(-1, n)
-        pick, best = choose(score, bend)
-        order, npts, pick_score = _pick(orders, pick), _pick(npts_all, pick), _pick(score, pick)
-    else:
-        c = chains(starts, _pick_rows(valid, starts))
-        pick, best = choose(c[1], c[0].bend)
-        flat, _, fit = c
-        order = placed(*(_pick(x, pick) for x in (flat.order, flat.slot) + tuple(fit)))
-        npts, pick_score = _pick(flat.npts, pick), _pick(c[1], pick)
-    chain_score = pick_score - F.outlier_penalty(params) * (n_valid - 1).astype(pts.dtype)
-    labels = labels_from_order(order, m)
-
-    status = jnp.where(
-        jnp.any(bad), FrameStatus.NON_FINITE,
-        jnp.where(n_valid < 2, FrameStatus.TOO_FEW,
-                  jnp.where(~jnp.isfinite(best) | (npts < 2), FrameStatus.NO_CHAIN,
-                            FrameStatus.OK))).astype(jnp.int32)
-    ok = status == FrameStatus.OK
-    order = jnp.where(ok, order, -1).astype(jnp.int32)
-    labels = jnp.where(ok, labels, -1)
-    chain_score = jnp.where(ok, chain_score, -jnp.inf)
-    return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status)
+    init = (jnp.asarray(0, jnp.int32), _unwalked(plan.groups, plan, n, pts.dtype),
+            jnp.asarray(False))
+    _, walked, _ = jax.lax.while_loop(
+        lambda c: (c[0] < plan.groups) & ~((c[0] == 1) & c[2]), walk_next, init)
+    return _finish(points, _flat(walked), n, params, tie_margin)
 
 
-@functools.partial(jax.jit, static_argnames=("beam", "max_skip", "tangent", "n_starts",
-                                             "has_anchor", "tie_margin", "early_exit"))
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
                  has_anchor, tie_margin, early_exit=True):
     _TRACES["n"] += 1
@@ -659,62 +687,86 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         # Built here rather than eagerly per call: a dozen small ops cost more than a
         # frame of labeling.
         params = F.default_params(spec)
-
-    def one(p, a):
-        return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
-                           max_skip=max_skip, tangent=tangent, n_starts=n_starts,
-                           tie_margin=tie_margin, early_exit=early_exit)
-
     b, m = points.shape[0], points.shape[1]
+    n = spec.n_markers
     if b == 1:  # no loop around a single frame (latency)
-        return jax.tree_util.tree_map(lambda x: x[None], one(points[0], anchor[0]))
-    c = chunk_frames(m, _walks_per_pass(m, beam, n_starts, early_exit)[1])
-    if c == 1 or b < 2 * c:
-        return jax.lax.map(lambda x: one(*x), (points, anchor))
-    # Chunks of c frames, vmapped, under lax.map; the last chunk is filled up with
-    # copies of the last frame (a copy of a real frame leaves the early exit as soon as
-    # that frame does) and the copies dropped. Under the vmap the early exit's loop runs
-    # until the chunk's most doubtful frame is done, but a frame that is done keeps its
-    # result (the loop's carry is frozen once its own condition is false): every frame
-    # gets the labels it gets alone.
-    # Frames are chunked in order of their detection count, so that frames that will walk
-    # every start (fewer than N detections: a marker is hidden) share chunks, and frames
-    # that can leave early share theirs (a stable sort: each count keeps its time order).
-    nb = -(-b // c)
-    count = jnp.sum(jnp.all(jnp.isfinite(points), axis=-1), axis=-1)
-    perm = jnp.argsort(jnp.sign(count - spec.n_markers), stable=True)
-    idx = perm[np.minimum(np.arange(nb * c), b - 1)]
-    res = jax.lax.map(lambda x: jax.vmap(one)(*x),
-                      (points[idx].reshape((nb, c) + points.shape[1:]),
-                       anchor[idx].reshape(nb, c, 3)))
-    back = jnp.argsort(perm)
-    return jax.tree_util.tree_map(lambda x: x.reshape((nb * c,) + x.shape[2:])[back], res)
+        one = label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
+                          beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
+                          tie_margin=tie_margin, early_exit=early_exit)
+        return jax.tree_util.tree_map(lambda x: x[None], one)
+
+    plan = _plan(m, beam, n_starts, early_exit)
+    kw = dict(spec=spec, params=params, plan=plan, max_skip=max_skip, tangent=tangent,
+              tie_margin=tie_margin)
+
+    def walk(p, a, g):
+        pts, valid, _ = _sanitize(p)
+        a = a if has_anchor else None
+        return _walk_group(pts, valid, _starts(pts, valid, spec, a, plan), g, a, **kw)
+
+    # A queue of (frame, group) walks, taken c at a time and vmapped: first group 0 of
+    # every frame; a frame its first group leaves in doubt (early exit) queues its other
+    # groups at the tail. Every chunk is full of walks that are needed (none waits for a
+    # doubtful frame of its chunk), and each frame gets the labels it gets alone.
+    gs = plan.groups
+    c = chunk_frames(m, plan.width, b)
+    rows = b * gs  # row f * gs + g of the results: group g of frame f; one more for waste
+    size = rows + c
+    queue_f = jnp.concatenate([jnp.arange(b, dtype=jnp.int32),
+                               jnp.zeros((size - b,), jnp.int32)])
+    queue_g = jnp.zeros((size,), jnp.int32)
+
+    def take(state):
+        head, tail, qf, qg, done = state
+        f = jax.lax.dynamic_slice(qf, (head,), (c,))
+        g = jax.lax.dynamic_slice(qg, (head,), (c,))
+        live = head + jnp.arange(c) < tail
+        got = jax.vmap(walk)(points[f], anchor[f], g)
+        row = jnp.where(live, f * gs + g, rows)
+        done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done, got)
+        if gs > 1:
+            doubt = live & (g == 0) & ~got.sure
+            at = tail + (jnp.cumsum(doubt) - 1) * (gs - 1)
+            for j in range(1, gs):
+                pos = jnp.where(doubt, at + j - 1, size)
+                qf = qf.at[pos].set(f, mode="drop")
+                qg = qg.at[pos].set(j, mode="drop")
+            tail = tail + (gs - 1) * jnp.sum(doubt, dtype=jnp.int32)
+        return head + c, tail, qf, qg, done
+
+    init = (jnp.asarray(0, jnp.int32), jnp.asarray(b, jnp.int32), queue_f, queue_g,
+            _unwalked(rows + 1, plan, n, points.dtype))
+    done = jax.lax.while_loop(lambda s: s[0] < s[1], take, init)[4]
+    per_frame = jax.tree_util.tree_map(lambda x: x[:rows].reshape((b, -1) + x.shape[2:]),
+                                       done[:4])
+    return jax.vmap(lambda p, *ch: _finish(p, _Chains(*ch, None), n, params, tie_margin))(
+        points, *per_frame)
 
 
-CHUNK_ENTRIES = 1024
-"""Most (frame, walk, detection) entries in one step of a vmapped chunk of frames."""
+_STATIC = ("beam", "max_skip", "tangent", "n_starts", "has_anchor", "tie_margin",
+           "early_exit")
+_batched_core = xla.jit(_label_batch, static_argnames=_STATIC)
 
 
-def chunk_frames(m, width):
-    """Frames the batched core vmaps together (1: one frame at a time under lax.map).
+CHUNK_ENTRIES = 16384
+"""Most (frame, walk, detection) entries in one step of a vmapped chunk of walks."""
+
+CHUNK_FRAMES = 1024
+"""Most frames (walks of a group of starts) in one vmapped chunk."""
+
+
+def chunk_frames(m, width, b):
+    """Frames whose walks the batched core vmaps together, for a batch of ``b``.
 
     ``m`` rows a frame, ``width`` walks (or beam entries) stepped together a frame. XLA on
-    CPU runs a step of the walk as some seventy small kernels, and their launch costs
-    more than their arithmetic: a chunk of frames shares the launches. Measured on a
-    2-core CPU (experiments/bench_label.py, last column of "where the time goes"): with
-    chunks of 8 frames, about 1.25x the frames/s at N = 16 and 1.35x at N = 32 (M = N + 2,
-    the early exit's 4 walks); none at N = 8 (M = 10), so frames of fewer than 16 rows go
-    one at a time; and 2-3x slower once a step holds more than about
-    :data:`CHUNK_ENTRIES` entries (the profile then shows XLA handing the step's
-    elementwise work to a library kernel with a high fixed cost). A chunk runs until
-    its most doubtful frame is done, so frames are chunked by detection count (fewer
-    than N, N, more): frames with a hidden marker, which walk every start, share chunks.
-    Frames with more detections than markers, of which only a few are in doubt, can be
-    slower in chunks than one at a time.
+    CPU runs a step of the walk as some sixty small kernels, and their launch costs
+    more than their arithmetic: a chunk of frames shares the launches
+    (experiments/bench_label.py, "where the time goes", for what chunks bring). Capped at
+    :data:`CHUNK_ENTRIES` entries a step and :data:`CHUNK_FRAMES` frames, and at an
+    eighth of the batch, so that the last chunk, part empty, wastes little.
     """
-    if m < 16:
-        return 1
-    return int(max(1, min(8, CHUNK_ENTRIES // (width * m))))
+    c = min(CHUNK_FRAMES, CHUNK_ENTRIES // (width * m), -(-b // 8))
+    return int(max(1, c))
 
 
 def _asarray(x):
@@ -808,7 +860,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     if n_starts is not None and int(n_starts) < 1:
         raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
     core = functools.partial(
-        _label_batch, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
+        _batched_core, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
         has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit))
     return map_slices(core, pts, a)

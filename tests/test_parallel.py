@@ -70,13 +70,15 @@ def test_label_cut_over_threads_equals_one_call(monkeypatch):
 
 
 def test_label_in_vmapped_chunks_equals_frame_by_frame():
-    # 18 rows a frame: the batched core vmaps chunks of frames. Clean frames leave the
-    # early exit at once, frames with hidden markers or a ghost walk every start; mixed
-    # in one chunk, each must still get the labels it gets alone.
+    # The batched core walks (frame, group of starts) pairs in vmapped chunks: first
+    # group of every frame, then the other groups of the frames it leaves in doubt,
+    # queued. Clean frames leave the early exit at once, frames with hidden markers or a
+    # ghost walk every start; mixed in chunks, each must still get the labels it gets
+    # alone (one frame: label_frame's loop over the groups).
     n, m, b = 16, 18, 21
     spec = DLOSpec(n, 1.0 / (n - 1))
     from dlojax.labeling import EARLY_STARTS, FIRST_STEPS, chunk_frames
-    assert chunk_frames(m, EARLY_STARTS * FIRST_STEPS) > 1 and b >= 2 * chunk_frames(m, 4)
+    assert 1 < chunk_frames(m, EARLY_STARTS * FIRST_STEPS, b) < b // 2
     rng = np.random.default_rng(5)
     frames = []
     for i in range(b):
@@ -90,6 +92,13 @@ def test_label_in_vmapped_chunks_equals_frame_by_frame():
     anchor[np.isnan(anchor)] = 0.0
     whole = label(pts, spec, anchor=anchor)
     assert not bool(whole.ok[4]) and int(np.sum(np.asarray(whole.ok))) == b - 1
+    # inside a user's jit (here with the frames as constants of the trace) the core
+    # compiles into the user's computation, without dlojax's compiler options
+    # (scores to rounding: XLA folds the constant frames)
+    inside = jax.jit(lambda: label(pts, spec, anchor=anchor))()
+    for f in ("order", "labels", "ok", "status"):
+        np.testing.assert_array_equal(getattr(whole, f), getattr(inside, f))
+    np.testing.assert_allclose(whole.score, inside.score, rtol=1e-5, atol=1e-4)
     for i in range(b):
         one = label(pts[i], spec, anchor=anchor[i])
         for a, c in zip(whole, one, strict=True):
