@@ -217,7 +217,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         rho = safe_norm(d)
         chord = pc - _pick(pts, b.prev)
         cn = safe_norm(chord)
-        a1 = F.inv_sinc(safe_div(cn, b.arc_last))
+        # two Newton steps reach float32's floor from inv_sinc's start (4 by default)
+        a1 = F.inv_sinc(safe_div(cn, b.arc_last), iters=2)
         u1 = safe_div(chord, cn)
         # One arccos per candidate: against the tangent, or (cone rule) against the last
         # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
@@ -293,8 +294,10 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
         opts = jnp.concatenate([ext, stay], axis=1)
         if k_step == 1:
-            choice = jnp.argmax(opts, axis=1)
+            # the first best option, by two plain reductions: XLA on CPU runs argmax's
+            # (value, index) reduction element by element
             top = jnp.max(opts, axis=1)
+            choice = jnp.min(jnp.where(opts == top[:, None], jnp.arange(m + 1), m + 1), axis=1)
         else:
             top, idx = jax.lax.top_k(opts.reshape(-1), k_step)
             parent = idx // (m + 1)
@@ -518,6 +521,7 @@ class _Plan(NamedTuple):
 
 
 def _plan(m, beam, n_starts, early_exit) -> _Plan:
+    """The :class:`_Plan` of :func:`label_frame`'s arguments for frames of ``m`` rows."""
     k_beam = int(min(beam, m + 1))
     ranked = not (n_starts is None or n_starts >= m)
     early = bool(early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS)

@@ -5,7 +5,7 @@ N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
 the latency of one jitted frame (median, 99th percentile); the compile time; where
 the time goes (beam width K, number of starts, one core or all, the early exit, frames in
-vmapped chunks or one at a time); and the rate on frames that may leave the early exit
+walks of many frames vmapped together or one frame's at a time); and the rate on frames that may leave the early exit
 in doubt (hidden markers, ghosts, loops), with and without it.
 
     PYTHONPATH=. python experiments/bench_label.py [--beam 4] [--sizes 1,1000,10000]
@@ -77,7 +77,7 @@ def timed(f, repeat=2):
 
 
 def _unchunked(f):
-    """Time of ``f`` with the batched core mapping frames one at a time."""
+    """Time of ``f`` with the batched core walking one (frame, group of starts) at a time."""
     old = labeling.CHUNK_ENTRIES
     labeling.CHUNK_ENTRIES = 0  # read when the core is traced: retrace around the call
     jax.clear_caches()
@@ -112,7 +112,7 @@ def main():
              f"K=4, {DEFAULT_STARTS} starts, {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, tangent='either', {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, no early exit, {workers()} cores | "
-             f"default, frames one at a time (no vmapped chunks) |",
+             f"default, one frame's walks at a time (no vmapped chunks) |",
              "|---|---|---|---|---|---|---|---|"]
     hard = ["", "## Frames with hidden markers, ghosts, loops (B = 1000, frames/s, "
             f"{workers()} cores): the early exit where both ends agree on a chain with no "
