@@ -502,7 +502,9 @@ def end_scores(pts, valid, spacing):
         rho = jnp.take_along_axis(rho, idx, axis=1)
         near = jnp.take_along_axis(near, idx, axis=1)
     u = safe_div(d, rho[..., None])
-    c = jnp.sum(u[:, :, None, :] * u[:, None, :, :], -1)
+    # the three products summed term by term: a reduction over a minor axis of 3 inside
+    # this (M, K, K) fusion runs element by element on CPU
+    c = sum(u[:, :, None, i] * u[:, None, :, i] for i in range(3))
     pair = near[:, :, None] & near[:, None, :]
     worst = jnp.min(jnp.where(pair, c, 1.0), axis=(1, 2))
     return jnp.where(valid, worst, -jnp.inf)
