@@ -849,6 +849,9 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         (M, 3): B = 1 then). ``ok`` is False (and ``status`` says why) for frames with
         non-finite coordinates, fewer than 2 detections, or no plausible chain.
 
+    Called inside your own ``jax.jit``, the labeling compiles into your computation with
+    your jit's compiler options: see :mod:`dlojax.xla` for the ones dlojax uses.
+
     Example:
         >>> import numpy as np
         >>> from dlojax.spec import DLOSpec
