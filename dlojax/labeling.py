@@ -873,7 +873,24 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         _batched_core, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
         has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit))
-    return map_slices(core, pts, a)
+    b = pts.shape[0]
+    if b <= BATCH_FRAMES or isinstance(pts, jax.core.Tracer):
+        return map_slices(core, pts, a)
+    # A long batch in pieces of BATCH_FRAMES (the last filled up with copies of its final
+    # frame, so that every piece has one compiled shape): the core keeps every chain it
+    # walked for each frame until the frame's choice is made.
+    parts = []
+    for lo in range(0, b, BATCH_FRAMES):
+        idx = np.minimum(np.arange(lo, lo + BATCH_FRAMES), b - 1)
+        parts.append(map_slices(core, pts[idx], a[idx]))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:b], *parts)
+
+
+BATCH_FRAMES = 65536
+"""Most frames :func:`label` hands the batched core at once; a longer batch goes in
+pieces. The core holds each frame's walked chains (about 16 N + 48 values a frame with
+the defaults) until the frame's choice, so this bounds its memory (some 140 MiB at
+N = 32)."""
 
 
 def trace_count() -> int:

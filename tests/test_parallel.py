@@ -103,3 +103,18 @@ def test_label_in_vmapped_chunks_equals_frame_by_frame():
         one = label(pts[i], spec, anchor=anchor[i])
         for a, c in zip(whole, one, strict=True):
             np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(c)[0])
+
+
+def test_long_batch_in_pieces_equals_one_call(monkeypatch):
+    from dlojax import labeling
+    n, b = 8, 21
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    rng = np.random.default_rng(9)
+    pts = np.stack([S.observe(rng, S.smooth(rng, n), m_rows=n + 2,
+                              hide=(3,) if i % 4 == 0 else ())[0] for i in range(b)])
+    pts = pts.astype(np.float32)
+    whole = label(pts, spec)
+    monkeypatch.setattr(labeling, "BATCH_FRAMES", 8)  # pieces of 8, 8 and 5 (+3 copies)
+    cut = label(pts, spec)
+    for a, c in zip(whole, cut, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
