@@ -54,7 +54,7 @@ import numpy as np
 from dlojax import field as F
 from dlojax import xla
 from dlojax.geometry import safe_div, safe_norm
-from dlojax.parallel import map_slices
+from dlojax.parallel import concrete, map_slices
 from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 
 __all__ = ["label", "label_frame", "TANGENTS"]
@@ -612,15 +612,15 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
     return _Chains(score, flat.bend, flat.npts, order, sure)
 
 
-def _finish(points, chains: _Chains, n, params, tie_margin) -> Labeling:
-    """The frame's labeling from all the chains walked (unwalked ones score -inf)."""
-    m = points.shape[0]
-    _, valid, bad = _sanitize(points)
+def _finish(valid, bad, chains: _Chains, n, params, tie_margin) -> Labeling:
+    """The frame's labeling from all the chains walked (unwalked ones score -inf);
+    ``valid``, ``bad`` (M,) from :func:`_sanitize`."""
+    m = valid.shape[0]
     n_valid = jnp.sum(valid)
     pick, best = _choose(chains.score, chains.bend, tie_margin)
     order, npts = _pick(chains.order, pick), _pick(chains.npts, pick)
     chain_score = (_pick(chains.score, pick)
-                   - F.outlier_penalty(params) * (n_valid - 1).astype(points.dtype))
+                   - F.outlier_penalty(params) * (n_valid - 1).astype(chains.score.dtype))
     status = jnp.where(
         jnp.any(bad), FrameStatus.NON_FINITE,
         jnp.where(n_valid < 2, FrameStatus.TOO_FEW,
@@ -634,16 +634,17 @@ def _finish(points, chains: _Chains, n, params, tie_margin) -> Labeling:
 
 
 def _unwalked(groups, plan: _Plan, n, dtype):
-    """Chains of ``groups`` groups not walked yet: (groups, W, ...) leaves."""
+    """Chains of ``groups`` groups not walked yet: (groups, W, ...) leaves, no ``sure``
+    (only the walk's loop reads it)."""
     w = plan.width
     return _Chains(jnp.full((groups, w), -jnp.inf, dtype), jnp.zeros((groups, w), dtype),
                    jnp.zeros((groups, w), jnp.int32), jnp.full((groups, w, n), -1, jnp.int32),
-                   jnp.zeros((groups,), bool))
+                   None)
 
 
 def _flat(chains: _Chains) -> _Chains:
     """(groups, W, ...) chains as (groups * W, ...)."""
-    return _Chains(*(x.reshape((-1,) + x.shape[2:]) for x in chains[:4]), chains.sure)
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), chains)
 
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
@@ -656,13 +657,13 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     """
     n = spec.n_markers
     plan = _plan(points.shape[0], beam, n_starts, early_exit)
-    pts, valid, _ = _sanitize(points)
+    pts, valid, bad = _sanitize(points)
     starts = _starts(pts, valid, spec, anchor, plan)
     group = functools.partial(_walk_group, pts, valid, starts, anchor=anchor, spec=spec,
                               params=params, plan=plan, max_skip=max_skip, tangent=tangent,
                               tie_margin=tie_margin)
     if plan.groups == 1:
-        return _finish(points, group(0), n, params, tie_margin)
+        return _finish(valid, bad, group(0)._replace(sure=None), n, params, tie_margin)
 
     # The early exit: the groups one loop pass each, most end-like first; after the
     # first, stop if it is sure. Otherwise every group is walked, and the choice among
@@ -677,14 +678,14 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
         here = jnp.arange(plan.groups) == g
         walked = jax.tree_util.tree_map(
             lambda acc, x: jnp.where(here.reshape((-1,) + (1,) * x.ndim), x[None], acc),
-            walked, c)
+            walked, c._replace(sure=None))
         return g + 1, walked, c.sure
 
     init = (jnp.asarray(0, jnp.int32), _unwalked(plan.groups, plan, n, pts.dtype),
             jnp.asarray(False))
     _, walked, _ = jax.lax.while_loop(
         lambda c: (c[0] < plan.groups) & ~((c[0] == 1) & c[2]), walk_next, init)
-    return _finish(points, _flat(walked), n, params, tie_margin)
+    return _finish(valid, bad, _flat(walked), n, params, tie_margin)
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
@@ -730,7 +731,8 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         live = head + jnp.arange(c) < tail
         got = jax.vmap(walk)(points[f], anchor[f], g)
         row = jnp.where(live, f * gs + g, rows)
-        done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done, got)
+        done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done,
+                                      got._replace(sure=None))
         if gs > 1:
             doubt = live & (g == 0) & ~got.sure
             at = tail + (jnp.cumsum(doubt) - 1) * (gs - 1)
@@ -745,9 +747,13 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
             _unwalked(rows + 1, plan, n, points.dtype))
     done = jax.lax.while_loop(lambda s: s[0] < s[1], take, init)[4]
     per_frame = jax.tree_util.tree_map(lambda x: x[:rows].reshape((b, -1) + x.shape[2:]),
-                                       done[:4])
-    return jax.vmap(lambda p, *ch: _finish(p, _Chains(*ch, None), n, params, tie_margin))(
-        points, *per_frame)
+                                       done)
+
+    def finish(p, ch):
+        _, valid, bad = _sanitize(p)
+        return _finish(valid, bad, ch, n, params, tie_margin)
+
+    return jax.vmap(finish)(points, per_frame)
 
 
 _STATIC = ("beam", "max_skip", "tangent", "n_starts", "has_anchor", "tie_margin",
@@ -874,7 +880,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
         has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit))
     b = pts.shape[0]
-    if b <= BATCH_FRAMES or isinstance(pts, jax.core.Tracer):
+    if b <= BATCH_FRAMES or not concrete(pts):
         return map_slices(core, pts, a)
     # A long batch in pieces of BATCH_FRAMES (the last filled up with copies of its final
     # frame, so that every piece has one compiled shape): the core keeps every chain it

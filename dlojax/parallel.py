@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-__all__ = ["workers", "map_slices", "MIN_SLICE"]
+__all__ = ["workers", "map_slices", "concrete", "MIN_SLICE"]
 
 MIN_SLICE = 64
 """Fewest frames per slice: below it a batch runs whole (a call costs ~0.1 ms to dispatch,
@@ -52,7 +52,8 @@ def workers() -> int:
         return os.cpu_count() or 1
 
 
-def _concrete(x) -> bool:
+def concrete(x) -> bool:
+    """Whether ``x`` is a value, not a tracer of an enclosing jit, vmap or grad."""
     return not isinstance(x, jax.core.Tracer)
 
 
@@ -74,7 +75,7 @@ def map_slices(fn: Callable[..., Any], *args, n_workers: int | None = None,
     b = arrays[0].shape[0]
     w = workers() if n_workers is None else int(n_workers)
     w = min(w, b // max(int(min_slice), 1))
-    if w < 2 or getattr(_INSIDE, "flag", False) or not all(map(_concrete, arrays)):
+    if w < 2 or getattr(_INSIDE, "flag", False) or not all(map(concrete, arrays)):
         return fn(*args)
     size = -(-b // w)
     pad = size * w - b

@@ -20,6 +20,8 @@ import threading
 import jax
 import numpy as np
 
+from dlojax.parallel import concrete
+
 __all__ = ["compiler_options", "jit"]
 
 OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
@@ -37,10 +39,6 @@ def compiler_options() -> dict | None:
     return opts
 
 
-def _tracing(*arrays) -> bool:
-    return any(isinstance(a, jax.core.Tracer) for a in arrays)
-
-
 def jit(fn, **kw):
     """``jax.jit(fn, **kw)`` with :func:`compiler_options`, applied where the call is
     top-level; called inside another trace, the plain ``jax.jit(fn, **kw)``, which JAX
@@ -51,7 +49,7 @@ def jit(fn, **kw):
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        if _tracing(*jax.tree_util.tree_leaves((args, kwargs))):
+        if not all(map(concrete, jax.tree_util.tree_leaves((args, kwargs)))):
             return inner(*args, **kwargs)
         with lock:
             if not outer:

@@ -4,9 +4,9 @@ Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 fo
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
 the latency of one jitted frame (median, 99th percentile); the compile time; where
-the time goes (beam width K, number of starts, one core or all, the early exit, frames in
-walks of many frames vmapped together or one frame's at a time); and the rate on frames that may leave the early exit
-in doubt (hidden markers, ghosts, loops), with and without it.
+the time goes (beam width K, number of starts, one core or all, the early exit, the walks
+of many frames vmapped together or one frame's at a time); and the rate on frames that
+may leave the early exit in doubt (hidden markers, ghosts, loops), with and without it.
 
     PYTHONPATH=. python experiments/bench_label.py [--beam 4] [--sizes 1,1000,10000]
 
