@@ -39,7 +39,8 @@ slots away, under the same field (see :func:`_anchor_fit`); the fit joins every 
 score, and the best placement fixes which end is slot 0 and how many end markers are
 hidden before the first detection. Without an anchor, slot 0 is the chain end nearer the
 coordinate origin and the chain starts at slot 0 (hidden markers at the ends are all put
-after the last detection).
+after the last detection). A frame with a single detection is labelled only with an
+anchor: its slot is the one whose arc from the anchor fits its distance best.
 """
 
 from __future__ import annotations
@@ -458,7 +459,12 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
     sl = F.slack(params)
 
+    # A chain of one detection has no tangent: like a walk's first step, the angle is
+    # the one that puts the anchor on the locus of each span.
+    lone = b.npts < 2
+
     def fit(rho, theta):
+        theta = jnp.where(lone, F.inv_sinc(rho / arc_h), theta)
         ll = (F.log_likelihood(rho / arc_h, theta, params, jnp.maximum(h, 1))
               - F.bend_weight(params) * theta * theta)
         at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)
@@ -612,10 +618,12 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
     return _Chains(score, flat.bend, flat.npts, order, sure)
 
 
-def _finish(valid, bad, chains: _Chains, n, params, tie_margin) -> Labeling:
+def _finish(valid, bad, chains: _Chains, n, params, tie_margin, has_anchor) -> Labeling:
     """The frame's labeling from all the chains walked (unwalked ones score -inf);
-    ``valid``, ``bad`` (M,) from :func:`_sanitize`."""
+    ``valid``, ``bad`` (M,) from :func:`_sanitize`. With an anchor one detection is a
+    chain (the anchor places it); without, a chain needs two."""
     m = valid.shape[0]
+    fewest = 1 if has_anchor else 2
     n_valid = jnp.sum(valid)
     pick, best = _choose(chains.score, chains.bend, tie_margin)
     order, npts = _pick(chains.order, pick), _pick(chains.npts, pick)
@@ -623,8 +631,8 @@ def _finish(valid, bad, chains: _Chains, n, params, tie_margin) -> Labeling:
                    - F.outlier_penalty(params) * (n_valid - 1).astype(chains.score.dtype))
     status = jnp.where(
         jnp.any(bad), FrameStatus.NON_FINITE,
-        jnp.where(n_valid < 2, FrameStatus.TOO_FEW,
-                  jnp.where(~jnp.isfinite(best) | (npts < 2), FrameStatus.NO_CHAIN,
+        jnp.where(n_valid < fewest, FrameStatus.TOO_FEW,
+                  jnp.where(~jnp.isfinite(best) | (npts < fewest), FrameStatus.NO_CHAIN,
                             FrameStatus.OK))).astype(jnp.int32)
     ok = status == FrameStatus.OK
     order = jnp.where(ok, order, -1).astype(jnp.int32)
@@ -663,7 +671,8 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
                               params=params, plan=plan, max_skip=max_skip, tangent=tangent,
                               tie_margin=tie_margin)
     if plan.groups == 1:
-        return _finish(valid, bad, group(0)._replace(sure=None), n, params, tie_margin)
+        return _finish(valid, bad, group(0)._replace(sure=None), n, params, tie_margin,
+                       anchor is not None)
 
     # The early exit: the groups one loop pass each, most end-like first; after the
     # first, stop if it is sure. Otherwise every group is walked, and the choice among
@@ -685,7 +694,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             jnp.asarray(False))
     _, walked, _ = jax.lax.while_loop(
         lambda c: (c[0] < plan.groups) & ~((c[0] == 1) & c[2]), walk_next, init)
-    return _finish(valid, bad, _flat(walked), n, params, tie_margin)
+    return _finish(valid, bad, _flat(walked), n, params, tie_margin, anchor is not None)
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
@@ -751,7 +760,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
 
     def finish(p, ch):
         _, valid, bad = _sanitize(p)
-        return _finish(valid, bad, ch, n, params, tie_margin)
+        return _finish(valid, bad, ch, n, params, tie_margin, has_anchor)
 
     return jax.vmap(finish)(points, per_frame)
 
@@ -853,7 +862,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
         (M, 3): B = 1 then). ``ok`` is False (and ``status`` says why) for frames with
-        non-finite coordinates, fewer than 2 detections, or no plausible chain.
+        non-finite coordinates, fewer than 2 detections (1 with an ``anchor``, which
+        places a lone detection by its distance), or no plausible chain.
 
     Called inside your own ``jax.jit``, the labeling compiles into your computation with
     your jit's compiler options: see :mod:`dlojax.xla` for the ones dlojax uses.

@@ -145,7 +145,7 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                  head=[start], gain0=0.0, bend=0.0)
         e["visited"][start] = True
         e["order"][0] = start
-        if i == m:
+        if i == m or not np.isfinite(sc):  # stop, or no detection within reach
             e["alive"] = False
         else:
             e.update(cur=int(i), npts=2, slot=int(k0[i]), arc_last=arcl[k0[i]],
@@ -193,7 +193,7 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                 e = beam[par]
                 e2 = dict(e, score=sc, visited=e["visited"].copy(), order=e["order"].copy(),
                           head=list(e["head"]))
-                if j == m:
+                if j == m or not np.isfinite(sc):  # stop, or a chain that never had a score
                     e2["alive"] = False
                     new.append(e2)
                     continue
@@ -265,8 +265,20 @@ def _end_theta(pe, p1, p2, arc1, npts, q, tangent):
 def _anchor_fit(pts, e, anchor, arcl, p, tangent):
     """(fit, rev, h0) of the anchor at slot 0 (see dlojax.labeling._anchor_fit)."""
     n = arcl.shape[0]
-    if not np.isfinite(e["score"]) or e["npts"] < 2:
+    if not np.isfinite(e["score"]):
         return 0.0, False, 0
+    g1 = arcl[1] - arcl[0] if n > 1 else 1.0
+    if e["npts"] < 2:  # one detection: no tangent, the angle that puts it on the locus
+        rho = _norm(pts[e["order"][0]] - anchor)
+        best = (-0.5 * (rho / g1) ** 2 / p["s11"] - math.log(2.0 * math.pi)
+                - 0.5 * p["logdet"], False, 0)
+        for hh in range(1, n):
+            if rho <= arcl[hh] * (1.0 + p["slack"]):
+                theta = float(_inv_sinc(rho / arcl[hh]))
+                f = float(_ll(rho / arcl[hh], theta, hh, p)) - p["bend"] * theta**2
+                if f > best[0]:
+                    best = (f, False, hh)
+        return best
     order, last = e["order"], e["slot"]
     slot = {int(r): s for s, r in enumerate(order) if r >= 0}
     h = e["head"]
@@ -277,7 +289,6 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
         _end_theta(pts[rows[-1]], pts[rows[-2]], pts[rows[-3]] if len(rows) > 2 else pts[rows[0]],
                    arcl[last] - arcl[slot[rows[-2]]], e["npts"], anchor, tangent),
     ]
-    g1 = arcl[1] - arcl[0] if n > 1 else 1.0
     best = (-np.inf, False, 0)
     for end, (rho, theta) in enumerate(ends):
         for hh in range(0, n - last):
@@ -319,7 +330,8 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     fail = Labeling(-np.ones(n, int), -np.ones(m, int), -np.inf, False, None)
     if np.any(~valid & ~empty):
         return fail._replace(status=FrameStatus.NON_FINITE)
-    if valid.sum() < 2:
+    fewest = 1 if anchor is not None else 2  # the anchor places a lone detection
+    if valid.sum() < fewest:
         return fail._replace(status=FrameStatus.TOO_FEW)
     pts = np.where(valid[:, None], points, 0.0)
     k_beam = min(beam, m + 1)
@@ -390,7 +402,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     if not np.isfinite(best):
         return fail._replace(status=FrameStatus.NO_CHAIN)
     e = c[0][pick]
-    if e["npts"] < 2:
+    if e["npts"] < fewest:
         return fail._replace(status=FrameStatus.NO_CHAIN)
     order = placed(c, pick)
     scores = c[1]

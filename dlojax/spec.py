@@ -99,7 +99,7 @@ class FrameStatus:
 
     OK = 0
     NON_FINITE = 1  # a detection had an inf, or a value that is not a number in one coordinate
-    TOO_FEW = 2  # fewer than two usable detections
+    TOO_FEW = 2  # fewer than two usable detections (one, where an anchor places it)
     NO_CHAIN = 3  # no chain explains the detections well enough
 
     NAMES = {

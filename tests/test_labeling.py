@@ -104,11 +104,18 @@ def test_bad_frames_flagged_without_disturbing_others(batch):
     bad[2, np.where(np.isfinite(bad[2, :, 0]))[0][0], 1] = np.inf  # a non-finite value
     r = label(np.concatenate([bad, pts[4:]]), SPEC, anchor=anchors)
     st = np.asarray(r.status)
-    assert st[0] == FrameStatus.TOO_FEW and st[1] == FrameStatus.TOO_FEW
-    assert st[2] == FrameStatus.NON_FINITE
-    assert not np.any(np.asarray(r.ok)[:3])
-    assert np.all(np.asarray(r.labels)[:3] == -1) and np.all(np.asarray(r.order)[:3] == -1)
+    assert st[0] == FrameStatus.TOO_FEW and st[2] == FrameStatus.NON_FINITE
+    assert not np.any(np.asarray(r.ok)[[0, 2]])
+    assert np.all(np.asarray(r.labels)[[0, 2]] == -1)
+    assert np.all(np.asarray(r.order)[[0, 2]] == -1)
     np.testing.assert_array_equal(np.asarray(r.labels)[3:], np.asarray(res.labels)[3:])
+    # One detection: the anchor places it (where, test_labeling_anchor checks); without
+    # an anchor nothing says where on the cable it is.
+    lone = np.where(np.isfinite(bad[1, :, 0]))[0]
+    assert st[1] == FrameStatus.OK and len(lone) == 1
+    assert np.sum(np.asarray(r.labels)[1] >= 0) == 1 and np.asarray(r.labels)[1, lone[0]] >= 0
+    free = label(np.concatenate([bad, pts[4:]]), SPEC)
+    assert np.asarray(free.status)[1] == FrameStatus.TOO_FEW
 
 
 def test_no_anchor_rule_slot0_nearer_origin(batch):

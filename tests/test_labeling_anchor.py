@@ -3,7 +3,8 @@
 Constructed frames that the nearest-end rule got wrong: a tightly bent anchored end
 whose first markers are hidden (the offset of the chain depends on the curvature, not
 on the first arc that reaches the anchor), and the two end markers merged into one
-detection at their mean (half a spacing from the anchor: it cannot be slot 0).
+detection at their mean (half a spacing from the anchor: it cannot be slot 0). And a
+frame with a single detection, which the anchor alone places.
 """
 
 import _synth as S
@@ -32,6 +33,14 @@ def frames():
                 pts.append(p)
                 labels.append(lab)
                 anchors.append(m[0])
+    # One detection left, at slot 0, 1 or 3 of a line, or slot 2 of an arc: the anchor
+    # alone places it.
+    for mk, slot in ((S.line(N, SPACING), 0), (S.line(N, SPACING), 1), (S.line(N, SPACING), 3),
+                     (S.arc(N, SPACING, 3.0), 2)):
+        p, lab, _ = S.observe(rng, mk, m_rows=M, hide=[k for k in range(N) if k != slot])
+        pts.append(p)
+        labels.append(lab)
+        anchors.append(mk[0])
     return np.stack(pts), np.stack(labels), np.stack(anchors)
 
 
