@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 
 import jax
@@ -23,6 +22,7 @@ from dlojax import shapes
 from dlojax.reconstruct import reconstruct
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec
+from experiments._machine import cpu
 from experiments._common import plain_spline
 
 try:
@@ -82,8 +82,7 @@ def main():
             print(rows[-len(r) - 1:], flush=True)
     table = "| N | B | what | frames/s |\n|---|---|---|---|\n" + "\n".join(
         "| " + " | ".join(str(c) for c in row) + " |" for row in rows)
-    text = (f"# Reconstruction speed\n\nCPU: {platform.processor() or platform.machine()}, "
-            f"{os.cpu_count()} cores visible, jax {jax.__version__}, float32, S = 128 "
+    text = (f"# Reconstruction speed\n\nCPU: {cpu()}, jax {jax.__version__}, float32, S = 128 "
             "samples, ~10 % markers hidden. Best of 2 runs after compilation.\n\n"
             f"{table}\n\n(`PYTHONPATH=. python experiments/bench_estimate.py`)\n")
     print(text)

@@ -29,6 +29,7 @@ from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label
 from dlojax.parallel import workers
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from experiments._machine import cpu
 from experiments.label_accuracy import frames
 
 # scenarios of experiments/label_accuracy.py whose frames often leave the early exit in doubt
@@ -99,7 +100,8 @@ def main():
     sizes = [int(s) for s in args.sizes.split(",")]
     k = args.beam
     out = [f"## label: frames/s (beam K = {k}, {DEFAULT_STARTS} starts, M = N + 2, the batch "
-           f"cut over {workers()} cores), {jax.devices()[0].platform}: provisional", "",
+           f"cut over {workers()} cores), {jax.devices()[0].platform} ({cpu()}): "
+           "provisional", "",
            "| N | B | label frames/s | numpy reference frames/s | ratio | paper's C++ (one "
            "core, greedy, fixed start) |",
            "|---|---|---|---|---|---|"]

@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dlojax._ondisk import NpzStreamWriter, npz_member  # noqa: E402
+from experiments._machine import cpu  # noqa: E402
 
 
 def base_frames(n_markers: int, n_base: int, seed: int):
@@ -121,7 +122,7 @@ def main(argv=None):
     lines = [
         f"Long recording through `dlojax label` (N = {args.markers}, chunk {args.chunk}, "
         f"refine {'off' if args.no_refine else 'on'}, data: {source}; "
-        f"{os.cpu_count()} CPU cores).",
+        f"CPU: {cpu()}).",
         "",
         head,
         "|---|---|---|---|---|---|---|---|",
