@@ -26,7 +26,8 @@ all N markers (detections it leaves out are outliers), it has been found from bo
 its ends and the other groups are skipped: a clean frame costs a quarter of the walks.
 Any doubt (a hidden marker, a merge, two ends that disagree) walks every start, and
 the choice among the chains is then exactly the one without the shortcut. On the
-frames of experiments/label_accuracy.py the labels are the same with and without it.
+30 000 frames of experiments/label_accuracy.py the labels are the same with and without
+it on all but 2 (where both ends agreed on a chain that a walk from elsewhere beats).
 A batch (:func:`label`) keeps a queue of (frame, group) walks: the first group of every
 frame, then the other groups of each frame the first leaves in doubt, taken a chunk at a
 time, so that no chunk waits for a doubtful frame. Under a user's ``vmap`` of
@@ -70,8 +71,9 @@ FIRST_STEPS = 2
 DEFAULT_STARTS = 8
 """Walks per frame by default. A chain has two ends; the rest of the starts are for what
 looks like an end without being one (a ghost beside the cable, a merged detection, the
-far side of a hidden burst). On the accuracy table (experiments/label_accuracy.py) 8
-starts label the same frames as walks from every detection at N = 8, 16, 32, and cost a
+far side of a hidden burst). On the accuracy table (experiments/label_accuracy.py, 2 000
+frames a cell) 8 starts label as many frames exactly as walks from every detection at
+N = 8, 16, 32 to within 5 frames a cell (3 cells of 15 differ at all), and cost a
 quarter of them at N = 32 (experiments/bench_label.py)."""
 
 EARLY_STARTS = 2

@@ -15,7 +15,7 @@
 A frame counts when every detection row has its true label (-1 for ghosts, merged and
 empty rows). Also prints accuracy and time against the beam width K at N = 16.
 
-    PYTHONPATH=. python experiments/label_accuracy.py [--frames 500] [--beam 1] [--starts 8|all]
+    PYTHONPATH=. python experiments/label_accuracy.py [--frames 2000] [--beam 1] [--starts 8|all]
         [--tangent circle|either|chord|reflect] [--out FILE]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
@@ -96,7 +96,7 @@ def by_hidden_share(rows):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=500)
+    ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--beam", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--starts", default=str(DEFAULT_STARTS),
@@ -126,7 +126,7 @@ def main():
             if scen.startswith("hidden"):
                 share = 1.0 - np.asarray(obs.visible).mean(-1)
                 hidden_rows.append((n, share, pe, qe))
-            row = (f"| {scen} | {n} | {p:.1f} | {q:.1f} | {p - q:+.1f} | "
+            row = (f"| {scen} | {n} | {p:.2f} | {q:.2f} | {p - q:+.2f} | "
                    f"{'>=' if p >= BARS[scen] else '<'} {BARS[scen]} |")
             lines.append(row)
             print(row, flush=True)
