@@ -462,11 +462,13 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
     sl = F.slack(params)
 
     # A chain of one detection has no tangent: like a walk's first step, the angle is
-    # the one that puts the anchor on the locus of each span.
+    # the one that puts the anchor on the locus of each span (both "ends" are that
+    # detection, so one angle per span serves both).
     lone = b.npts < 2
+    free = F.inv_sinc(rho_a / arc_h)
+    th_a, th_b = jnp.where(lone, free, th_a), jnp.where(lone, free, th_b)
 
     def fit(rho, theta):
-        theta = jnp.where(lone, F.inv_sinc(rho / arc_h), theta)
         ll = (F.log_likelihood(rho / arc_h, theta, params, jnp.maximum(h, 1))
               - F.bend_weight(params) * theta * theta)
         at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)

@@ -267,28 +267,21 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
     n = arcl.shape[0]
     if not np.isfinite(e["score"]):
         return 0.0, False, 0
-    g1 = arcl[1] - arcl[0] if n > 1 else 1.0
-    if e["npts"] < 2:  # one detection: no tangent, the angle that puts it on the locus
-        rho = _norm(pts[e["order"][0]] - anchor)
-        best = (-0.5 * (rho / g1) ** 2 / p["s11"] - math.log(2.0 * math.pi)
-                - 0.5 * p["logdet"], False, 0)
-        for hh in range(1, n):
-            if rho <= arcl[hh] * (1.0 + p["slack"]):
-                theta = float(_inv_sinc(rho / arcl[hh]))
-                f = float(_ll(rho / arcl[hh], theta, hh, p)) - p["bend"] * theta**2
-                if f > best[0]:
-                    best = (f, False, hh)
-        return best
     order, last = e["order"], e["slot"]
-    slot = {int(r): s for s, r in enumerate(order) if r >= 0}
-    h = e["head"]
-    rows = [int(r) for r in order if r >= 0]
-    p2a = pts[h[2]] if len(h) > 2 else pts[h[0]]
-    ends = [
-        _end_theta(pts[h[0]], pts[h[1]], p2a, arcl[slot[h[1]]], e["npts"], anchor, tangent),
-        _end_theta(pts[rows[-1]], pts[rows[-2]], pts[rows[-3]] if len(rows) > 2 else pts[rows[0]],
-                   arcl[last] - arcl[slot[rows[-2]]], e["npts"], anchor, tangent),
-    ]
+    if e["npts"] < 2:  # one detection: no tangent, the angle that puts it on the locus
+        ends = [(_norm(pts[order[0]] - anchor), None)]
+    else:
+        slot = {int(r): s for s, r in enumerate(order) if r >= 0}
+        h = e["head"]
+        rows = [int(r) for r in order if r >= 0]
+        p2a = pts[h[2]] if len(h) > 2 else pts[h[0]]
+        p3b = pts[rows[-3]] if len(rows) > 2 else pts[rows[0]]
+        ends = [
+            _end_theta(pts[h[0]], pts[h[1]], p2a, arcl[slot[h[1]]], e["npts"], anchor, tangent),
+            _end_theta(pts[rows[-1]], pts[rows[-2]], p3b, arcl[last] - arcl[slot[rows[-2]]],
+                       e["npts"], anchor, tangent),
+        ]
+    g1 = arcl[1] - arcl[0] if n > 1 else 1.0
     best = (-np.inf, False, 0)
     for end, (rho, theta) in enumerate(ends):
         for hh in range(0, n - last):
@@ -298,7 +291,8 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
             else:
                 if rho > arcl[hh] * (1.0 + p["slack"]):
                     continue
-                f = float(_ll(rho / arcl[hh], theta, hh, p)) - p["bend"] * theta**2
+                th = float(_inv_sinc(rho / arcl[hh])) if theta is None else theta
+                f = float(_ll(rho / arcl[hh], th, hh, p)) - p["bend"] * th**2
             if f > best[0]:
                 best = (f, end == 1, hh)
     return best

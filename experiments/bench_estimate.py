@@ -22,8 +22,8 @@ from dlojax import shapes
 from dlojax.reconstruct import reconstruct
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec
-from experiments._machine import cpu
 from experiments._common import plain_spline
+from experiments._machine import cpu
 
 try:
     from dlojax.labeling import label as _label

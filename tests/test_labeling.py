@@ -114,7 +114,8 @@ def test_bad_frames_flagged_without_disturbing_others(batch):
     lone = np.where(np.isfinite(bad[1, :, 0]))[0]
     assert st[1] == FrameStatus.OK and len(lone) == 1
     assert np.sum(np.asarray(r.labels)[1] >= 0) == 1 and np.asarray(r.labels)[1, lone[0]] >= 0
-    assert label(bad[1], SPEC).status[0] == FrameStatus.TOO_FEW  # shares the no-anchor test's compile
+    # (B = 1 without an anchor: the no-anchor test's compile)
+    assert label(bad[1], SPEC).status[0] == FrameStatus.TOO_FEW
 
 
 def test_no_anchor_rule_slot0_nearer_origin(batch):
