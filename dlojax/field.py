@@ -295,8 +295,10 @@ def step_logits(
     """Log-likelihood gain of each candidate as the next chain point (differentiable).
 
     This is the exact per-step score the walk of :func:`dlojax.labeling.label` uses for
-    its local tangent modes; softmax over it (with :func:`null_logit` appended for "the
-    chain ends here") is the teacher-forced next-point distribution of a known chain.
+    its local tangent modes, for a candidate read as a marker (the walk may also read it
+    as a line-of-sight merge, see :func:`fast_gain`); softmax over it (with
+    :func:`null_logit` appended for "the chain ends here") is the teacher-forced
+    next-point distribution of a known chain.
 
     Args:
         prev_points: (H, 3) metres, H in {1, 2, 3}: the last chain points, oldest first,
@@ -429,7 +431,8 @@ def log_likelihood_matrix(points, tangents, arc, params: FieldParams):
     return log_likelihood(rho / arc, theta, params)
 
 
-def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldParams):
+def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldParams,
+              back=None, merge=None):
     """:func:`candidate_gain` for the walk's inner loop, given cos and sin of theta.
 
     The same quantity with fewer transcendental functions: ``sin`` and ``cos`` of theta
@@ -437,31 +440,73 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
     table ``arc_k`` (max_skip,) (``arc_k[k-1]`` = arc length of a step of k slots; ``None``
     for an even spacing, where a step of k slots spans ``k * gap``: no table lookup in the
     inner loop), and ``kmax`` (the longest step left) is a per-entry scalar.
+
+    ``back`` (metres, per entry): the current point lies that far before its slot (half
+    a gap after a line-of-sight merge, see below); every step is that much longer.
+    ``merge`` (bool, the shape of ``rho``): candidates that may also be read as a
+    line-of-sight merge, one detection at the mean of the markers of slots k and k + 1:
+    it sits half a gap past slot k, both markers are hidden (two occlusion penalties, the
+    convention of the labels: a merged detection stands for no single marker) and the
+    detection is explained. Each such candidate takes the better of its two readings.
+
+    Returns:
+        (gain, k), or (gain, k, merged) with ``merge``: the first slot the step reaches
+        (for a merge, the first of the pair), and which candidates are read as merges.
     """
     small = theta < 1e-4
     th = jnp.where(small, 1.0, theta)
     t2 = theta * theta
     sinc = jnp.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, sin_t / th)
     dsinc = jnp.where(theta < 1e-3, -theta / 3.0, (th * cos_t - sin_t) / (th * th))
+    lvar = locus_variance(dsinc, params)
+    logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
+    sl = slack(params)
+    occ = occlusion_penalty(params)
+    base = -bend_weight(params) * t2 + outlier_penalty(params) - math.log(2.0 * math.pi) \
+        - 0.5 * logdet
+    # A step from a merged detection starts half a gap early: its covariance grows by the
+    # half arc (as a skip's grows with its arcs).
+    half = 0.0 if back is None else jnp.where(back > 0, 0.5, 0.0)
+    b = 0.0 if back is None else back
+
+    def judged(arc, arcs, hidden):
+        """Gain at a step of ``arc`` metres spanning ``arcs`` spacings, ``hidden`` markers
+        charged."""
+        ok = arc > 0
+        arc = jnp.where(ok, arc, 1.0)
+        e = rho / arc - sinc
+        ll = -0.5 * e * e / (arcs * lvar) - jnp.log(arcs)
+        gain = ll + base - occ * hidden
+        return gain, ok & (rho <= arc * (1.0 + sl))
+
+    # the arc, from the current point's slot, that the candidate asks for
+    want = rho if back is None else rho - b * sinc
     if arc_k is None:
-        kf = jnp.round(safe_div(rho, gap * sinc))
+        kf = jnp.round(safe_div(want, gap * sinc))
         k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, kmax), 1, kmax).astype(jnp.int32)
         kk = k.astype(rho.dtype)
         arc = kk * gap
     else:
-        k = skip_of(safe_div(rho, sinc), arc_k, kmax)
+        k = skip_of(safe_div(want, sinc), arc_k, kmax)
         kk = k.astype(rho.dtype)
         onehot = k[..., None] == jnp.arange(1, arc_k.shape[-1] + 1)
         arc = jnp.sum(jnp.where(onehot, arc_k, 0.0), -1)
-    logk = jnp.log(kk)
-    arc_ok = arc > 0
-    arc = jnp.where(arc_ok, arc, 1.0)
-    r = rho / arc
-    var = kk * locus_variance(dsinc, params)
-    e = r - sinc
-    logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
-    ll = -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * logdet - logk
-    gain = (ll - occlusion_penalty(params) * (kk - 1.0) - bend_weight(params) * t2
-            + outlier_penalty(params))
-    ok = mask & arc_ok & (rho <= arc * (1.0 + slack(params)))
-    return jnp.where(ok, gain, -jnp.inf), k
+    gain, ok = judged(jnp.where(arc > 0, arc + b, 0.0), kk + half, kk - 1.0)
+    gain = jnp.where(mask & ok, gain, -jnp.inf)
+    if merge is None:
+        return gain, k
+    # The pair (k, k + 1) sits half a gap past slot k; both slots must exist.
+    if arc_k is None:
+        km = jnp.round(safe_div(want, gap * sinc) - 0.5)
+        km = jnp.clip(jnp.where(jnp.isfinite(km), km, kmax - 1), 1, kmax - 1).astype(jnp.int32)
+        kmf = km.astype(rho.dtype)
+        arc_m = (kmf + 0.5) * gap
+    else:
+        mid = 0.5 * (arc_k[..., :-1] + arc_k[..., 1:])
+        km = skip_of(safe_div(want, sinc), mid, kmax - 1)
+        kmf = km.astype(rho.dtype)
+        onehot = km[..., None] == jnp.arange(1, mid.shape[-1] + 1)
+        arc_m = jnp.sum(jnp.where(onehot, mid, 0.0), -1)
+    gain_m, ok_m = judged(jnp.where(arc_m > 0, arc_m + b, 0.0), kmf + 0.5 + half, kmf + 1.0)
+    better = merge & mask & ok_m & (kmax >= 2) & (gain_m > gain)
+    return jnp.where(better, gain_m, gain), jnp.where(better, km, k), better

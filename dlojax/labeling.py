@@ -15,6 +15,16 @@ may skip over hidden markers, or stops. A chain's score is
 (the hidden markers charged as soon as a step skips them or the chain stops, so that
 partial chains compare fairly in the beam)
 
+Line-of-sight merges (``merges=True``, the default): a tracker that sees two markers on
+nearly the same camera ray reports one detection at their mean. Once a chain has three
+points (a tangent), each candidate is also read as the merge of the markers of slots k
+and k + 1: the field judges it at the arc half a gap past slot k, both markers are
+hidden (two occlusion penalties; the detection gets label -1, as it stands for no single
+marker) and the detection is explained; the better of the two readings counts. Without
+it a merged detection at a bend fits a marker after a hidden one, or is left out as an
+outlier and the chain spans three gaps at once. The walk goes on from the merged point,
+half a gap short of the second slot.
+
 and the chain of highest score wins; among chains within ``tie_margin`` nats of the best
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
@@ -99,6 +109,8 @@ class _Beam(NamedTuple):
     order: jax.Array  # (K, N) row at each relative slot, -1 where none
     head: jax.Array  # (K, 4) rows of the first four chain points (-1 where none yet)
     gain0: jax.Array  # (K,) gain of the first step (theta free), re-scored at the end
+    back: jax.Array  # (K,) metres the current point lies before its slot (a merge: half a gap)
+    skipped: jax.Array  # (K,) bool: the last step passed over hidden markers
 
 
 def _sanitize(points):
@@ -151,7 +163,8 @@ def _fast_arccos(c):
     return jnp.where(c < 0, jnp.pi - r, r)
 
 
-def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None):
+def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None,
+                merges=True):
     """Beam walk from one start row. Returns the final beam (K entries).
 
     ``rank`` (greedy walks only, ``k_beam == 1``): which first step to take, 0 = best.
@@ -208,6 +221,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         head=jnp.stack([jnp.full((k_beam,), start), jnp.where(is_stop, -1, j),
                         jnp.full((k_beam,), -1), jnp.full((k_beam,), -1)], 1).astype(jnp.int32),
         gain0=jnp.where(is_stop, 0.0, _lookup(gain0, idx)),
+        back=jnp.zeros((k_beam,), dt),
+        skipped=jnp.zeros((k_beam,), bool),
     )
 
     uniform = jnp.ndim(spec.spacing) == 0
@@ -228,9 +243,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         # Right after a step over hidden markers the circle through the last three points
         # would assume one curvature across the unseen span and the chord before it; the
         # cone of the last chord assumes only the constant-curvature arc it spans.
-        gap1 = _pick(arcl, b.slot) - _pick(arcl, b.slot - 1)
-        skipped = F.stepped_over_hidden(b.arc_last, gap1)
-        use_cone = (b.npts < 3) | skipped if tangent != "chord" else jnp.array(True)
+        use_cone = (b.npts < 3) | b.skipped if tangent != "chord" else jnp.array(True)
         t = jnp.where(use_cone, u1, b.tan)
         c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
         sn = jnp.sqrt(1.0 - c * c)
@@ -240,6 +253,9 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
         sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
         mask = valid & ~b.visited & b.alive
+        # a merge is judged once the tangent is known (and it leaves the first three
+        # chain points markers, which the first step's re-scoring reads by slot)
+        merge = mask & (b.npts >= 3) if merges else None
         kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
         if uniform:
             # k slots span k spacings; past the last slot nothing is reachable.
@@ -261,15 +277,21 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             cc = jnp.stack([cos_t, c2 * ca + sn2 * sa])
             ss = jnp.stack([sin_t, jnp.abs(sn2 * ca - c2 * sa)])
             tt = jnp.stack([theta, th2])
-            g2, k2 = F.fast_gain(jnp.stack([rho, rho]), cc, ss, tt, mask, arc_k, gap, kmax,
-                                 params)
-            better = g2[1] > g2[0]
-            g = jnp.where(better, g2[1], g2[0])
-            k = jnp.where(better, k2[1], k2[0])
+            out2 = F.fast_gain(jnp.stack([rho, rho]), cc, ss, tt, mask, arc_k, gap, kmax,
+                               params, back=b.back,
+                               merge=None if merge is None else jnp.stack([merge, merge]))
+            better = out2[0][1] > out2[0][0]
+            g, k = (jnp.where(better, x[1], x[0]) for x in out2[:2])
+            mg = jnp.where(better, out2[2][1], out2[2][0]) if merges else None
             theta = jnp.where(better, th2, theta)
         else:
-            g, k = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params)
-        return g, k, theta, a1, u1
+            out = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params,
+                              back=b.back, merge=merge)
+            g, k = out[:2]
+            mg = out[2] if merges else None
+        if mg is None:
+            mg = jnp.zeros(g.shape, bool)
+        return g, k, mg, theta, a1, u1
 
     def new_tangent(b: _Beam, j, a1, u1):
         """Tangent at the new point j, reached from b.cur (npts after the step >= 3)."""
@@ -291,7 +313,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         return b.tan
 
     def step(beam: _Beam, _):
-        g, k, theta, a1, u1 = jax.vmap(entry_gains)(beam)  # (K, M)
+        g, k, mg, theta, a1, u1 = jax.vmap(entry_gains)(beam)  # (K, M)
         ext = beam.score[:, None] + g
         stay = beam.score[:, None] + jnp.where(
             beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
@@ -307,22 +329,30 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             choice = idx % (m + 1)
         is_stop = choice == m
         if k_step == 1:
-            b, kp, thp, a1p, u1p = beam, k, theta, a1, u1
+            b, kp, mgp, thp, a1p, u1p = beam, k, mg, theta, a1, u1
         else:
             b = jax.tree_util.tree_map(lambda x: _pick_rows(x, parent), beam)
-            kp, thp, a1p, u1p = (_pick_rows(x, parent) for x in (k, theta, a1, u1))
+            kp, mgp, thp, a1p, u1p = (_pick_rows(x, parent) for x in (k, mg, theta, a1, u1))
         jj = jnp.clip(choice, 0, m - 1)
         kk = jnp.where(is_stop, 0, jax.vmap(_pick)(kp, jj))
         th = jax.vmap(_pick)(thp, jj)
         ext_ok = ~is_stop
+        merged = ext_ok & jax.vmap(_pick)(mgp, jj)
         tan_new = jax.vmap(new_tangent)(b, jj, a1p, u1p)
-        new_slot = b.slot + kk
+        # a merge of slots (first, first + 1): the chain goes on from the second
+        first = b.slot + kk
+        new_slot = first + merged.astype(jnp.int32)
         # one-hot updates: scatters under vmap are slow on CPU
         hit = ext_ok[:, None] & (jnp.arange(m)[None, :] == jj[:, None])
         visited = b.visited | hit
-        at = ext_ok[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
+        at = (ext_ok & ~merged)[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
         order = jnp.where(at, jj[:, None].astype(jnp.int32), b.order)
-        arc_new = _pick_rows(arcl, new_slot) - _pick_rows(arcl, b.slot)
+        a_first = _pick_rows(arcl, first)
+        back = jnp.where(merged, 0.5 * (_pick_rows(arcl, new_slot) - a_first), 0.0)
+        arc_from = _pick_rows(arcl, b.slot) - b.back
+        arc_new = a_first + jnp.where(merged, back, 0.0) - arc_from
+        skipped = F.stepped_over_hidden(a_first - _pick_rows(arcl, b.slot),
+                                        a_first - _pick_rows(arcl, first - 1))
         hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
         head = jnp.where(jnp.arange(4)[None, :] == hpos[:, None], jj[:, None].astype(jnp.int32),
                          b.head)
@@ -341,6 +371,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             order=order,
             head=head,
             gain0=b.gain0,
+            back=jnp.where(ext_ok, back, b.back),
+            skipped=jnp.where(ext_ok, skipped, b.skipped),
         )
         return out, None
 
@@ -379,11 +411,12 @@ def _rescore_first(pts, b: _Beam, arcl, params, tangent):
     return jnp.where(b.npts >= 3, g - b.gain0, 0.0)
 
 
-def _orient(order_rel, last_slot, pts, anchor, arcl, has_anchor, tol):
-    """Final (N,) order from relative slots 0..last_slot, oriented and shifted."""
+def _orient(order_rel, last_slot, last_row, pts, anchor, arcl, has_anchor, tol):
+    """Final (N,) order from relative slots 0..last_slot, oriented and shifted;
+    ``last_row``: the chain's last detection (a merge has no slot of its own)."""
     n = order_rel.shape[0]
     first = _pick(pts, order_rel[0])
-    last = _pick(pts, _pick(order_rel, jnp.clip(last_slot, 0, n - 1)))
+    last = _pick(pts, last_row)
     if has_anchor:
         d0 = safe_norm(first - anchor)
         d1 = safe_norm(last - anchor)
@@ -451,11 +484,14 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
     s1 = slot_of(hd[1])
     rho_a, th_a = _end_theta(pick(hd[0]), pick(hd[1]), pick(hd[2]), _pick(arcl, s1),
                              b.npts, anchor, tangent)
-    sp = slot_of(b.prev)
-    rho_b, th_b = _end_theta(pick(b.cur), pick(b.prev), pick(b.prev2),
-                             _pick(arcl, last_slot) - _pick(arcl, sp), b.npts, anchor, tangent)
+    rho_b, th_b = _end_theta(pick(b.cur), pick(b.prev), pick(b.prev2), b.arc_last, b.npts,
+                             anchor, tangent)
     h = jnp.arange(n)
     arc_h = jnp.where(h >= 1, arcl, 1.0)
+    # a chain that ends in a merge: its last point lies ``back`` short of its slot
+    merge_end = b.back > 0
+    arc_hb = jnp.where(merge_end, arcl + b.back, arc_h)
+    half = jnp.where(merge_end, 0.5, 0.0)
     g1 = arcl[1] - arcl[0] if n > 1 else jnp.asarray(1.0, pts.dtype)
     l11 = jnp.exp(params.sigma_chol[0])
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
@@ -468,15 +504,22 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
     free = F.inv_sinc(rho_a / arc_h)
     th_a, th_b = jnp.where(lone, free, th_a), jnp.where(lone, free, th_b)
 
-    def fit(rho, theta):
-        ll = (F.log_likelihood(rho / arc_h, theta, params, jnp.maximum(h, 1))
+    def fit(rho, theta, arc, half, merge_end):
+        ll = (F.log_likelihood(rho / arc, theta, params, jnp.maximum(h, 1) + half)
               - F.bend_weight(params) * theta * theta)
+        if merge_end is not None:
+            # h = 0: the merge is of slots 0 and 1, half a gap from the anchor
+            ll0 = (F.log_likelihood(rho / arc, theta, params, 0.5)
+                   - F.bend_weight(params) * theta * theta)
+            ll = jnp.where((h == 0) & merge_end, ll0, ll)
         at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)
-        ll = jnp.where(h == 0, at, ll)
-        ok = (h <= spare) & ((h == 0) | (rho <= arc_h * (1.0 + sl)))
+        plain = h == 0 if merge_end is None else (h == 0) & ~merge_end
+        ll = jnp.where(plain, at, ll)
+        ok = (h <= spare) & (plain | (rho <= arc * (1.0 + sl)))
         return jnp.where(ok, ll, -jnp.inf)
 
-    both = jnp.stack([fit(rho_a, th_a), fit(rho_b, th_b)])  # (2, N): end, h
+    both = jnp.stack([fit(rho_a, th_a, arc_h, 0.0, None),
+                      fit(rho_b, th_b, arc_hb, half, merge_end)])  # (2, N): end, h
     best = jnp.argmax(both.reshape(-1))
     return both.reshape(-1)[best], best // n == 1, (best % n).astype(jnp.int32)
 
@@ -578,7 +621,7 @@ def _choose(score, bend, tie_margin):
 
 
 def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max_skip,
-                tangent, tie_margin) -> _Chains:
+                tangent, tie_margin, merges) -> _Chains:
     """Walk group ``g`` (traced) of a frame's ``starts``; every chain scored (the anchor's
     fit included) and placed, and whether the group settles the frame (early exit)."""
     n = spec.n_markers
@@ -587,7 +630,8 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
     sub = _pick(starts.reshape(plan.groups, e), g)
     use = _pick_rows(valid, sub) & (g * e + jnp.arange(e) < plan.n_walk)
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
-                             k_beam=plan.k_beam, max_skip=max_skip, tangent=tangent)
+                             k_beam=plan.k_beam, max_skip=max_skip, tangent=tangent,
+                             merges=merges)
     if plan.k_beam == 1:
         # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
         ranks = jnp.arange(min(FIRST_STEPS, pts.shape[0] + 1))
@@ -600,8 +644,8 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
     flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), beams)
     a = jnp.zeros((3,), pts.dtype) if anchor is None else jnp.asarray(anchor, pts.dtype)
     tol = F.slack(params) * spec.mean_spacing.astype(pts.dtype)
-    order = jax.vmap(lambda o, s: _orient(o, s, pts, a, arcl, anchor is not None, tol))(
-        flat.order, flat.slot)
+    order = jax.vmap(lambda o, s, c: _orient(o, s, c, pts, a, arcl, anchor is not None, tol))(
+        flat.order, flat.slot, flat.cur)
     if anchor is not None:
         # The anchor is a point of the cable at slot 0: each chain is also judged by how
         # well it explains it (h = 0 always can, so the fit is finite).
@@ -661,7 +705,7 @@ def _flat(chains: _Chains) -> _Chains:
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                 max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
-                early_exit=True):
+                early_exit=True, merges=True):
     """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
@@ -673,7 +717,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     starts = _starts(pts, valid, spec, anchor, plan)
     group = functools.partial(_walk_group, pts, valid, starts, anchor=anchor, spec=spec,
                               params=params, plan=plan, max_skip=max_skip, tangent=tangent,
-                              tie_margin=tie_margin)
+                              tie_margin=tie_margin, merges=merges)
     if plan.groups == 1:
         return _finish(valid, bad, group(0)._replace(sure=None), n, params, tie_margin,
                        anchor is not None)
@@ -702,7 +746,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
-                 has_anchor, tie_margin, early_exit=True):
+                 has_anchor, tie_margin, early_exit=True, merges=True):
     _TRACES["n"] += 1
     if params is None:
         # Built here rather than eagerly per call: a dozen small ops cost more than a
@@ -713,12 +757,12 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     if b == 1:  # no loop around a single frame (latency)
         one = label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
                           beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
-                          tie_margin=tie_margin, early_exit=early_exit)
+                          tie_margin=tie_margin, early_exit=early_exit, merges=merges)
         return jax.tree_util.tree_map(lambda x: x[None], one)
 
     plan = _plan(m, beam, n_starts, early_exit)
     kw = dict(spec=spec, params=params, plan=plan, max_skip=max_skip, tangent=tangent,
-              tie_margin=tie_margin)
+              tie_margin=tie_margin, merges=merges)
 
     def walk(p, a, g):
         pts, valid, _ = _sanitize(p)
@@ -770,7 +814,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
 
 
 _STATIC = ("beam", "max_skip", "tangent", "n_starts", "has_anchor", "tie_margin",
-           "early_exit")
+           "early_exit", "merges")
 _batched_core = xla.jit(_label_batch, static_argnames=_STATIC)
 
 
@@ -835,7 +879,7 @@ def _check_inputs(points, spec, anchor):
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
           beam: int = 1, max_skip: int = 8, tangent: str = "circle",
           n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
-          early_exit: bool = True) -> Labeling:
+          early_exit: bool = True, merges: bool = True) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 
     Args:
@@ -856,6 +900,9 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             :func:`end_scores`; with an anchor the detection nearest it is always one);
             None walks from every detection. The default, :data:`DEFAULT_STARTS`.
         tie_margin: nats within which the least-bending chain wins.
+        merges: also read each candidate as a line-of-sight merge of two neighbouring
+            markers (see the module docstring); False for a tracker that never merges
+            (some 10 % faster).
         early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
             (greedy walks, ``beam=1``); when each finds the same chain, one with no
             marker hidden, it was found from both of its ends and the other starts are
@@ -892,7 +939,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     core = functools.partial(
         _batched_core, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
-        has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit))
+        has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit),
+        merges=bool(merges))
     b = pts.shape[0]
     if b <= BATCH_FRAMES or not concrete(pts):
         return map_slices(core, pts, a)

@@ -97,8 +97,10 @@ def _circle_tangent(a, b, c):
     return _unit(_reflect(m, u2))
 
 
-def _gain(rho, theta, mask, slot, arcl, p, max_skip):
-    """Candidate gains and skips (see dlojax.field.candidate_gain)."""
+def _gain(rho, theta, mask, slot, arcl, p, max_skip, back=0.0, merge=None):
+    """Candidate gains and skips (see dlojax.field.candidate_gain); with ``merge`` (a
+    mask), also each candidate read as a line-of-sight merge of slots (k, k + 1) where
+    that is better (see dlojax.field.fast_gain): then (gain, k, theta, merged)."""
     n = arcl.shape[0]
     s0 = arcl[min(max(slot, 0), n - 1)]
     kmax = min(max(n - 1 - slot, 1), max_skip)
@@ -108,7 +110,7 @@ def _gain(rho, theta, mask, slot, arcl, p, max_skip):
     if theta is None:
         want, thr = rho / (1.0 + p["slack"]), arc_k[:-1]
     else:
-        want, thr = _div(rho, _sinc(theta)), 0.5 * (arc_k[:-1] + arc_k[1:])
+        want, thr = _div(rho, _sinc(theta)) - back, 0.5 * (arc_k[:-1] + arc_k[1:])
     want = np.where(np.isfinite(want), want, np.inf)
     k = 1 + (thr[None, :] < want[:, None]).sum(-1)
     arc = arcl[np.clip(slot + k, 0, n - 1)] - s0
@@ -117,9 +119,26 @@ def _gain(rho, theta, mask, slot, arcl, p, max_skip):
     r = rho / arc
     if theta is None:
         theta = _inv_sinc(r)
-    g = _ll(r, theta, k, p) - p["occ"] * (k - 1) - p["bend"] * theta * theta + p["out"]
+    half = 0.5 if back > 0 else 0.0
+    arc = np.where(arc_ok, arc + back, arc)
+    r = rho / arc
+    g = (_ll(r, theta, k + half, p) - p["occ"] * (k - 1) - p["bend"] * theta * theta
+         + p["out"])
     ok = mask & arc_ok & (rho <= arc * (1.0 + p["slack"]))
-    return np.where(ok, g, -np.inf), k, theta
+    g = np.where(ok, g, -np.inf)
+    if merge is None:
+        return g, k, theta
+    merged = np.zeros(rho.shape, bool)
+    if kmax >= 2:
+        # the mean of the markers of slots k and k + 1 lies half way between them
+        mid = 0.5 * (arc_k[:-1] + arc_k[1:])
+        km = 1 + (0.5 * (mid[:-1] + mid[1:])[None, :] < want[:, None]).sum(-1)
+        arc_m = mid[km - 1] + back
+        gm = (_ll(rho / arc_m, theta, km + 0.5 + half, p) - p["occ"] * (km + 1)
+              - p["bend"] * theta * theta + p["out"])
+        merged = merge & (rho <= arc_m * (1.0 + p["slack"])) & (gm > g)
+        g, k = np.where(merged, gm, g), np.where(merged, km, k)
+    return g, k, theta, merged
 
 
 def _top(opts, k):
@@ -127,7 +146,7 @@ def _top(opts, k):
     return opts[idx], idx
 
 
-def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
+def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True):
     m, n = pts.shape[0], arcl.shape[0]
     rho0 = _norm(pts - pts[start])
     mask0 = valid.copy()
@@ -140,9 +159,10 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
     top, idx = _top(opts, k_beam)
     beam = []
     for sc, i in zip(top, idx, strict=True):
-        e = dict(score=sc, alive=True, cur=start, prev=start, npts=1, slot=0, arc_last=1.0,
-                 tan=np.zeros(3), visited=np.zeros(m, bool), order=-np.ones(n, int),
-                 head=[start], gain0=0.0, bend=0.0)
+        e = dict(score=sc, alive=True, cur=start, prev=start, prev2=start, npts=1, slot=0,
+                 arc_last=1.0, tan=np.zeros(3), visited=np.zeros(m, bool),
+                 order=-np.ones(n, int), head=[start], gain0=0.0, bend=0.0, back=0.0,
+                 skipped=False)
         e["visited"][start] = True
         e["order"][0] = start
         if i == m or not np.isfinite(sc):  # stop, or no detection within reach
@@ -166,21 +186,25 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                 a1 = _inv_sinc(_div(cn, e["arc_last"]))
                 u1 = _div(chord, cn)
                 cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
-                gap1 = arcl[e["slot"]] - arcl[max(e["slot"] - 1, 0)] if e["slot"] > 0 else 0.0
-                skipped = e["arc_last"] > 1.5 * gap1
                 mask = valid & ~e["visited"] & e["alive"]
-                if tangent == "chord" or e["npts"] < 3 or skipped:
+                # merges once the tangent is known (see dlojax.labeling)
+                merge = mask & (e["npts"] >= 3)
+                if tangent == "chord" or e["npts"] < 3 or e["skipped"]:
                     theta = cone
                 else:
                     theta = _acos(_div(d @ e["tan"], rho))
-                g, k, _ = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip)
+                g, k, _, mg = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip, e["back"],
+                                    merge if merges else merge & False)
                 if tangent == "either":  # per candidate, the better of circle and cone
-                    gc, kc, _ = _gain(rho, cone, mask, e["slot"], arcl, p, max_skip)
+                    gc, kc, _, mc = _gain(rho, cone, mask, e["slot"], arcl, p, max_skip,
+                                          e["back"], merge if merges else merge & False)
                     better = gc > g
                     g, k = np.where(better, gc, g), np.where(better, kc, k)
+                    mg = np.where(better, mc, mg)
                     theta = np.where(better, cone, theta)
                 stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
-                cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1))
+                cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1,
+                              mg))
             opts = np.concatenate([c[0] for c in cands])
             if k_beam == 1:
                 idx = np.array([int(np.argmax(opts))])
@@ -197,8 +221,8 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                     e2["alive"] = False
                     new.append(e2)
                     continue
-                _, g, k, theta, a1, u1 = cands[par]
-                kk = int(k[j])
+                _, g, k, theta, a1, u1, mg = cands[par]
+                kk, merged = int(k[j]), bool(mg[j])
                 pc, q = pts[e["cur"]], pts[j]
                 if tangent in ("circle", "either"):
                     tan = _circle_tangent(pts[e["prev"]], pc, q)
@@ -211,11 +235,17 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent):
                     tan = _reflect(e["tan"] if e["npts"] >= 3 else t_cone, u2)
                 else:
                     tan = e["tan"]
-                ns = e["slot"] + kk
-                e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], npts=e["npts"] + 1,
-                          slot=ns, arc_last=arcl[min(ns, n - 1)] - arcl[e["slot"]], tan=tan)
+                first = e["slot"] + kk  # a merge is of slots first and first + 1
+                ns = first + int(merged)
+                back = 0.5 * (arcl[ns] - arcl[first]) if merged else 0.0
+                e2.update(bend=e["bend"] + theta[j] ** 2, cur=j, prev=e["cur"], prev2=e["prev"],
+                          npts=e["npts"] + 1, slot=ns, tan=tan, back=back,
+                          arc_last=arcl[first] + back - (arcl[e["slot"]] - e["back"]),
+                          skipped=(arcl[first] - arcl[e["slot"]]
+                                   > 1.5 * (arcl[first] - arcl[first - 1])))
                 e2["visited"][j] = True
-                e2["order"][ns] = j
+                if not merged:
+                    e2["order"][ns] = j
                 if len(e2["head"]) < 4:
                     e2["head"].append(j)
                 new.append(e2)
@@ -273,19 +303,23 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
     else:
         slot = {int(r): s for s, r in enumerate(order) if r >= 0}
         h = e["head"]
-        rows = [int(r) for r in order if r >= 0]
         p2a = pts[h[2]] if len(h) > 2 else pts[h[0]]
-        p3b = pts[rows[-3]] if len(rows) > 2 else pts[rows[0]]
         ends = [
             _end_theta(pts[h[0]], pts[h[1]], p2a, arcl[slot[h[1]]], e["npts"], anchor, tangent),
-            _end_theta(pts[rows[-1]], pts[rows[-2]], p3b, arcl[last] - arcl[slot[rows[-2]]],
+            _end_theta(pts[e["cur"]], pts[e["prev"]], pts[e["prev2"]], e["arc_last"],
                        e["npts"], anchor, tangent),
         ]
     g1 = arcl[1] - arcl[0] if n > 1 else 1.0
     best = (-np.inf, False, 0)
     for end, (rho, theta) in enumerate(ends):
+        back = e["back"] if end == 1 else 0.0  # a chain that ends in a merge
         for hh in range(0, n - last):
-            if hh == 0:
+            if back > 0:  # the merge lies half a gap short of its slot: a field step
+                arc = arcl[hh] + back
+                if rho > arc * (1.0 + p["slack"]):
+                    continue
+                f = float(_ll(rho / arc, theta, hh + 0.5, p)) - p["bend"] * theta**2
+            elif hh == 0:
                 f = (-0.5 * (rho / g1) ** 2 / p["s11"] - math.log(2.0 * math.pi)
                      - 0.5 * p["logdet"])
             else:
@@ -317,7 +351,7 @@ def _end_scores(pts, valid, spacing):
 
 
 def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margin, spacing,
-           early_exit):
+           early_exit, merges):
     m, n = points.shape[0], arcl.shape[0]
     empty = np.all(np.isnan(points), axis=1)
     valid = np.all(np.isfinite(points), axis=1)
@@ -341,7 +375,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     def chains(sub):
         entries = []
         for s in sub:
-            for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent):
+            for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent, merges):
                 entries.append(e if valid[s] else dict(e, score=-np.inf))
         scores = np.array([e["score"] for e in entries])
         fits = None
@@ -356,7 +390,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
         if anchor is not None:
             rev, h0 = fits[i][1], fits[i][2]
         else:
-            rev = _norm(pts[order_rel[last]]) < _norm(pts[order_rel[0]])
+            rev = _norm(pts[entries[i]["cur"]]) < _norm(pts[order_rel[0]])
             h0 = 0
         order = -np.ones(n, int)
         for k in range(n):
@@ -410,7 +444,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
 
 def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=8,
                     tangent="circle", n_starts=8, tie_margin=1.0,
-                    early_exit=True) -> Labeling:
+                    early_exit=True, merges=True) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
@@ -431,7 +465,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
     res = [
         _frame(pts[i], arcl, p, None if anchors is None else anchors[i], beam, max_skip,
-               tangent, n_starts, tie_margin, spacing, early_exit)
+               tangent, n_starts, tie_margin, spacing, early_exit, merges)
         for i in range(b)
     ]
     return Labeling(

@@ -1,0 +1,83 @@
+"""Line-of-sight merges: two neighbouring markers reported as one detection at their mean.
+
+The merged detection stands for no single marker: it gets label -1 and both slots are
+hidden. On a helix and on tight arcs the mean of two markers sits where a marker after a
+hidden one could be, and the walk without a merge reading takes it for one.
+"""
+
+import _synth as S
+import numpy as np
+import pytest
+
+import dlojax.field as F
+from dlojax.labeling import label
+from dlojax.reference import label_reference
+from dlojax.spec import DLOSpec
+
+N, M = 8, 11
+SPACING = 1.0 / (N - 1)
+SPEC = DLOSpec(N, SPACING)
+PAIRS = ((1, 2), (3, 4), (5, 6), (6, 7))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    rng = np.random.default_rng(5)
+    pts, labels, anchors = [], [], []
+    for mk in (S.helix(N, SPACING, 0.1, 0.3), S.arc(N, SPACING, 9.0)):
+        for pair in PAIRS:
+            merged = (mk[pair[0]] + mk[pair[1]]) / 2
+            p, lab, _ = S.observe(rng, mk, m_rows=M, hide=pair, ghosts=[merged])
+            pts.append(p)
+            labels.append(lab)
+            anchors.append(mk[0])
+    return np.stack(pts), np.stack(labels), np.stack(anchors)
+
+
+def test_merged_detection_left_out_and_both_slots_hidden(frames):
+    pts, labels, anchors = frames
+    res = label(pts, SPEC, anchor=anchors)
+    assert np.all(np.asarray(res.ok))
+    np.testing.assert_array_equal(np.asarray(res.labels), labels)
+    order = np.asarray(res.order)
+    for i, pair in enumerate(PAIRS * 2):
+        assert np.all(order[i, list(pair)] == -1)
+    # without the merge reading the walk takes the mean for a marker in some of them
+    plain = label(pts, SPEC, anchor=anchors, merges=False)
+    wrong = ~np.all(np.asarray(plain.labels) == labels, axis=1)
+    assert wrong.sum() >= 2
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(anchor=False), dict(beam=2)])
+def test_merges_agree_with_reference(frames, kw):
+    pts, _, anchors = frames
+    kw = dict(kw)
+    a = None if kw.pop("anchor", True) is False else anchors
+    got = label(pts, SPEC, anchor=a, **kw)
+    ref = label_reference(pts, SPEC, anchor=a, **kw)
+    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
+    np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
+    np.testing.assert_allclose(np.asarray(got.score), ref.score, rtol=1e-4, atol=1e-3)
+
+
+def test_merge_reading_of_one_candidate():
+    """On a straight line, a detection 1.5 spacings ahead is the mean of the next two
+    markers: the field at an arc of 1.5 spacings, two markers hidden, the detection
+    explained. One at 1 spacing stays a marker."""
+    params = F.default_params(SPEC)
+    rho = np.array([1.5, 1.0, 2.0], np.float32) * SPACING
+    zero, one, yes = np.zeros(3, np.float32), np.ones(3, np.float32), np.ones(3, bool)
+    g, k, merged = F.fast_gain(rho, one, zero, zero, yes, None, SPACING, 4, params, back=0.0,
+                               merge=yes)
+    np.testing.assert_array_equal(np.asarray(merged), [True, False, False])
+    np.testing.assert_array_equal(np.asarray(k), [1, 1, 2])
+    occ, out = F.occlusion_penalty(params), F.outlier_penalty(params)
+    want = [F.log_likelihood(1.0, 0.0, params, 1.5) - 2 * occ + out,
+            F.log_likelihood(1.0, 0.0, params, 1) + out,
+            F.log_likelihood(1.0, 0.0, params, 2) - occ + out]
+    np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-5)
+    # from a merged point (half a spacing short of its slot) the next marker is 1.5 away
+    g2, k2 = F.fast_gain(rho[:1], one[:1], zero[:1], zero[:1], yes[:1], None, SPACING, 4,
+                         params, back=0.5 * SPACING)
+    np.testing.assert_array_equal(np.asarray(k2), [1])
+    np.testing.assert_allclose(np.asarray(g2), np.asarray(want[0] + 2 * occ), rtol=1e-5)
