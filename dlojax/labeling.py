@@ -15,29 +15,34 @@ may skip over hidden markers, or stops. A chain's score is
 (the hidden markers charged as soon as a step skips them or the chain stops, so that
 partial chains compare fairly in the beam)
 
-Line-of-sight merges (``merges=True``, the default): a tracker that sees two markers on
-nearly the same camera ray reports one detection at their mean. Once a chain has three
-points (a tangent), each candidate is also read as the merge of the markers of slots k
-and k + 1: the field judges it at the arc half a gap past slot k, both markers are
-hidden (two occlusion penalties; the detection gets label -1, as it stands for no single
-marker) and the detection is explained; the better of the two readings counts. Without
-it a merged detection at a bend fits a marker after a hidden one, or is left out as an
-outlier and the chain spans three gaps at once. The walk goes on from the merged point,
-half a gap short of the second slot.
-
 and the chain of highest score wins; among chains within ``tie_margin`` nats of the best
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
+
+Line-of-sight merges (``merges=True``, the default): a tracker that sees two markers on
+nearly the same camera ray reports one detection at their mean. A merge walk reads each
+candidate, once the chain has three points (a tangent), also as the merge of the markers
+of slots k and k + 1: the field judges it at the arc half a gap past slot k, both
+markers are hidden (two occlusion penalties; the detection gets label -1, as it stands
+for no single marker) and the detection is explained; the better of the two readings
+counts, and the walk goes on from the merged point, half a gap short of the second
+slot. Without it a merged detection at a bend fits a marker after a hidden one. The
+merge walks are one more group, the two most end-like starts walked again (every start
+where starts are not ranked), and their chains join the others: a greedy walk cannot
+see that a marker at a sharp bend, read as a merge, leaves the next marker without a
+slot, but the plain walk's chain then scores better. A frame that the early exit
+settles (every marker labelled) has no merge.
 
 Early exit (greedy walks from ranked starts, the default): the starts are walked in
 groups of :data:`EARLY_STARTS`, most end-like first, one group a ``lax.while_loop``
 pass. When every start of the first group finds the same chain, and that chain labels
 all N markers (detections it leaves out are outliers), it has been found from both of
 its ends and the other groups are skipped: a clean frame costs a quarter of the walks.
-Any doubt (a hidden marker, a merge, two ends that disagree) walks every start, and
-the choice among the chains is then exactly the one without the shortcut. On the
-30 000 frames of experiments/label_accuracy.py the labels are the same with and without
-it on all but 2 (where both ends agreed on a chain that a walk from elsewhere beats).
+Any doubt (a hidden marker, a merge, two ends that disagree) walks every start and
+the merge group, and the choice among the chains is then exactly the one without the
+shortcut. On the 30 000 frames of experiments/label_accuracy.py the labels are the same
+with and without it on all but 2 (where both ends agreed on a chain that a walk from
+elsewhere beats).
 A batch (:func:`label`) keeps a queue of (frame, group) walks: the first group of every
 frame, then the other groups of each frame the first leaves in doubt, taken a chunk at a
 time, so that no chunk waits for a doubtful frame. Under a user's ``vmap`` of
@@ -83,7 +88,7 @@ DEFAULT_STARTS = 8
 looks like an end without being one (a ghost beside the cable, a merged detection, the
 far side of a hidden burst). On the accuracy table (experiments/label_accuracy.py, 2 000
 frames a cell) 8 starts label as many frames exactly as walks from every detection at
-N = 8, 16, 32 to within 5 frames a cell (3 cells of 15 differ at all), and cost a
+N = 8, 16, 32 to within 6 frames a cell (5 cells of 15 differ at all), and cost a
 quarter of them at N = 32 (experiments/bench_label.py)."""
 
 EARLY_STARTS = 2
@@ -164,7 +169,7 @@ def _fast_arccos(c):
 
 
 def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None,
-                merges=True):
+                merges=True, merge_on=True):
     """Beam walk from one start row. Returns the final beam (K entries).
 
     ``rank`` (greedy walks only, ``k_beam == 1``): which first step to take, 0 = best.
@@ -255,7 +260,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         mask = valid & ~b.visited & b.alive
         # a merge is judged once the tangent is known (and it leaves the first three
         # chain points markers, which the first step's re-scoring reads by slot)
-        merge = mask & (b.npts >= 3) if merges else None
+        merge = mask & (b.npts >= 3) & merge_on if merges else None
         kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
         if uniform:
             # k slots span k spacings; past the last slot nothing is reachable.
@@ -571,20 +576,33 @@ class _Plan(NamedTuple):
     ranked: bool  # starts are the most end-like detections (else every row)
     early: bool  # groups of EARLY_STARTS, the rest skipped once the first is sure
     per_group: int  # starts a group walks together
-    groups: int
+    groups: int  # groups walked in all: the plain ones, then the merge group
+    plain: int  # groups of walks without the merge reading, over all the starts
     n_walk: int  # starts in all
     width: int  # walks (beam entries) a group steps together
 
 
-def _plan(m, beam, n_starts, early_exit) -> _Plan:
-    """The :class:`_Plan` of :func:`label_frame`'s arguments for frames of ``m`` rows."""
+def _plan(m, beam, n_starts, early_exit, merges=True) -> _Plan:
+    """The :class:`_Plan` of :func:`label_frame`'s arguments for frames of ``m`` rows.
+
+    With ``merges`` one more group walks the first starts again, reading merges (see
+    :func:`_merge_starts`)."""
     k_beam = int(min(beam, m + 1))
     ranked = not (n_starts is None or n_starts >= m)
     early = bool(early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS)
     per_start = min(FIRST_STEPS, m + 1) if k_beam == 1 else k_beam
     n_walk = int(n_starts) if ranked else m
     e = EARLY_STARTS if early else n_walk
-    return _Plan(k_beam, ranked, early, e, -(-n_walk // e), n_walk, e * per_start)
+    plain = -(-n_walk // e)
+    return _Plan(k_beam, ranked, early, e, plain + int(bool(merges)), plain, n_walk,
+                 e * per_start)
+
+
+def _merge_starts(plan: _Plan) -> int:
+    """Starts the merge group walks: the :data:`EARLY_STARTS` most end-like (every
+    start where they are not ranked), whether or not the early exit is on, so that a
+    frame in doubt gets the same chains either way."""
+    return min(EARLY_STARTS, plan.n_walk) if plan.ranked else plan.n_walk
 
 
 class _Chains(NamedTuple):
@@ -610,7 +628,7 @@ def _starts(pts, valid, spec, anchor, plan: _Plan):
             da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
             es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
         _, starts = jax.lax.top_k(es, plan.n_walk)
-    pad = plan.groups * plan.per_group - plan.n_walk
+    pad = plan.plain * plan.per_group - plan.n_walk
     return jnp.concatenate([starts, jnp.zeros((pad,), starts.dtype)]).astype(jnp.int32)
 
 
@@ -627,11 +645,15 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
     n = spec.n_markers
     e = plan.per_group
     arcl = spec.arclengths.astype(pts.dtype)
-    sub = _pick(starts.reshape(plan.groups, e), g)
-    use = _pick_rows(valid, sub) & (g * e + jnp.arange(e) < plan.n_walk)
+    # the merge group (the last) walks the first starts again, reading merges
+    merge_on = g >= plan.plain
+    gs = jnp.where(merge_on, 0, g)
+    sub = _pick(starts.reshape(plan.plain, e), gs)
+    use = _pick_rows(valid, sub) & (gs * e + jnp.arange(e) < plan.n_walk)
+    use = use & (~merge_on | (jnp.arange(e) < _merge_starts(plan)))
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
                              k_beam=plan.k_beam, max_skip=max_skip, tangent=tangent,
-                             merges=merges)
+                             merges=merges, merge_on=merge_on)
     if plan.k_beam == 1:
         # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
         ranks = jnp.arange(min(FIRST_STEPS, pts.shape[0] + 1))
@@ -662,7 +684,7 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
         sure = (jnp.all(_pick_rows(order, own) == _pick(order, pick)[None])
                 & (_pick(flat.npts, pick) == n) & jnp.all(jnp.isfinite(per.max(1))))
     else:
-        sure = jnp.asarray(True)
+        sure = jnp.asarray(plan.groups == 1)
     return _Chains(score, flat.bend, flat.npts, order, sure)
 
 
@@ -712,7 +734,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     order (N,), labels (M,), score (), ok (), status ().
     """
     n = spec.n_markers
-    plan = _plan(points.shape[0], beam, n_starts, early_exit)
+    plan = _plan(points.shape[0], beam, n_starts, early_exit, merges)
     pts, valid, bad = _sanitize(points)
     starts = _starts(pts, valid, spec, anchor, plan)
     group = functools.partial(_walk_group, pts, valid, starts, anchor=anchor, spec=spec,
@@ -760,7 +782,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
                           tie_margin=tie_margin, early_exit=early_exit, merges=merges)
         return jax.tree_util.tree_map(lambda x: x[None], one)
 
-    plan = _plan(m, beam, n_starts, early_exit)
+    plan = _plan(m, beam, n_starts, early_exit, merges)
     kw = dict(spec=spec, params=params, plan=plan, max_skip=max_skip, tangent=tangent,
               tie_margin=tie_margin, merges=merges)
 
@@ -893,16 +915,17 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
             the last chord), ``"either"`` (each candidate judged by the better of the two:
             the curvature continues, or it changes at the current marker: better on
-            serpentines whose legs run a spacing or more apart, less robust to
-            line-of-sight merges, up to 2x the time) or ``"reflect"`` (the paper's
+            serpentines whose legs run a spacing or more apart, a little worse on
+            hidden markers, up to 2x the time) or ``"reflect"`` (the paper's
             reflection rule).
         n_starts: walks from that many of the most end-like detections (see
             :func:`end_scores`; with an anchor the detection nearest it is always one);
             None walks from every detection. The default, :data:`DEFAULT_STARTS`.
         tie_margin: nats within which the least-bending chain wins.
-        merges: also read each candidate as a line-of-sight merge of two neighbouring
-            markers (see the module docstring); False for a tracker that never merges
-            (some 10 % faster).
+        merges: walk the two most end-like starts again reading each candidate also as a
+            line-of-sight merge of two neighbouring markers (see the module docstring);
+            False for a tracker that never merges (faster, see
+            experiments/bench_label.py).
         early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
             (greedy walks, ``beam=1``); when each finds the same chain, one with no
             marker hidden, it was found from both of its ends and the other starts are

@@ -372,10 +372,11 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
             es[int(np.argmin(da))] = np.inf
         starts = np.argsort(-es, kind="stable")[:n_starts]
 
-    def chains(sub):
+    def chains(sub, read_merges=False):
         entries = []
         for s in sub:
-            for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent, merges):
+            for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent,
+                           read_merges):
                 entries.append(e if valid[s] else dict(e, score=-np.inf))
         scores = np.array([e["score"] for e in entries])
         fits = None
@@ -399,6 +400,10 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
                 order[k] = order_rel[last - r if rev else r]
         return order
 
+    def joined(a, b):
+        return (a[0] + b[0], np.concatenate([a[1], b[1]]),
+                None if anchor is None else a[2] + b[2])
+
     def choose(c):
         entries, scores, _ = c
         best = scores.max()
@@ -421,11 +426,15 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
         if (same and first[0][pick]["npts"] == n and np.isfinite(per.max(1)).all()):
             c = first
         else:
-            rest = chains(starts[EARLY_STARTS:])
-            c = (first[0] + rest[0], np.concatenate([first[1], rest[1]]),
-                 None if anchor is None else first[2] + rest[2])
+            # every start, then the first group's starts again reading merges
+            c = joined(first, chains(starts[EARLY_STARTS:]))
+            if merges:
+                c = joined(c, chains(starts[:EARLY_STARTS], True))
     if c is None:
         c = chains(starts)
+        if merges:  # the first starts again (every one if not ranked), reading merges
+            ranked = n_starts is not None and n_starts < m
+            c = joined(c, chains(starts[:EARLY_STARTS] if ranked else starts, True))
     pick, best = choose(c)
     if not np.isfinite(best):
         return fail._replace(status=FrameStatus.NO_CHAIN)

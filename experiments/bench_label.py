@@ -2,8 +2,9 @@
 
 Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 for
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
-reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio;
-the latency of one jitted frame (median, 99th percentile); the compile time; where
+reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio,
+and without the line-of-sight merge reading (``merges=False``, timed alternately with the
+default); the latency of one jitted frame (median, 99th percentile); the compile time; where
 the time goes (beam width K, number of starts, one core or all, the early exit, the walks
 of many frames vmapped together or one frame's at a time); and the rate on frames that
 may leave the early exit in doubt (hidden markers, ghosts, loops), with and without it.
@@ -103,8 +104,8 @@ def main():
            f"cut over {workers()} cores), {jax.devices()[0].platform} ({cpu()}): "
            "provisional", "",
            "| N | B | label frames/s | numpy reference frames/s | ratio | paper's C++ (one "
-           "core, greedy, fixed start) |",
-           "|---|---|---|---|---|---|"]
+           "core, greedy, fixed start) | label, merges=False | merges=False : default |",
+           "|---|---|---|---|---|---|---|---|"]
     print("\n".join(out), flush=True)
     lat = ["", "## One jitted frame (B = 1): latency and compile time", "",
            "| N | median ms | p99 ms | compile s |", "|---|---|---|---|"]
@@ -127,11 +128,16 @@ def main():
         t_ref = timed(lambda: label_reference(pts[:nref], spec, anchor=anc[:nref], beam=k))
         ref_fps = nref / t_ref
         for b in sizes:
-            def run(b=b):
-                label(pts[:b], spec, anchor=anc[:b], beam=k).labels.block_until_ready()
-            t = timed(run, repeat=3)
+            def run(b=b, merges=True):
+                label(pts[:b], spec, anchor=anc[:b], beam=k,
+                      merges=merges).labels.block_until_ready()
+            # side by side, alternating, so that a change of load hits both alike
+            t, t_plain = np.inf, np.inf
+            for _ in range(2):
+                t = min(t, timed(run, repeat=2))
+                t_plain = min(t_plain, timed(lambda b=b: run(b, merges=False), repeat=2))
             row = (f"| {n} | {b} | {b / t:,.0f} | {ref_fps:.2f} | {b / t / ref_fps:,.0f}x | "
-                   f"{CPP[n]:,} |")
+                   f"{CPP[n]:,} | {b / t_plain:,.0f} | {t / t_plain:.2f} |")
             out.append(row)
             print(row, flush=True)
         t0 = time.perf_counter()

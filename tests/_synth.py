@@ -82,3 +82,26 @@ def observe(rng, markers, noise=0.25e-3, m_rows=None, hide=(), ghosts=()):
         if k >= 0:
             order[k] = r
     return pts, labels, order
+
+
+def observe_all(rng, cases, m_rows):
+    """Frames of ``(markers, hide, ghosts)`` cases, observed in turn (see :func:`observe`),
+    anchored at each cable's slot 0. Returns (points (B, M, 3), labels (B, M),
+    anchors (B, 3))."""
+    pts, labels, anchors = [], [], []
+    for mk, hide, ghosts in cases:
+        p, lab, _ = observe(rng, mk, m_rows=m_rows, hide=hide, ghosts=ghosts)
+        pts.append(p)
+        labels.append(lab)
+        anchors.append(mk[0])
+    return np.stack(pts), np.stack(labels), np.stack(anchors)
+
+
+def assert_same_labeling(got, ref):
+    """A :class:`dlojax.spec.Labeling` equals the numpy reference's: status, order,
+    labels, and the scores of the frames that are ok."""
+    np.testing.assert_array_equal(np.asarray(got.status), ref.status)
+    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
+    np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
+    ok = ref.ok
+    np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4, atol=1e-3)

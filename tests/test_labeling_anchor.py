@@ -22,26 +22,18 @@ SPEC = DLOSpec(N, SPACING)
 
 @pytest.fixture(scope="module")
 def frames():
-    rng = np.random.default_rng(3)
-    pts, labels, anchors = [], [], []
+    cases = []
     for curv in (6.0, 8.0):  # bend radius 12-17 cm, a bit more than one spacing
         mk = S.arc(N, SPACING, curv)
         for rev in (False, True):
             m = mk[::-1] if rev else mk  # the anchored end either way round in space
-            for hide, ghosts in (((0, 1, 2), []), ((0, 1), [(m[0] + m[1]) / 2])):
-                p, lab, _ = S.observe(rng, m, m_rows=M, hide=hide, ghosts=ghosts)
-                pts.append(p)
-                labels.append(lab)
-                anchors.append(m[0])
+            cases += [(m, (0, 1, 2), []), (m, (0, 1), [(m[0] + m[1]) / 2])]
     # One detection left, at slot 0, 1 or 3 of a line, or slot 2 of an arc: the anchor
     # alone places it.
     for mk, slot in ((S.line(N, SPACING), 0), (S.line(N, SPACING), 1), (S.line(N, SPACING), 3),
                      (S.arc(N, SPACING, 3.0), 2)):
-        p, lab, _ = S.observe(rng, mk, m_rows=M, hide=[k for k in range(N) if k != slot])
-        pts.append(p)
-        labels.append(lab)
-        anchors.append(mk[0])
-    return np.stack(pts), np.stack(labels), np.stack(anchors)
+        cases.append((mk, [k for k in range(N) if k != slot], []))
+    return S.observe_all(np.random.default_rng(3), cases, M)
 
 
 def test_bent_anchored_end_hidden_or_merged(frames):

@@ -2,7 +2,10 @@
 
 The merged detection stands for no single marker: it gets label -1 and both slots are
 hidden. On a helix and on tight arcs the mean of two markers sits where a marker after a
-hidden one could be, and the walk without a merge reading takes it for one.
+hidden one could be, and the walk without a merge reading takes it for one. And a clean
+cable with a sharp hook at its free end, where the marker at the hook fits a merge
+reading better than a marker's: a walk reading merges takes it for one and leaves the
+last marker without a slot, so the plain walks' chain must win.
 """
 
 import _synth as S
@@ -18,20 +21,23 @@ N, M = 8, 11
 SPACING = 1.0 / (N - 1)
 SPEC = DLOSpec(N, SPACING)
 PAIRS = ((1, 2), (3, 4), (5, 6), (6, 7))
+HOOKS = (1.2,)  # turn per gap (rad) after marker 5
+
+
+def hook(turn, at=5):
+    """Markers of a straight cable whose gaps after marker ``at`` turn by ``turn`` each."""
+    ang = np.where(np.arange(1, N) > at, turn * (np.arange(1, N) - at), 0.0)
+    steps = SPACING * np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
+    return np.concatenate([np.zeros((1, 3)), np.cumsum(steps, 0)])
 
 
 @pytest.fixture(scope="module")
 def frames():
-    rng = np.random.default_rng(5)
-    pts, labels, anchors = [], [], []
-    for mk in (S.helix(N, SPACING, 0.1, 0.3), S.arc(N, SPACING, 9.0)):
-        for pair in PAIRS:
-            merged = (mk[pair[0]] + mk[pair[1]]) / 2
-            p, lab, _ = S.observe(rng, mk, m_rows=M, hide=pair, ghosts=[merged])
-            pts.append(p)
-            labels.append(lab)
-            anchors.append(mk[0])
-    return np.stack(pts), np.stack(labels), np.stack(anchors)
+    cases = [(mk, pair, [(mk[pair[0]] + mk[pair[1]]) / 2])
+             for mk in (S.helix(N, SPACING, 0.1, 0.3), S.arc(N, SPACING, 9.0))
+             for pair in PAIRS]
+    cases += [(hook(turn), (), []) for turn in HOOKS]
+    return S.observe_all(np.random.default_rng(5), cases, M)
 
 
 def test_merged_detection_left_out_and_both_slots_hidden(frames):
@@ -53,11 +59,8 @@ def test_merges_agree_with_reference(frames, kw):
     pts, _, anchors = frames
     kw = dict(kw)
     a = None if kw.pop("anchor", True) is False else anchors
-    got = label(pts, SPEC, anchor=a, **kw)
-    ref = label_reference(pts, SPEC, anchor=a, **kw)
-    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
-    np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
-    np.testing.assert_allclose(np.asarray(got.score), ref.score, rtol=1e-4, atol=1e-3)
+    S.assert_same_labeling(label(pts, SPEC, anchor=a, **kw),
+                           label_reference(pts, SPEC, anchor=a, **kw))
 
 
 def test_merge_reading_of_one_candidate():

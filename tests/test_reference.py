@@ -36,13 +36,8 @@ def test_agrees_with_numpy_reference(frames, kw):
     pts, anchors = frames
     kw = dict(kw)
     a = None if kw.pop("anchor", True) is False else anchors
-    got = label(pts, SPEC, anchor=a, **kw)
-    ref = label_reference(pts, SPEC, anchor=a, **kw)
-    np.testing.assert_array_equal(np.asarray(got.status), ref.status)
-    np.testing.assert_array_equal(np.asarray(got.order), ref.order)
-    np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
-    ok = ref.ok
-    np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4, atol=1e-3)
+    S.assert_same_labeling(label(pts, SPEC, anchor=a, **kw),
+                           label_reference(pts, SPEC, anchor=a, **kw))
 
 
 def test_early_exit_changes_no_label(frames):
