@@ -16,7 +16,7 @@ A frame counts when every detection row has its true label (-1 for ghosts, merge
 empty rows). Also prints accuracy and time against the beam width K at N = 16.
 
     PYTHONPATH=. python experiments/label_accuracy.py [--frames 2000] [--beam 1] [--starts 8|all]
-        [--tangent circle|either|chord|reflect] [--out FILE]
+        [--tangent circle|either|chord|reflect] [--no-merges] [--out FILE]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
 """
@@ -103,6 +103,8 @@ def main():
                     help=f"n_starts, or 'all' (default: the library's, {DEFAULT_STARTS})")
     ap.add_argument("--tangent", default="circle", choices=TANGENTS,
                     help="the walk's tangent rule (default: the library's, circle)")
+    ap.add_argument("--no-merges", action="store_true",
+                    help="label without the line-of-sight merge reading (merges=False)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
     args = ap.parse_args()
@@ -110,7 +112,8 @@ def main():
     starts = "every detection" if args.starts is None else f"{args.starts} starts"
     lines = [f"## Label accuracy: frames with every detection right (%), {args.frames} "
              f"frames per cell, PCLG beam K = {args.beam}, {starts}"
-             + ("" if args.tangent == "circle" else f", tangent '{args.tangent}'"), "",
+             + ("" if args.tangent == "circle" else f", tangent '{args.tangent}'")
+             + (", merges=False" if args.no_merges else ""), "",
              "| scenario | N | PCLG | naive | PCLG - naive | bar |",
              "|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
@@ -120,7 +123,8 @@ def main():
             key = jax.random.PRNGKey(1000 * args.seed + 10 * si + n)
             spec, obs, anchor = frames(key, n, scen, args.frames)
             pe = frame_exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
-                                   n_starts=args.starts, tangent=args.tangent), obs)
+                                   n_starts=args.starts, tangent=args.tangent,
+                                   merges=not args.no_merges), obs)
             qe = frame_exact(label_naive(obs.points, spec, anchor=anchor), obs)
             p, q = 100.0 * float(np.mean(pe)), 100.0 * float(np.mean(qe))
             if scen.startswith("hidden"):
