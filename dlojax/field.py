@@ -479,34 +479,39 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
         gain = ll + base - occ * hidden
         return gain, ok & (rho <= arc * (1.0 + sl))
 
-    # the arc, from the current point's slot, that the candidate asks for
+    def entry(table, i):
+        """``table[i - 1]`` per candidate, as a one-hot sum."""
+        onehot = i[..., None] == jnp.arange(1, table.shape[-1] + 1)
+        return jnp.sum(jnp.where(onehot, table, 0.0), -1)
+
+    # the arc, from the current point's slot, that the candidate asks for (in gaps for
+    # an even spacing)
     want = rho if back is None else rho - b * sinc
+    want = safe_div(want, gap * sinc) if arc_k is None else safe_div(want, sinc)
     if arc_k is None:
-        kf = jnp.round(safe_div(want, gap * sinc))
+        kf = jnp.round(want)
         k = jnp.clip(jnp.where(jnp.isfinite(kf), kf, kmax), 1, kmax).astype(jnp.int32)
         kk = k.astype(rho.dtype)
         arc = kk * gap
     else:
-        k = skip_of(safe_div(want, sinc), arc_k, kmax)
+        k = skip_of(want, arc_k, kmax)
         kk = k.astype(rho.dtype)
-        onehot = k[..., None] == jnp.arange(1, arc_k.shape[-1] + 1)
-        arc = jnp.sum(jnp.where(onehot, arc_k, 0.0), -1)
+        arc = entry(arc_k, k)
     gain, ok = judged(jnp.where(arc > 0, arc + b, 0.0), kk + half, kk - 1.0)
     gain = jnp.where(mask & ok, gain, -jnp.inf)
     if merge is None:
         return gain, k
     # The pair (k, k + 1) sits half a gap past slot k; both slots must exist.
     if arc_k is None:
-        km = jnp.round(safe_div(want, gap * sinc) - 0.5)
+        km = jnp.round(want - 0.5)
         km = jnp.clip(jnp.where(jnp.isfinite(km), km, kmax - 1), 1, kmax - 1).astype(jnp.int32)
         kmf = km.astype(rho.dtype)
         arc_m = (kmf + 0.5) * gap
     else:
         mid = 0.5 * (arc_k[..., :-1] + arc_k[..., 1:])
-        km = skip_of(safe_div(want, sinc), mid, kmax - 1)
+        km = skip_of(want, mid, kmax - 1)
         kmf = km.astype(rho.dtype)
-        onehot = km[..., None] == jnp.arange(1, mid.shape[-1] + 1)
-        arc_m = jnp.sum(jnp.where(onehot, mid, 0.0), -1)
+        arc_m = entry(mid, km)
     gain_m, ok_m = judged(jnp.where(arc_m > 0, arc_m + b, 0.0), kmf + 0.5 + half, kmf + 1.0)
     better = merge & mask & ok_m & (kmax >= 2) & (gain_m > gain)
     return jnp.where(better, gain_m, gain), jnp.where(better, km, k), better

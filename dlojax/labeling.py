@@ -355,7 +355,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         a_first = _pick_rows(arcl, first)
         back = jnp.where(merged, 0.5 * (_pick_rows(arcl, new_slot) - a_first), 0.0)
         arc_from = _pick_rows(arcl, b.slot) - b.back
-        arc_new = a_first + jnp.where(merged, back, 0.0) - arc_from
+        arc_new = a_first + back - arc_from
         skipped = F.stepped_over_hidden(a_first - _pick_rows(arcl, b.slot),
                                         a_first - _pick_rows(arcl, first - 1))
         hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
@@ -493,10 +493,12 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
                              anchor, tangent)
     h = jnp.arange(n)
     arc_h = jnp.where(h >= 1, arcl, 1.0)
-    # a chain that ends in a merge: its last point lies ``back`` short of its slot
+    # A chain that ends in a merge: its last point lies ``back`` short of its slot, so
+    # even h = 0 (the merge of slots 0 and 1) is a field step, of half a gap.
     merge_end = b.back > 0
     arc_hb = jnp.where(merge_end, arcl + b.back, arc_h)
-    half = jnp.where(merge_end, 0.5, 0.0)
+    skip_a = jnp.maximum(h, 1)
+    skip_b = jnp.where(merge_end, h + 0.5, skip_a)
     g1 = arcl[1] - arcl[0] if n > 1 else jnp.asarray(1.0, pts.dtype)
     l11 = jnp.exp(params.sigma_chol[0])
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
@@ -509,22 +511,16 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
     free = F.inv_sinc(rho_a / arc_h)
     th_a, th_b = jnp.where(lone, free, th_a), jnp.where(lone, free, th_b)
 
-    def fit(rho, theta, arc, half, merge_end):
-        ll = (F.log_likelihood(rho / arc, theta, params, jnp.maximum(h, 1) + half)
+    def fit(rho, theta, arc, skip, at_slot0):
+        ll = (F.log_likelihood(rho / arc, theta, params, skip)
               - F.bend_weight(params) * theta * theta)
-        if merge_end is not None:
-            # h = 0: the merge is of slots 0 and 1, half a gap from the anchor
-            ll0 = (F.log_likelihood(rho / arc, theta, params, 0.5)
-                   - F.bend_weight(params) * theta * theta)
-            ll = jnp.where((h == 0) & merge_end, ll0, ll)
         at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)
-        plain = h == 0 if merge_end is None else (h == 0) & ~merge_end
-        ll = jnp.where(plain, at, ll)
-        ok = (h <= spare) & (plain | (rho <= arc * (1.0 + sl)))
+        ll = jnp.where(at_slot0, at, ll)
+        ok = (h <= spare) & (at_slot0 | (rho <= arc * (1.0 + sl)))
         return jnp.where(ok, ll, -jnp.inf)
 
-    both = jnp.stack([fit(rho_a, th_a, arc_h, 0.0, None),
-                      fit(rho_b, th_b, arc_hb, half, merge_end)])  # (2, N): end, h
+    both = jnp.stack([fit(rho_a, th_a, arc_h, skip_a, h == 0),
+                      fit(rho_b, th_b, arc_hb, skip_b, (h == 0) & ~merge_end)])  # (2, N)
     best = jnp.argmax(both.reshape(-1))
     return both.reshape(-1)[best], best // n == 1, (best % n).astype(jnp.int32)
 

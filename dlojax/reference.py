@@ -188,16 +188,16 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True):
                 cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
                 mask = valid & ~e["visited"] & e["alive"]
                 # merges once the tangent is known (see dlojax.labeling)
-                merge = mask & (e["npts"] >= 3)
+                merge = mask & (e["npts"] >= 3) & merges
                 if tangent == "chord" or e["npts"] < 3 or e["skipped"]:
                     theta = cone
                 else:
                     theta = _acos(_div(d @ e["tan"], rho))
                 g, k, _, mg = _gain(rho, theta, mask, e["slot"], arcl, p, max_skip, e["back"],
-                                    merge if merges else merge & False)
+                                    merge)
                 if tangent == "either":  # per candidate, the better of circle and cone
                     gc, kc, _, mc = _gain(rho, cone, mask, e["slot"], arcl, p, max_skip,
-                                          e["back"], merge if merges else merge & False)
+                                          e["back"], merge)
                     better = gc > g
                     g, k = np.where(better, gc, g), np.where(better, kc, k)
                     mg = np.where(better, mc, mg)
@@ -363,7 +363,8 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
         return fail._replace(status=FrameStatus.TOO_FEW)
     pts = np.where(valid[:, None], points, 0.0)
     k_beam = min(beam, m + 1)
-    if n_starts is None or n_starts >= m:
+    ranked = not (n_starts is None or n_starts >= m)
+    if not ranked:
         starts = range(m)
     else:
         es = _end_scores(pts, valid, spacing)
@@ -413,8 +414,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
 
     starts = list(starts)
     c = None
-    if (early_exit and n_starts is not None and n_starts < m and k_beam == 1
-            and n_starts > EARLY_STARTS):
+    if early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS:
         # the early exit of dlojax.labeling.label_frame: done when each of the first
         # starts' best chains is the chosen one, with all N markers labelled
         first = chains(starts[:EARLY_STARTS])
@@ -433,7 +433,6 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     if c is None:
         c = chains(starts)
         if merges:  # the first starts again (every one if not ranked), reading merges
-            ranked = n_starts is not None and n_starts < m
             c = joined(c, chains(starts[:EARLY_STARTS] if ranked else starts, True))
     pick, best = choose(c)
     if not np.isfinite(best):
