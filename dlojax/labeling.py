@@ -33,16 +33,20 @@ see that a marker at a sharp bend, read as a merge, leaves the next marker witho
 slot, but the plain walk's chain then scores better. A frame that the early exit
 settles (every marker labelled) has no merge.
 
-Early exit (greedy walks from ranked starts, the default): the starts are walked in
-groups of :data:`EARLY_STARTS`, most end-like first, one group a ``lax.while_loop``
-pass. When every start of the first group finds the same chain, and that chain labels
-all N markers (detections it leaves out are outliers), it has been found from both of
-its ends and the other groups are skipped: a clean frame costs a quarter of the walks.
-Any doubt (a hidden marker, a merge, two ends that disagree) walks every start and
-the merge group, and the choice among the chains is then exactly the one without the
-shortcut. On the 30 000 frames of experiments/label_accuracy.py the labels are the same
-with and without it on all but 2 (where both ends agreed on a chain that a walk from
-elsewhere beats).
+Early exit (greedy walks from ranked starts, the default): the walks go in groups, one
+``lax.while_loop`` pass each, the first being the best first step of each of the
+:data:`EARLY_STARTS` most end-like starts. When both find the same chain, and that chain
+labels all N markers (detections it leaves out are outliers), it has been found from both
+of its ends and the other groups are skipped: a clean frame costs 2 walks, where every
+start and first step would be 16 (and 4 merge walks). Where they disagree but the
+choice labels every marker (the second start is often an interior marker at a sharp
+bend), one more walk, back from the far end of the chosen
+chain, settles the frame if it finds the same chain. Any doubt left (a hidden marker, a
+merge, ends that disagree) walks every start and rank and the merge groups, and the
+choice among the chains is then exactly the one without the shortcut (the walk back is
+not one of them). On the 30 000 frames of experiments/label_accuracy.py the labels are
+the same with and without it on all but 3 (where both ends agreed on a chain that a
+walk from elsewhere beats, or the other way round).
 A batch (:func:`label`) keeps a queue of (frame, group) walks: the first group of every
 frame, then the other groups of each frame the first leaves in doubt, taken a chunk at a
 time, so that no chunk waits for a doubtful frame. Under a user's ``vmap`` of
@@ -169,10 +173,13 @@ def _fast_arccos(c):
 
 
 def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None,
-                merges=True, merge_on=True):
+                merges=False, merge_on=True):
     """Beam walk from one start row. Returns the final beam (K entries).
 
     ``rank`` (greedy walks only, ``k_beam == 1``): which first step to take, 0 = best.
+    ``merges`` (static): compile the line-of-sight merge reading; ``merge_on`` (traced):
+    read each candidate also as a merge (one compiled walk serves the plain groups and
+    the merge groups: each call site of a walk compiles anew, some seconds).
     """
     m = pts.shape[0]
     n = spec.n_markers
@@ -571,8 +578,11 @@ class _Plan(NamedTuple):
     k_beam: int  # K, entries of each start's beam
     ranked: bool  # starts are the most end-like detections (else every row)
     early: bool  # groups of EARLY_STARTS, the rest skipped once the first is sure
-    per_group: int  # starts a group walks together
-    groups: int  # groups walked in all: the plain ones, then the merge group
+    per_group: int  # starts a group walks together (a block of the ranked starts)
+    ranks: int  # first steps a group walks from each of its starts (greedy walks)
+    passes: int  # groups per block: its first-step ranks one group each, or all at once
+    blocks: int  # blocks of per_group starts over all the starts
+    groups: int  # groups walked in all: the plain ones, then the merge groups
     plain: int  # groups of walks without the merge reading, over all the starts
     n_walk: int  # starts in all
     width: int  # walks (beam entries) a group steps together
@@ -581,21 +591,27 @@ class _Plan(NamedTuple):
 def _plan(m, beam, n_starts, early_exit, merges=True) -> _Plan:
     """The :class:`_Plan` of :func:`label_frame`'s arguments for frames of ``m`` rows.
 
-    With ``merges`` one more group walks the first starts again, reading merges (see
+    With the early exit a group is one first-step rank of a block of
+    :data:`EARLY_STARTS` starts, the best first steps of the most end-like starts
+    first: a clean frame needs only those. Otherwise one group walks every start and
+    rank. With ``merges`` the first block's groups are walked again, reading merges (see
     :func:`_merge_starts`)."""
     k_beam = int(min(beam, m + 1))
     ranked = not (n_starts is None or n_starts >= m)
     early = bool(early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS)
-    per_start = min(FIRST_STEPS, m + 1) if k_beam == 1 else k_beam
+    first_steps = min(FIRST_STEPS, m + 1) if k_beam == 1 else 1
+    ranks = 1 if early else first_steps
+    passes = first_steps // ranks
     n_walk = int(n_starts) if ranked else m
     e = EARLY_STARTS if early else n_walk
-    plain = -(-n_walk // e)
-    return _Plan(k_beam, ranked, early, e, plain + int(bool(merges)), plain, n_walk,
-                 e * per_start)
+    blocks = -(-n_walk // e)
+    plain = blocks * passes
+    return _Plan(k_beam, ranked, early, e, ranks, passes, blocks,
+                 plain + passes * int(bool(merges)), plain, n_walk, e * ranks * k_beam)
 
 
 def _merge_starts(plan: _Plan) -> int:
-    """Starts the merge group walks: the :data:`EARLY_STARTS` most end-like (every
+    """Starts the merge groups walk: the :data:`EARLY_STARTS` most end-like (every
     start where they are not ranked), whether or not the early exit is on, so that a
     frame in doubt gets the same chains either way."""
     return min(EARLY_STARTS, plan.n_walk) if plan.ranked else plan.n_walk
@@ -609,6 +625,12 @@ class _Chains(NamedTuple):
     npts: jax.Array  # (W,) int, detections on the chain
     order: jax.Array  # (W, N) int, final order (oriented, shifted)
     sure: jax.Array  # () bool: the early exit may skip the other groups
+    far: jax.Array  # () int: first group: row to walk back from to be sure, -1 if none
+    chosen: jax.Array  # (N,) int: the group's choice (its order)
+
+    def walks(self):
+        """The chains alone (what a frame keeps of each group it walked)."""
+        return self._replace(sure=None, far=None, chosen=None)
 
 
 def _starts(pts, valid, spec, anchor, plan: _Plan):
@@ -624,7 +646,7 @@ def _starts(pts, valid, spec, anchor, plan: _Plan):
             da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
             es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
         _, starts = jax.lax.top_k(es, plan.n_walk)
-    pad = plan.plain * plan.per_group - plan.n_walk
+    pad = plan.blocks * plan.per_group - plan.n_walk
     return jnp.concatenate([starts, jnp.zeros((pad,), starts.dtype)]).astype(jnp.int32)
 
 
@@ -635,24 +657,37 @@ def _choose(score, bend, tie_margin):
 
 
 def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max_skip,
-                tangent, tie_margin, merges) -> _Chains:
-    """Walk group ``g`` (traced) of a frame's ``starts``; every chain scored (the anchor's
-    fit included) and placed, and whether the group settles the frame (early exit)."""
+                tangent, tie_margin, merges, back_from=None, target=None) -> _Chains:
+    """Walk group ``g`` (traced) of a frame's ``starts``: a plain group, or (``merges``,
+    g >= plan.plain) a merge group, the first block's rank g - plan.plain read with
+    merges. Every chain is scored (the anchor's fit included) and placed; and whether
+    the group settles the frame (early exit).
+
+    ``back_from`` (traced row, early exit): where >= 0, the group is the
+    walk back from that row instead (the far end of the first group's choice, best first
+    step), and it settles the frame if it finds ``target`` (N,), that choice's order.
+    """
     n = spec.n_markers
     e = plan.per_group
     arcl = spec.arclengths.astype(pts.dtype)
-    # the merge group (the last) walks the first starts again, reading merges
     merge_on = g >= plan.plain
-    gs = jnp.where(merge_on, 0, g)
-    sub = _pick(starts.reshape(plan.plain, e), gs)
-    use = _pick_rows(valid, sub) & (gs * e + jnp.arange(e) < plan.n_walk)
-    use = use & (~merge_on | (jnp.arange(e) < _merge_starts(plan)))
+    g = jnp.where(merge_on, g - plan.plain, g)
+    block = g // plan.passes  # a merge group's is 0
+    sub = _pick(starts.reshape(plan.blocks, e), block)
+    at = block * e + jnp.arange(e)  # places of the group's starts, most end-like first
+    use = _pick_rows(valid, sub) & (at < plan.n_walk)
+    use = use & (~merge_on | (at < _merge_starts(plan)))
+    if back_from is not None:
+        is_back = back_from >= 0
+        sub = jnp.where(is_back, back_from, sub)
+        use = jnp.where(is_back, jnp.arange(e) == 0, use)
+        g = jnp.where(is_back, 0, g)
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
                              k_beam=plan.k_beam, max_skip=max_skip, tangent=tangent,
                              merges=merges, merge_on=merge_on)
     if plan.k_beam == 1:
-        # one greedy walk per start and kept first step: leaves (S, FIRST_STEPS, ...)
-        ranks = jnp.arange(min(FIRST_STEPS, pts.shape[0] + 1))
+        # one greedy walk per start and first-step rank: leaves (S, ranks, ...)
+        ranks = (g % plan.passes) * plan.ranks + jnp.arange(plan.ranks)
         beams = jax.vmap(lambda s: jax.vmap(lambda r: walk(start=s, rank=r))(ranks))(sub)
         beams = jax.tree_util.tree_map(lambda x: x.reshape(x.shape[:2] + x.shape[3:]),
                                        beams)
@@ -672,16 +707,28 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
         order = jnp.where(jnp.isfinite(fit)[:, None],
                           jax.vmap(_place)(flat.order, flat.slot, rev, h0), order)
     if plan.early:
-        # Sure: each start's best chain is the group's choice, one that leaves no
-        # marker hidden, so it was found from both of its ends.
+        # Sure (read after the first group: the best first step of each of the most
+        # end-like starts): each start's chain is the group's choice, one that leaves
+        # no marker hidden, so it was found from both of its ends.
+        # Else, where the choice leaves no marker hidden, the walk back from its far end
+        # (another group, best first step) settles the frame if it finds the same chain:
+        # the second most end-like start is often an interior marker at a sharp bend.
         pick, _ = _choose(score, flat.bend, tie_margin)
+        chosen = _pick(order, pick)
         per = score.reshape(e, -1)
         own = jnp.argmax(per, axis=1) + per.shape[1] * jnp.arange(e)
-        sure = (jnp.all(_pick_rows(order, own) == _pick(order, pick)[None])
-                & (_pick(flat.npts, pick) == n) & jnp.all(jnp.isfinite(per.max(1))))
+        complete = _pick(flat.npts, pick) == n
+        sure = (jnp.all(_pick_rows(order, own) == chosen[None]) & complete
+                & jnp.all(jnp.isfinite(per.max(1))))
+        far = jnp.where(complete & ~sure, _pick(flat.cur, pick), -1).astype(jnp.int32)
+        if back_from is not None:
+            found = jnp.all(order[0] == target) & jnp.isfinite(score[0])
+            sure = jnp.where(is_back, found, sure)
+            far = jnp.where(is_back, -1, far)
     else:
         sure = jnp.asarray(plan.groups == 1)
-    return _Chains(score, flat.bend, flat.npts, order, sure)
+        chosen, far = jnp.full((n,), -1, jnp.int32), jnp.asarray(-1, jnp.int32)
+    return _Chains(score, flat.bend, flat.npts, order, sure, far, chosen)
 
 
 def _finish(valid, bad, chains: _Chains, n, params, tie_margin, has_anchor) -> Labeling:
@@ -713,7 +760,7 @@ def _unwalked(groups, plan: _Plan, n, dtype):
     w = plan.width
     return _Chains(jnp.full((groups, w), -jnp.inf, dtype), jnp.zeros((groups, w), dtype),
                    jnp.zeros((groups, w), jnp.int32), jnp.full((groups, w, n), -1, jnp.int32),
-                   None)
+                   None, None, None)
 
 
 def _flat(chains: _Chains) -> _Chains:
@@ -737,29 +784,36 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
                               params=params, plan=plan, max_skip=max_skip, tangent=tangent,
                               tie_margin=tie_margin, merges=merges)
     if plan.groups == 1:
-        return _finish(valid, bad, group(0)._replace(sure=None), n, params, tie_margin,
+        return _finish(valid, bad, group(0).walks(), n, params, tie_margin,
                        anchor is not None)
 
-    # The early exit: the groups one loop pass each, most end-like first; after the
-    # first, stop if it is sure. Otherwise every group is walked, and the choice among
-    # all chains is the same as in one pass. (A hidden marker keeps the doubt: both ends
-    # may take a merged detection for the marker beside a hidden one, where only a walk
-    # from elsewhere finds the better chain that leaves it out.)
+    # The early exit: the first group; if it is not sure, where its choice labels every
+    # marker, the walk back from that chain's far end; if still not sure, the other
+    # groups one loop pass each, most end-like first, the merge groups last. The choice
+    # among all chains is then the same as in one pass. (A hidden marker keeps the
+    # doubt: both ends may take a merged detection for the marker beside a hidden one,
+    # where only a walk from elsewhere finds the better chain that leaves it out.) One
+    # loop, one walk in it: each call site of a walk compiles anew.
     def walk_next(carry):
-        g, walked, _ = carry
-        c = group(g)
+        g, walked, sure, far, chosen, back = carry
+        c = group(g, back_from=jnp.where(back, far, -1), target=chosen)
         # group g's rows written by a mask, not dynamic_update_slice: under a user's vmap
-        # g is batched, and that becomes a scatter (slow on CPU)
-        here = jnp.arange(plan.groups) == g
+        # g is batched, and that becomes a scatter (slow on CPU); a walk back keeps g
+        # and is not one of the frame's chains
+        here = (jnp.arange(plan.groups) == g) & ~back
         walked = jax.tree_util.tree_map(
             lambda acc, x: jnp.where(here.reshape((-1,) + (1,) * x.ndim), x[None], acc),
-            walked, c._replace(sure=None))
-        return g + 1, walked, c.sure
+            walked, c.walks())
+        first = (g == 0) & ~back
+        return (jnp.where(back, g, g + 1), walked, jnp.where(first | back, c.sure, sure),
+                jnp.where(first, c.far, far), jnp.where(first, c.chosen, chosen),
+                first & ~c.sure & (c.far >= 0) if plan.early else jnp.asarray(False))
 
     init = (jnp.asarray(0, jnp.int32), _unwalked(plan.groups, plan, n, pts.dtype),
+            jnp.asarray(False), jnp.asarray(-1, jnp.int32), jnp.full((n,), -1, jnp.int32),
             jnp.asarray(False))
-    _, walked, _ = jax.lax.while_loop(
-        lambda c: (c[0] < plan.groups) & ~((c[0] == 1) & c[2]), walk_next, init)
+    walked = jax.lax.while_loop(lambda c: c[5] | ((c[0] < plan.groups) & ~c[2]), walk_next,
+                                init)[1]
     return _finish(valid, bad, _flat(walked), n, params, tie_margin, anchor is not None)
 
 
@@ -782,45 +836,62 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     kw = dict(spec=spec, params=params, plan=plan, max_skip=max_skip, tangent=tangent,
               tie_margin=tie_margin, merges=merges)
 
-    def walk(p, a, g):
+    def walk(p, a, g, back, target):
         pts, valid, _ = _sanitize(p)
         a = a if has_anchor else None
-        return _walk_group(pts, valid, _starts(pts, valid, spec, a, plan), g, a, **kw)
+        return _walk_group(pts, valid, _starts(pts, valid, spec, a, plan), g, a,
+                           back_from=back, target=target, **kw)
 
     # A queue of (frame, group) walks, taken c at a time and vmapped: first group 0 of
-    # every frame; a frame its first group leaves in doubt (early exit) queues its other
-    # groups at the tail. Every chunk is full of walks that are needed (none waits for a
-    # doubtful frame of its chunk), and each frame gets the labels it gets alone.
+    # every frame; a frame its first group leaves in doubt (early exit) queues the walk
+    # back from its choice's far end (group -1) where there is one, and a frame still in
+    # doubt its other groups at the tail. Every chunk is full of walks that are needed
+    # (none waits for a doubtful frame of its chunk), and each frame gets the labels it
+    # gets alone.
     gs = plan.groups
     c = chunk_frames(m, plan.width, b)
     rows = b * gs  # row f * gs + g of the results: group g of frame f; one more for waste
-    size = rows + c
+    size = b * (gs + 1) + c
     queue_f = jnp.concatenate([jnp.arange(b, dtype=jnp.int32),
                                jnp.zeros((size - b,), jnp.int32)])
     queue_g = jnp.zeros((size,), jnp.int32)
 
+    def queued(q, doubt, at, value):
+        """``q`` with ``value`` at places ``at`` of the frames in doubt."""
+        return q.at[jnp.where(doubt, at, q.shape[0])].set(value, mode="drop")
+
     def take(state):
-        head, tail, qf, qg, done = state
+        head, tail, qf, qg, far, target, done = state
         f = jax.lax.dynamic_slice(qf, (head,), (c,))
         g = jax.lax.dynamic_slice(qg, (head,), (c,))
         live = head + jnp.arange(c) < tail
-        got = jax.vmap(walk)(points[f], anchor[f], g)
-        row = jnp.where(live, f * gs + g, rows)
-        done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done,
-                                      got._replace(sure=None))
+        is_back = g < 0
+        got = jax.vmap(walk)(points[f], anchor[f], jnp.maximum(g, 0),
+                             jnp.where(is_back, far[f], -1), target[f])
+        # a walk back only decides; its chain is not one of the frame's
+        row = jnp.where(live & ~is_back, f * gs + g, rows)
+        done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done, got.walks())
         if gs > 1:
-            doubt = live & (g == 0) & ~got.sure
+            first = live & (g == 0)
+            go_back = first & ~got.sure & (got.far >= 0)
+            doubt = live & ~got.sure & ~go_back & (first | is_back)
+            if plan.early:
+                at = jnp.where(first, f, b)
+                far = far.at[at].set(got.far, mode="drop")
+                target = target.at[at].set(got.chosen, mode="drop")
+                at = tail + jnp.cumsum(go_back) - 1
+                qf, qg = queued(qf, go_back, at, f), queued(qg, go_back, at, -1)
+                tail = tail + jnp.sum(go_back, dtype=jnp.int32)
             at = tail + (jnp.cumsum(doubt) - 1) * (gs - 1)
             for j in range(1, gs):
-                pos = jnp.where(doubt, at + j - 1, size)
-                qf = qf.at[pos].set(f, mode="drop")
-                qg = qg.at[pos].set(j, mode="drop")
+                qf, qg = queued(qf, doubt, at + j - 1, f), queued(qg, doubt, at + j - 1, j)
             tail = tail + (gs - 1) * jnp.sum(doubt, dtype=jnp.int32)
-        return head + c, tail, qf, qg, done
+        return head + c, tail, qf, qg, far, target, done
 
     init = (jnp.asarray(0, jnp.int32), jnp.asarray(b, jnp.int32), queue_f, queue_g,
+            jnp.full((b,), -1, jnp.int32), jnp.full((b, n), -1, jnp.int32),
             _unwalked(rows + 1, plan, n, points.dtype))
-    done = jax.lax.while_loop(lambda s: s[0] < s[1], take, init)[4]
+    done = jax.lax.while_loop(lambda s: s[0] < s[1], take, init)[6]
     per_frame = jax.tree_util.tree_map(lambda x: x[:rows].reshape((b, -1) + x.shape[2:]),
                                        done)
 
@@ -923,11 +994,13 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             False for a tracker that never merges (faster, see
             experiments/bench_label.py).
         early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
-            (greedy walks, ``beam=1``); when each finds the same chain, one with no
-            marker hidden, it was found from both of its ends and the other starts are
-            skipped (a clean frame then costs a quarter of the walks). Otherwise every
-            start is walked, in groups, and the choice is as with False (which walks
-            them all at once: faster on frames with hidden markers or loops).
+            (greedy walks, ``beam=1``, their best first steps); when each finds the same
+            chain, one with no marker hidden, it was found from both of its ends and the
+            other starts are skipped (a clean frame then costs 2 walks instead of 20);
+            where the two disagree, a walk back from the far end of the better chain can
+            still settle it. Otherwise every start is walked, in groups, and the choice is
+            as with False (which walks them all at once: faster on frames with hidden
+            markers or loops).
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame

@@ -373,12 +373,18 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
             es[int(np.argmin(da))] = np.inf
         starts = np.argsort(-es, kind="stable")[:n_starts]
 
-    def chains(sub, read_merges=False):
+    walked = {}
+
+    def chains(pairs, read_merges=False):
+        """Chains of (start, first-step rank) pairs, rank None for all of a start's."""
         entries = []
-        for s in sub:
-            for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip, tangent,
-                           read_merges):
-                entries.append(e if valid[s] else dict(e, score=-np.inf))
+        for s, r in pairs:
+            key = (int(s), read_merges)
+            if key not in walked:  # each start walked once, its ranks shared out
+                walked[key] = [e if valid[s] else dict(e, score=-np.inf)
+                               for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip,
+                                              tangent, read_merges)]
+            entries.extend(walked[key] if r is None else walked[key][r:r + 1])
         scores = np.array([e["score"] for e in entries])
         fits = None
         if anchor is not None:
@@ -415,25 +421,38 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     starts = list(starts)
     c = None
     if early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS:
-        # the early exit of dlojax.labeling.label_frame: done when each of the first
-        # starts' best chains is the chosen one, with all N markers labelled
-        first = chains(starts[:EARLY_STARTS])
+        # the early exit of dlojax.labeling.label_frame: a group is one first-step rank
+        # of a block of EARLY_STARTS starts; done when the first group's chains (the
+        # best first step of each of the most end-like starts) are all the chosen one,
+        # with all N markers labelled
+        ranks = range(min(FIRST_STEPS, m + 1))
+        blocks = [starts[i:i + EARLY_STARTS] for i in range(0, len(starts), EARLY_STARTS)]
+        groups = [[(s, r) for s in blk] for blk in blocks for r in ranks]
+        first = chains(groups[0])
         pick, best = choose(first)
-        per = first[1].reshape(EARLY_STARTS, -1)
         mine = placed(first, pick)
-        same = all(np.array_equal(placed(first, int(np.argmax(per[q])) + q * per.shape[1]),
-                                  mine) for q in range(EARLY_STARTS))
-        if (same and first[0][pick]["npts"] == n and np.isfinite(per.max(1)).all()):
+        same = all(np.array_equal(placed(first, q), mine) for q in range(len(groups[0])))
+        complete = first[0][pick]["npts"] == n
+        sure = same and complete and np.isfinite(first[1]).all()
+        if not sure and complete:
+            # the walk back from the far end of the choice (best first step)
+            back = chains([(first[0][pick]["cur"], 0)])
+            sure = np.isfinite(back[1][0]) and np.array_equal(placed(back, 0), mine)
+        if sure:
             c = first
         else:
-            # every start, then the first group's starts again reading merges
-            c = joined(first, chains(starts[EARLY_STARTS:]))
+            # every group, then the first block's groups again reading merges
+            c = first
+            for grp in groups[1:]:
+                c = joined(c, chains(grp))
             if merges:
-                c = joined(c, chains(starts[:EARLY_STARTS], True))
+                for r in ranks:
+                    c = joined(c, chains([(s, r) for s in blocks[0]], True))
     if c is None:
-        c = chains(starts)
+        c = chains([(s, None) for s in starts])
         if merges:  # the first starts again (every one if not ranked), reading merges
-            c = joined(c, chains(starts[:EARLY_STARTS] if ranked else starts, True))
+            again = starts[:EARLY_STARTS] if ranked else starts
+            c = joined(c, chains([(s, None) for s in again], True))
     pick, best = choose(c)
     if not np.isfinite(best):
         return fail._replace(status=FrameStatus.NO_CHAIN)

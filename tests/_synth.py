@@ -97,11 +97,13 @@ def observe_all(rng, cases, m_rows):
     return np.stack(pts), np.stack(labels), np.stack(anchors)
 
 
-def assert_same_labeling(got, ref):
+def assert_same_labeling(got, ref, score_atol=1e-3):
     """A :class:`dlojax.spec.Labeling` equals the numpy reference's: status, order,
-    labels, and the scores of the frames that are ok."""
+    labels, and the scores of the frames that are ok (float32 against float64: tight
+    bends, whose angles the walk's float32 approximations judge, need more slack)."""
     np.testing.assert_array_equal(np.asarray(got.status), ref.status)
     np.testing.assert_array_equal(np.asarray(got.order), ref.order)
     np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
     ok = ref.ok
-    np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4,
+                               atol=score_atol)

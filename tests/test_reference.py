@@ -49,3 +49,46 @@ def test_early_exit_changes_no_label(frames):
         full = label(pts, SPEC, anchor=a, early_exit=False)
         np.testing.assert_array_equal(np.asarray(quick.labels), np.asarray(full.labels))
         np.testing.assert_allclose(np.asarray(quick.score), np.asarray(full.score), rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def bent_frames():
+    """Clean frames of tightly bent cables: the second most end-like detection is often
+    an interior marker at a sharp bend, so the first group of walks is in doubt."""
+    rng = np.random.default_rng(5)
+    mks = [S.smooth(rng, N, max_curv=12.0) for _ in range(24)]
+    pts = np.stack([S.observe(rng, mk, m_rows=10)[0] for mk in mks])
+    return pts, np.stack([mk[0] for mk in mks])
+
+
+def test_walk_back_settles_as_the_full_walk(bent_frames):
+    """Where the first group's choice labels every marker but its two starts disagree,
+    the walk back from the chain's far end settles the frame when it finds the same
+    chain: some of these frames are settled that way, none of the others, and the
+    labels are those of walking every start, and the reference's."""
+    import jax
+    import jax.numpy as jnp
+
+    from dlojax import labeling as L
+    from dlojax.field import default_params
+
+    pts, anchors = bent_frames
+    plan = L._plan(pts.shape[1], 1, L.DEFAULT_STARTS, True)
+    kw = dict(spec=SPEC, params=default_params(SPEC), plan=plan, max_skip=8,
+              tangent="circle", tie_margin=1.0, merges=False)
+
+    def first_and_back(p):
+        q, v, _ = L._sanitize(p)
+        s = L._starts(q, v, SPEC, None, plan)
+        c = L._walk_group(q, v, s, jnp.int32(0), None, **kw)
+        back = L._walk_group(q, v, s, jnp.int32(0), None, back_from=c.far, target=c.chosen,
+                             **kw)
+        return c.sure, c.far, back.sure
+
+    sure, far, back = (np.asarray(x) for x in jax.jit(jax.vmap(first_and_back))(pts))
+    settled_back = ~sure & (far >= 0) & back
+    assert settled_back.sum() >= 2 and (~sure & (far >= 0) & ~back).any()
+    quick = label(pts, SPEC)
+    full = label(pts, SPEC, early_exit=False)
+    np.testing.assert_array_equal(np.asarray(quick.labels), np.asarray(full.labels))
+    S.assert_same_labeling(quick, label_reference(pts, SPEC), score_atol=1e-2)
