@@ -119,7 +119,8 @@ def main():
              "|---|---|---|---|---|---|---|---|"]
     hard = ["", "## Frames with hidden markers, ghosts, loops (B = 1000, frames/s, "
             f"{workers()} cores): the early exit where both ends agree on a chain with no "
-            f"marker hidden, else every start, in groups of {EARLY_STARTS}", "",
+            "marker hidden (the two most end-like starts, or the first and the walk back "
+            f"from its far end), else every start, {EARLY_STARTS} walks a loop pass", "",
             "| N | frames | default (early exit) | no early exit | ratio |",
             "|---|---|---|---|---|"]
     for n in (8, 16, 32):
