@@ -768,6 +768,15 @@ def _flat(chains: _Chains) -> _Chains:
     return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), chains)
 
 
+def _early_exit_next(c: _Chains, first, back):
+    """The early exit's rule after a frame's first group (``first``) or its walk back
+    (``back``), from that walk's chains ``c``: (walk back next, walk the other groups
+    next). The walk back comes where the first group is not sure but its choice labels
+    every marker (``c.far`` >= 0); a frame that neither settles is in doubt."""
+    go_back = first & ~c.sure & (c.far >= 0)
+    return go_back, (first | back) & ~c.sure & ~go_back
+
+
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                 max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
                 early_exit=True, merges=True):
@@ -805,9 +814,10 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             lambda acc, x: jnp.where(here.reshape((-1,) + (1,) * x.ndim), x[None], acc),
             walked, c.walks())
         first = (g == 0) & ~back
-        return (jnp.where(back, g, g + 1), walked, jnp.where(first | back, c.sure, sure),
-                jnp.where(first, c.far, far), jnp.where(first, c.chosen, chosen),
-                first & ~c.sure & (c.far >= 0) if plan.early else jnp.asarray(False))
+        go_back, doubt = _early_exit_next(c, first, back)
+        return (jnp.where(back, g, g + 1), walked,
+                jnp.where(first | back, ~(go_back | doubt), sure),
+                jnp.where(first, c.far, far), jnp.where(first, c.chosen, chosen), go_back)
 
     init = (jnp.asarray(0, jnp.int32), _unwalked(plan.groups, plan, n, pts.dtype),
             jnp.asarray(False), jnp.asarray(-1, jnp.int32), jnp.full((n,), -1, jnp.int32),
@@ -873,8 +883,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done, got.walks())
         if gs > 1:
             first = live & (g == 0)
-            go_back = first & ~got.sure & (got.far >= 0)
-            doubt = live & ~got.sure & ~go_back & (first | is_back)
+            go_back, doubt = _early_exit_next(got, first, live & is_back)
             if plan.early:
                 at = jnp.where(first, f, b)
                 far = far.at[at].set(got.far, mode="drop")
