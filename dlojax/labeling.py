@@ -814,9 +814,8 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             lambda acc, x: jnp.where(here.reshape((-1,) + (1,) * x.ndim), x[None], acc),
             walked, c.walks())
         first = (g == 0) & ~back
-        go_back, doubt = _early_exit_next(c, first, back)
-        return (jnp.where(back, g, g + 1), walked,
-                jnp.where(first | back, ~(go_back | doubt), sure),
+        go_back, _ = _early_exit_next(c, first, back)
+        return (jnp.where(back, g, g + 1), walked, jnp.where(first | back, c.sure, sure),
                 jnp.where(first, c.far, far), jnp.where(first, c.chosen, chosen), go_back)
 
     init = (jnp.asarray(0, jnp.int32), _unwalked(plan.groups, plan, n, pts.dtype),
