@@ -2,6 +2,10 @@
 
 Every command reports bad input as one line on stderr and exits non-zero; set the
 environment variable ``DLOJAX_DEBUG=1`` to see the traceback of an unexpected error.
+
+Compiled code is kept between runs in JAX's persistent compilation cache, so that a
+command run again on recordings of the same shape skips most of its compiling (see
+:func:`compile_cache_dir` for where, and how to turn it off).
 """
 
 from __future__ import annotations
@@ -17,9 +21,56 @@ import numpy as np
 
 from dlojax import fit_cli, io
 
-__all__ = ["main", "build_parser", "CLIError"]
+__all__ = ["main", "build_parser", "CLIError", "compile_cache_dir"]
 
 PROG = "dlojax"
+
+
+CACHE_ENV = "DLOJAX_COMPILE_CACHE"
+"""Environment variable: a directory for the command's compilation cache, or ``off``."""
+
+
+def compile_cache_dir(environ=None) -> Path | None:
+    """Where the command keeps compiled code between runs, or None for no cache of its own.
+
+    ``DLOJAX_COMPILE_CACHE``: a directory, or ``off`` (also ``0``, ``no``, ``false`` or
+    empty); unset, ``$XDG_CACHE_HOME/dlojax/jit`` (``~/.cache/dlojax/jit`` without
+    XDG_CACHE_HOME). Where ``JAX_COMPILATION_CACHE_DIR`` is set, JAX uses that cache and
+    the command adds none. ``environ``: a mapping in place of ``os.environ``.
+
+    The cache holds the larger compiles (a second or more: JAX's default), some megabytes
+    for each shape of recording seen; it may be deleted at any time.
+    """
+    env = os.environ if environ is None else environ
+    if env.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    own = env.get(CACHE_ENV)
+    if own is not None:
+        if own.strip().lower() in ("", "0", "off", "no", "false"):
+            return None
+        return Path(own).expanduser()
+    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "dlojax" / "jit"
+
+
+def _use_compile_cache():
+    """Points JAX's persistent compilation cache at :func:`compile_cache_dir`. A directory
+    that cannot be made or written to means no cache (every run compiles afresh), not an
+    error."""
+    where = compile_cache_dir()
+    if where is None:
+        return
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    if not os.access(where, os.W_OK):
+        return
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:  # set by the caller's own code
+        return
+    jax.config.update("jax_compilation_cache_dir", str(where))
 
 
 class CLIError(Exception):
@@ -304,7 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
         description="Shape of a cable from unordered optical-tracker markers (PCLG).",
-        epilog=f"example:\n  {PROG} demo\n  {PROG} label --help",
+        epilog=f"example:\n  {PROG} demo\n  {PROG} label --help\n\n"
+        "Compiled code is kept between runs in $XDG_CACHE_HOME/dlojax/jit (~/.cache/dlojax/jit);\n"
+        f"{CACHE_ENV}=DIR puts it elsewhere, {CACHE_ENV}=off turns it off.",
         **kw,
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -405,10 +458,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """Runs the command line; returns the exit status (0 on success)."""
+    """Runs the command line; returns the exit status (0 on success). Uses a compilation
+    cache of its own where JAX has none (:func:`compile_cache_dir`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _use_compile_cache()
         return args.func(args)
     except (CLIError, ValueError, OSError) as e:
         if os.environ.get("DLOJAX_DEBUG"):

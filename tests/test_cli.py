@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from dlojax import io
-from dlojax.cli import main
+from dlojax.cli import compile_cache_dir, main
 from dlojax.spec import FrameStatus
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -156,10 +156,12 @@ def runs(tmp_path_factory):
     io.write_points(d / "rec.c3d", pts)
     args = ["--markers", N, "--chunk", 5, "--anchor", 0, 0, 0]
     # Each subprocess pays its own import and compilation; the C3D run, whose chunk shape is
-    # the CSV run's, comes after it and finds the compiled code in JAX's persistent cache.
-    cache = {"JAX_COMPILATION_CACHE_DIR": str(d / "jax_cache")}
+    # the CSV run's, comes after it and finds the compiled code in the command's own
+    # compilation cache (where JAX has none: the suite's is unset for these runs).
+    cache = {"JAX_COMPILATION_CACHE_DIR": "", "XDG_CACHE_HOME": str(d / "xdg")}
     whole = _start("label", d / "rec.npz", "--spacing", SPACING, *args, "--chunk", 1000,
-                   "--out", d / "whole.npz")
+                   "--out", d / "whole.npz", env=dict(cache, XDG_CACHE_HOME=str(d / "xdg_off"),
+                                                      DLOJAX_COMPILE_CACHE="off"))
     out = {"csv": _finish(_start("label", d / "rec.csv", "--spacing", SPACING, *args,
                                  "--out", d / "b.csv", env=cache))}
     out["c3d"] = _finish(_start("label", d / "rec.c3d", "--spacing", SPACING * 1000, "--units",
@@ -175,6 +177,27 @@ def chunked(runs):
     assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
                  "--chunk", "5", "--anchor", "0", "0", "0", "--out", str(d / "a.npz")]) == 0
     return io.read_estimate(d / "a.npz")
+
+
+def test_the_command_keeps_compiled_code_between_runs(runs):
+    d = runs[0]
+    kept = [f for f in (d / "xdg" / "dlojax" / "jit").rglob("*") if f.is_file()]
+    assert kept, "no compilation cache written under XDG_CACHE_HOME/dlojax/jit"
+    assert not (d / "xdg_off").exists()  # DLOJAX_COMPILE_CACHE=off: none
+
+
+@pytest.mark.parametrize("env, where", [
+    ({}, Path("~/.cache/dlojax/jit").expanduser()),
+    ({"XDG_CACHE_HOME": "/x"}, Path("/x/dlojax/jit")),
+    ({"XDG_CACHE_HOME": "/x", "DLOJAX_COMPILE_CACHE": "/y/c"}, Path("/y/c")),
+    ({"DLOJAX_COMPILE_CACHE": "off"}, None),
+    ({"DLOJAX_COMPILE_CACHE": " 0 "}, None),
+    ({"DLOJAX_COMPILE_CACHE": ""}, None),
+    ({"JAX_COMPILATION_CACHE_DIR": "/z", "DLOJAX_COMPILE_CACHE": "/y"}, None),
+    ({"JAX_COMPILATION_CACHE_DIR": "", "XDG_CACHE_HOME": "/x"}, Path("/x/dlojax/jit")),
+])
+def test_compile_cache_dir_follows_the_environment(env, where):
+    assert compile_cache_dir(env) == where
 
 
 def test_label_npz_output_follows_the_contract(runs):
