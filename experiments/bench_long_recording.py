@@ -67,7 +67,10 @@ def write_recording(path: Path, n_frames: int, base: np.ndarray, chunk: int = 65
 
 def run_label(rec: Path, out: Path, n_markers: int, spacing: float, chunk: int, extra=()):
     """Runs ``dlojax label``; returns (seconds, peak RSS in MiB, stdout)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # No compilation cache: both runs compile alike, so that their difference is the
+    # labelling alone (with one, the second run would read what the first compiled).
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               DLOJAX_COMPILE_CACHE="off", JAX_COMPILATION_CACHE_DIR="")
     cmd = [sys.executable, "-m", "dlojax", "label", str(rec), "--markers", str(n_markers),
            "--spacing", f"{spacing:.9g}", "--chunk", str(chunk), "--progress", "--out", str(out),
            *extra]
