@@ -369,7 +369,8 @@ def skip_of(arc, arc_k, kmax, reach: bool = False):
     return (1 + jnp.sum(above, -1)).astype(jnp.int32)
 
 
-def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_skip: int):
+def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_skip: int,
+                   with_theta: bool = False):
     """Gains of candidates at chord lengths ``rho`` (metres) and angles ``theta``.
 
     ``theta=None`` marks the first step of a chain (no tangent yet): theta is then the
@@ -379,7 +380,9 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
     Returns:
         (gain, skip): gain = field log-likelihood - occlusion penalty (k - 1)
         - w theta^2 + outlier penalty (``-inf`` where masked, out of reach or past the
-        last slot), and the skip k in slots, int32; both of the shape of ``rho``.
+        last slot), and the skip k in slots, int32; both of the shape of ``rho``. With
+        ``with_theta``, (gain, skip, theta): the angles too (the first step's, from the
+        locus, which the walk's bending sum needs; four Newton steps a candidate).
     """
     n = arclengths.shape[0]
     slot = jnp.asarray(slot)
@@ -413,6 +416,8 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
     )
     reach = rho <= arc * (1.0 + sl)
     ok = mask & arc_ok & reach
+    if with_theta:
+        return jnp.where(ok, gain, -jnp.inf), k, theta
     return jnp.where(ok, gain, -jnp.inf), k
 
 

@@ -190,9 +190,8 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
     p0 = _pick(pts, start)
     rho0 = safe_norm(pts - p0)
     mask0 = valid & (jnp.arange(m) != start)
-    gain0, k0 = F.candidate_gain(rho0, None, mask0, 0, arcl, params, max_skip)
-    arc0 = _lookup(arcl, k0)
-    theta0 = F.inv_sinc(rho0 / jnp.where(arc0 > 0, arc0, 1.0))
+    gain0, k0, theta0 = F.candidate_gain(rho0, None, mask0, 0, arcl, params, max_skip,
+                                         with_theta=True)
     # Options: K extensions or stop right away (a lone detection: score 0).
     # The first step has no tangent: every detection within reach fits the locus, and
     # the choice is only judged once the chain has more points (see _rescore_first).

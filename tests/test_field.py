@@ -109,6 +109,29 @@ def test_fast_gain_equals_candidate_gain(params):
     np.testing.assert_allclose(np.asarray(g1)[fin], np.asarray(g2)[fin], rtol=1e-4, atol=1e-3)
 
 
+def test_first_step_angles_put_the_candidates_on_the_locus(params):
+    """with_theta: the same gains and skips, and the first step's angles (no tangent) are
+    the ones whose locus point lies at each candidate's distance: sinc(theta) = rho / arc."""
+    rng = np.random.default_rng(3)
+    arcl = jnp.asarray(np.arange(16) / 15.0, jnp.float32)
+    rho = jnp.asarray(rng.uniform(0.01, 0.3, 50), jnp.float32)
+    mask = jnp.ones(50, bool)
+    g, k = F.candidate_gain(rho, None, mask, 0, arcl, params, 4)
+    g2, k2, theta = F.candidate_gain(rho, None, mask, 0, arcl, params, 4, with_theta=True)
+    np.testing.assert_array_equal(g, g2)
+    np.testing.assert_array_equal(k, k2)
+    r = np.asarray(rho) / np.asarray(arcl)[np.asarray(k)]
+    on = r < 1.0  # a chord longer than its arc (within the slack) has theta ~ 0
+    assert on.sum() > 10
+    np.testing.assert_allclose(np.sin(np.asarray(theta)[on]) / np.asarray(theta)[on], r[on],
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(theta)[~on], 0.0, atol=1e-5)
+    # given angles come back as they are
+    th = jnp.asarray(rng.uniform(0, 3.0, 50), jnp.float32)
+    np.testing.assert_array_equal(F.candidate_gain(rho, th, mask, 3, arcl, params, 4,
+                                                   with_theta=True)[2], th)
+
+
 def test_gradients_finite_including_degenerate(params):
     def f(p, r, th):
         return jnp.sum(F.log_likelihood(r, th, p))
