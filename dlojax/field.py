@@ -382,7 +382,7 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
         - w theta^2 + outlier penalty (``-inf`` where masked, out of reach or past the
         last slot), and the skip k in slots, int32; both of the shape of ``rho``. With
         ``with_theta``, (gain, skip, theta): the angles too (the first step's, from the
-        locus, which the walk's bending sum needs).
+        locus, which the walk's bending sum needs; four Newton steps a candidate).
     """
     n = arclengths.shape[0]
     slot = jnp.asarray(slot)
@@ -402,9 +402,7 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
     arc = jnp.where(arc > 0, arc, 1.0)
     r = rho / arc
     if theta is None:
-        # two Newton steps reach float32's floor from inv_sinc's start (within 4e-6 rad
-        # of four, sinc(theta) within 3e-7 of r): a first step inverts it per candidate
-        theta = inv_sinc(r, iters=2)
+        theta = inv_sinc(r)
     ll = log_likelihood(r, theta, params, k)
     # Every marker off the chain is hidden (occlusion penalty each) and every detection
     # off it an outlier. A step charges the k - 1 markers it skips at once (and a chain
