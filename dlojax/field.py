@@ -415,10 +415,8 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
         + outlier_penalty(params)
     )
     reach = rho <= arc * (1.0 + sl)
-    ok = mask & arc_ok & reach
-    if with_theta:
-        return jnp.where(ok, gain, -jnp.inf), k, theta
-    return jnp.where(ok, gain, -jnp.inf), k
+    gain = jnp.where(mask & arc_ok & reach, gain, -jnp.inf)
+    return (gain, k, theta) if with_theta else (gain, k)
 
 
 def log_likelihood_matrix(points, tangents, arc, params: FieldParams):
