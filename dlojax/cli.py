@@ -60,17 +60,16 @@ def _use_compile_cache():
     where = compile_cache_dir()
     if where is None:
         return
-    try:
-        where.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return
-    if not os.access(where, os.W_OK):
-        return
     import jax
 
     if jax.config.jax_compilation_cache_dir:  # set by the caller's own code
         return
-    jax.config.update("jax_compilation_cache_dir", str(where))
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    if os.access(where, os.W_OK):
+        jax.config.update("jax_compilation_cache_dir", str(where))
 
 
 class CLIError(Exception):
