@@ -53,6 +53,7 @@ __all__ = [
     "cone_theta",
     "stepped_over_hidden",
     "skip_of",
+    "max_steps",
     "step_logits",
     "null_logit",
 ]
@@ -290,7 +291,7 @@ def step_logits(
     slot=0,
     prev_arcs=None,
     tangent="circle",
-    max_skip: int = 8,
+    max_skip: int | None = None,
 ):
     """Log-likelihood gain of each candidate as the next chain point (differentiable).
 
@@ -312,7 +313,8 @@ def step_logits(
         prev_arcs: (H-1,) arc lengths between consecutive ``prev_points`` (metres);
             default: one spacing each.
         tangent: ``"circle"`` or ``"chord"``.
-        max_skip: largest step in slots (skips over up to ``max_skip - 1`` hidden markers).
+        max_skip: largest step in slots (skips over up to ``max_skip - 1`` hidden markers);
+            None: any step along the cable (N - 1 slots).
 
     Returns:
         logits (C,) (``-inf`` where masked or out of reach) and skips (C,) int32, the
@@ -349,6 +351,13 @@ def step_logits(
     return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
 
 
+def max_steps(n_markers: int, max_skip: int | None) -> int:
+    """The longest step in slots a walk considers: ``max_skip``, or with None every step
+    along a cable of ``n_markers`` (N - 1: a burst may hide all the markers between
+    the two ends)."""
+    return max(int(n_markers) - 1, 1) if max_skip is None else int(max_skip)
+
+
 def skip_of(arc, arc_k, kmax, reach: bool = False):
     """Steps in slots, int32 in ``1..kmax``, whose arc length best explains ``arc``.
 
@@ -369,8 +378,8 @@ def skip_of(arc, arc_k, kmax, reach: bool = False):
     return (1 + jnp.sum(above, -1)).astype(jnp.int32)
 
 
-def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_skip: int,
-                   with_theta: bool = False):
+def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams,
+                   max_skip: int | None, with_theta: bool = False):
     """Gains of candidates at chord lengths ``rho`` (metres) and angles ``theta``.
 
     ``theta=None`` marks the first step of a chain (no tangent yet): theta is then the
@@ -385,6 +394,7 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams, max_
         locus, which the walk's bending sum needs; four Newton steps a candidate).
     """
     n = arclengths.shape[0]
+    max_skip = max_steps(n, max_skip)
     slot = jnp.asarray(slot)
     s0 = jnp.take(arclengths, jnp.clip(slot, 0, n - 1))
     sl = slack(params)

@@ -777,7 +777,7 @@ def _early_exit_next(c: _Chains, first, back):
 
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
-                max_skip=8, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
+                max_skip=None, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
                 early_exit=True, merges=True):
     """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
 
@@ -785,6 +785,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     order (N,), labels (M,), score (), ok (), status ().
     """
     n = spec.n_markers
+    max_skip = F.max_steps(n, max_skip)
     plan = _plan(points.shape[0], beam, n_starts, early_exit, merges)
     pts, valid, bad = _sanitize(points)
     starts = _starts(pts, valid, spec, anchor, plan)
@@ -973,7 +974,7 @@ def _check_inputs(points, spec, anchor):
 
 
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
-          beam: int = 1, max_skip: int = 8, tangent: str = "circle",
+          beam: int = 1, max_skip: int | None = None, tangent: str = "circle",
           n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
           early_exit: bool = True, merges: bool = True) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
@@ -986,6 +987,10 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         anchor: None, (3,) or (B, 3) metres: where slot 0 sits (e.g. the clamp).
         beam: K, partial chains kept per start and step (1 = the paper's greedy walk).
         max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
+            None (default): any step along the cable, so a burst of any length is
+            bridged (a limit of 8 slots broke the chain or shifted its far part in 1 % of
+            the frames at N = 32 of experiments/label_accuracy.py, where a hand-sized
+            occlusion hides 8 or more markers in a row).
         tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
             the last chord), ``"either"`` (each candidate judged by the better of the two:
             the curvature continues, or it changes at the current marker: better on
@@ -1031,12 +1036,13 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
     if int(beam) < 1:
         raise ValueError(f"beam must be >= 1, got {beam}")
-    if int(max_skip) < 1:
-        raise ValueError(f"max_skip must be >= 1, got {max_skip}")
+    if max_skip is not None and int(max_skip) < 1:
+        raise ValueError(f"max_skip must be >= 1 or None, got {max_skip}")
     if n_starts is not None and int(n_starts) < 1:
         raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
     core = functools.partial(
-        _batched_core, spec=spec, params=params, beam=int(beam), max_skip=int(max_skip),
+        _batched_core, spec=spec, params=params, beam=int(beam),
+        max_skip=F.max_steps(spec.n_markers, max_skip),
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
         has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit),
         merges=bool(merges))

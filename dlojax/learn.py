@@ -166,7 +166,8 @@ def _chain(order):
     return cslot.astype(jnp.int32), order[cslot], jnp.sum(vis)
 
 
-def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_skip: int = 8,
+def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams,
+                     max_skip: int | None = None,
                      same_skip: bool = False):
     """Per-step terms of the true chain's negative log-likelihood, one frame.
 
@@ -175,7 +176,7 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams, max_sk
         order: (N,) int, row of each slot's detection, -1 where hidden.
         spec: the cable's :class:`DLOSpec`.
         params: :class:`dlojax.field.FieldParams`.
-        max_skip: largest step in slots, as the walk's.
+        max_skip: largest step in slots, as the walk's (None: any).
         same_skip: only detections at the true step's skip compete (see the module
             docstring; the fits' default); default here all detections.
 
@@ -258,7 +259,8 @@ def _batch_terms(points, order, spec, params, max_skip, same_skip=False):
     return s, d
 
 
-def chain_loss(params: F.FieldParams, points, order, spec: DLOSpec, *, max_skip: int = 8,
+def chain_loss(params: F.FieldParams, points, order, spec: DLOSpec, *,
+               max_skip: int | None = None,
                select_weight: float = 1.0, density_weight: float = 1.0,
                same_skip: bool = False):
     """Negative log-likelihood of the true chains, nats per step (differentiable).
@@ -520,7 +522,7 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
                    method: str = "newton", steps: int | None = None, tol: float = 1e-6,
                    prior: Prior | None = None, prior_weight: float = 1.0,
                    batch_size: int = 256, learning_rate: float = 0.05,
-                   seed: int = 0, max_skip: int = 8, select_weight: float = 1.0,
+                   seed: int = 0, max_skip: int | None = None, select_weight: float = 1.0,
                    density_weight: float = 0.0, fixed_slack: bool = False,
                    same_skip: bool = True, refit_slack: bool = False) -> FitResult:
     """Fit the field's parameters to frames of known order.
@@ -585,7 +587,7 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
         prior = default_prior(spec)
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, pts.dtype), params)
     w = jnp.asarray([select_weight, density_weight], pts.dtype)
-    ms, ss = int(max_skip), bool(same_skip)
+    ms, ss = F.max_steps(spec.n_markers, max_skip), bool(same_skip)
     if method == "adam":
         return _fit_adam(pts, o, spec, params, int(steps), int(batch_size), learning_rate,
                          seed, ms, w, bool(fixed_slack), ss)
@@ -693,7 +695,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
            rtol: float = 1e-3, steps: int | None = None, tol: float = 1e-6,
            prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
            batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
-           max_skip: int = 8, density_weight: float = 0.0, same_skip: bool = True,
+           max_skip: int | None = None, density_weight: float = 0.0, same_skip: bool = True,
            refit: str = "spans", calibrate: bool = True,
            label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.

@@ -469,7 +469,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     return Labeling(order, labels, score, True, FrameStatus.OK)
 
 
-def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=8,
+def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=None,
                     tangent="circle", n_starts=8, tie_margin=1.0,
                     early_exit=True, merges=True) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
@@ -489,6 +489,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     p = _p(params)
     arcl = np.asarray(spec.arclengths, float)
     spacing = float(spec.mean_spacing)
+    max_skip = spec.n_markers - 1 if max_skip is None else int(max_skip)
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
     res = [
         _frame(pts[i], arcl, p, None if anchors is None else anchors[i], beam, max_skip,

@@ -161,13 +161,13 @@ def step_time(key, b=10_000):
     args = (vec, p.log_slack, obs.points, obs.order, SPEC, w, pr.center, pr.scale, n)
 
     def newton():
-        return L._newton_parts(*args, max_skip=8, same_skip=True)
+        return L._newton_parts(*args, max_skip=None, same_skip=True)
 
     idx = jnp.arange(b, dtype=jnp.int32)[None].repeat(2, 0)
     a_args = (p, obs.points, obs.order, idx, jnp.float32(LR), w, SPEC)
 
     def adam():
-        return L._fit_scan(*a_args, max_skip=8, fixed_slack=False, same_skip=True)
+        return L._fit_scan(*a_args, max_skip=None, fixed_slack=False, same_skip=True)
 
     out = {}
     for name, fn, per in (("newton", newton, 1), ("adam", adam, 2)):

@@ -152,6 +152,31 @@ def test_input_validation():
         label(np.zeros((4, 3)), SPEC, tangent="spline")
     with pytest.raises(ValueError, match="beam"):
         label(np.zeros((4, 3)), SPEC, beam=0)
+    with pytest.raises(ValueError, match="max_skip"):
+        label(np.zeros((4, 3)), SPEC, max_skip=0)
+
+
+def test_a_burst_longer_than_any_fixed_skip_is_bridged():
+    """Nine markers hidden in a row (slots 6-14 of 20): the default walk takes the step
+    over them, on a planar arc and a helix, as the numpy reference does; a walk limited
+    to steps of 8 slots cannot, and labels the far part wrong or not at all."""
+    from dlojax.reference import label_reference
+
+    n, m = 20, 22
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    rng = np.random.default_rng(11)
+    hide = tuple(range(6, 15))
+    frames = [S.observe(rng, mk, m_rows=m, hide=hide)
+              for mk in (S.arc(n, spec.spacing, 2.5), S.helix(n, spec.spacing, 0.2, 0.4))]
+    pts = np.stack([f[0] for f in frames])
+    truth = np.stack([f[1] for f in frames])
+    anchors = np.stack([S.arc(n, spec.spacing, 2.5)[0], S.helix(n, spec.spacing, 0.2, 0.4)[0]])
+    res = label(pts, spec, anchor=anchors)
+    np.testing.assert_array_equal(np.asarray(res.labels), truth)
+    ref = label_reference(pts, spec, anchor=anchors)
+    np.testing.assert_array_equal(ref.labels, truth)
+    short = label(pts, spec, anchor=anchors, max_skip=8)
+    assert not np.any(np.all(np.asarray(short.labels) == truth, axis=1))
 
 
 def test_baselines_same_api(batch):
