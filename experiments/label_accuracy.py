@@ -13,10 +13,10 @@
   measured apart, in label_loops.
 
 A frame counts when every detection row has its true label (-1 for ghosts, merged and
-empty rows). Also prints accuracy and time against the beam width K at N = 16.
+empty rows). With no options it also prints accuracy and time against the beam width K at N = 16.
 
     PYTHONPATH=. python experiments/label_accuracy.py [--frames 2000] [--beam 1] [--starts 8|all]
-        [--tangent circle|either|chord|reflect] [--no-merges] [--out FILE]
+        [--tangent circle|either|chord|reflect] [--no-merges] [--max-skip K] [--out FILE]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
 """
@@ -105,6 +105,8 @@ def main():
                     help="the walk's tangent rule (default: the library's, circle)")
     ap.add_argument("--no-merges", action="store_true",
                     help="label without the line-of-sight merge reading (merges=False)")
+    ap.add_argument("--max-skip", type=int, default=None,
+                    help="longest step in slots (default: the library's, any)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
     args = ap.parse_args()
@@ -113,7 +115,8 @@ def main():
     lines = [f"## Label accuracy: frames with every detection right (%), {args.frames} "
              f"frames per cell, PCLG beam K = {args.beam}, {starts}"
              + ("" if args.tangent == "circle" else f", tangent '{args.tangent}'")
-             + (", merges=False" if args.no_merges else ""), "",
+             + (", merges=False" if args.no_merges else "")
+             + ("" if args.max_skip is None else f", max_skip={args.max_skip}"), "",
              "| scenario | N | PCLG | naive | PCLG - naive | bar |",
              "|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
@@ -124,7 +127,7 @@ def main():
             spec, obs, anchor = frames(key, n, scen, args.frames)
             pe = frame_exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
                                    n_starts=args.starts, tangent=args.tangent,
-                                   merges=not args.no_merges), obs)
+                                   merges=not args.no_merges, max_skip=args.max_skip), obs)
             qe = frame_exact(label_naive(obs.points, spec, anchor=anchor), obs)
             p, q = 100.0 * float(np.mean(pe)), 100.0 * float(np.mean(qe))
             if scen.startswith("hidden"):
@@ -142,6 +145,18 @@ def main():
     split += by_hidden_share(hidden_rows)
     print("\n".join(split), flush=True)
     lines += split
+    # The sweep is of the library's defaults, whatever the options: the default run
+    # prints it, a run with options skips it.
+    if (args.beam, args.starts, args.tangent, args.no_merges, args.max_skip) == \
+            (1, DEFAULT_STARTS, "circle", False, None):
+        lines += k_sweep(args)
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def k_sweep(args):
+    """Markdown rows of accuracy and time against K at N = 16, the defaults otherwise."""
     sweep = ["", "## Against the beam width K (N = 16; time per frame at this batch, "
              "after compiling, shared 2-core CPU: provisional)", "",
              "| K | " + " | ".join(SCENARIOS) + " | ms/frame |",
@@ -162,10 +177,7 @@ def main():
             f" | {1e3 * np.mean(ts):.2f} |"
         sweep.append(row)
         print(row, flush=True)
-    lines += sweep
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    return sweep
 
 
 if __name__ == "__main__":
