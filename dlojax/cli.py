@@ -385,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     lab.add_argument("--tangent", choices=TANGENTS, default="circle",
                      help="tangent rule of the labeling walk (circle); 'either' also tries "
                      "the cone of the last chord at every marker, for cables laid in serpentines "
-                     "whose curvature changes at markers, at up to 2x the labeling time and "
+                     "whose curvature changes at markers, at about 2x the labeling time and "
                      "a little worse on hidden markers")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")

@@ -995,7 +995,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             the last chord), ``"either"`` (each candidate judged by the better of the two:
             the curvature continues, or it changes at the current marker: better on
             serpentines whose legs run a spacing or more apart, a little worse on
-            hidden markers, up to 2x the time) or ``"reflect"`` (the paper's
+            hidden markers, about 2x the time) or ``"reflect"`` (the paper's
             reflection rule).
         n_starts: walks from that many of the most end-like detections (see
             :func:`end_scores`; with an anchor the detection nearest it is always one);
