@@ -166,11 +166,11 @@ def test_a_burst_longer_than_any_fixed_skip_is_bridged():
     spec = DLOSpec(n, 1.0 / (n - 1))
     rng = np.random.default_rng(11)
     hide = tuple(range(6, 15))
-    frames = [S.observe(rng, mk, m_rows=m, hide=hide)
-              for mk in (S.arc(n, spec.spacing, 2.5), S.helix(n, spec.spacing, 0.2, 0.4))]
+    cables = (S.arc(n, spec.spacing, 2.5), S.helix(n, spec.spacing, 0.2, 0.4))
+    frames = [S.observe(rng, mk, m_rows=m, hide=hide) for mk in cables]
     pts = np.stack([f[0] for f in frames])
     truth = np.stack([f[1] for f in frames])
-    anchors = np.stack([S.arc(n, spec.spacing, 2.5)[0], S.helix(n, spec.spacing, 0.2, 0.4)[0]])
+    anchors = np.stack([mk[0] for mk in cables])
     res = label(pts, spec, anchor=anchors)
     np.testing.assert_array_equal(np.asarray(res.labels), truth)
     ref = label_reference(pts, spec, anchor=anchors)
