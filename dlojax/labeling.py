@@ -19,6 +19,12 @@ and the chain of highest score wins; among chains within ``tie_margin`` nats of 
 the least bending one (smallest sum of theta^2) is taken. Detections off the chain get
 label -1; hidden markers get order -1.
 
+A step over hidden markers takes the slot count nearest the arc its candidate asks for;
+once the chain is chosen and placed, its last skip is judged again over the slots left
+free after the chain, and the likeliest count wins (see :func:`_last_skip`: the field's
+covariance grows with the arcs a step spans, so a longer skip can be the likelier even
+where the arc asked for rounds down).
+
 Line-of-sight merges (``merges=True``, the default): a tracker that sees two markers on
 nearly the same camera ray reports one detection at their mean. A merge walk reads each
 candidate, once the chain has three points (a tangent), also as the merge of the markers
@@ -540,6 +546,73 @@ def _place(order_rel, last_slot, rev, h0):
     return jnp.where(ok, _lookup(order_rel, src), -1)
 
 
+def _last_skip(pts, order, npts, arcl, params, tangent):
+    """The chosen chain's last skip, judged again once the slots after the chain are known.
+
+    Walking, a step over hidden markers takes the slot count nearest the arc its
+    candidate asks for, before anyone knows where the chain ends. Once it is chosen and
+    placed, the ``t`` slots left free after its last detection could as well be hidden
+    inside its last skip: that step is judged by the field at every count from the
+    walk's ``k`` to ``k + t``, with the tangent at its base (the circle through the two
+    detections before it, or the cone of the last chord where that came over hidden
+    markers; where the skip leaves the chain's first detection, the tangent at its far
+    side, from the detections after it), and the likeliest count is kept, the
+    detections after the skip moved up the slots to match. A chain with a merge, with no
+    skip, with no free slot after it, or of two detections (no tangent) is kept as it
+    is.
+
+    Args:
+        pts: (M, 3) rows, metres; order: (N,) the placed chain (row per slot, -1 hidden);
+        npts: points the walk put on the chain (more than ``order`` shows: a merge).
+
+    Returns:
+        ``(order, gain)``: the order (N,) and the change of the chain's score, nats.
+    """
+    n = order.shape[0]
+    m = pts.shape[0]
+    slots = jnp.arange(n)
+    seen = order >= 0
+    # the slots of the seen markers before and after each slot (-1, n where none)
+    before = jnp.concatenate([jnp.full((1,), -1, slots.dtype),
+                              jax.lax.cummax(jnp.where(seen, slots, -1))[:-1]])
+    after = jnp.concatenate([jax.lax.cummin(jnp.where(seen, slots, n)[::-1])[::-1][1:],
+                             jnp.full((1,), n, slots.dtype)])
+    after_skip = seen & (before >= 0) & (slots - before > 1)
+    first_after = jnp.max(jnp.where(after_skip, slots, -1))  # the last skip's far side
+    base = _lookup(before, first_after)
+    base1, next1 = _lookup(before, base), _lookup(after, first_after)
+    base2, next2 = _lookup(before, base1), _lookup(after, next1)
+    free = n - 1 - jnp.max(jnp.where(seen, slots, -1))
+    # judged from the base's side where it has a tangent, else from the far side's
+    near = base1 >= 0
+    on = ((first_after >= 0) & (near | (next1 < n)) & (free > 0)
+          & (npts == jnp.sum(seen)))
+
+    def row(s):
+        return _pick(pts, jnp.clip(_lookup(order, s), 0, m - 1))
+
+    end, inner, inner2 = (jnp.where(near, base, first_after), jnp.where(near, base1, next1),
+                          jnp.where(near, base2, next2))
+    circle = (jnp.abs(end - inner) == 1) & (inner2 >= 0) & (inner2 < n)
+    span = jnp.abs(_lookup(arcl, end) - _lookup(arcl, inner))
+    rho, theta = _end_theta(row(end), row(inner), row(inner2), span, jnp.where(circle, 3, 2),
+                            row(jnp.where(near, first_after, base)), tangent)
+    k = first_after - base
+    d = slots  # slots the skip might grow by
+    kk = k + d
+    arc = _lookup(arcl, base + kk) - _lookup(arcl, base)
+    arc = jnp.where(arc > 0, arc, 1.0)
+    ll = F.log_likelihood(rho / arc, theta, params, kk.astype(pts.dtype))
+    ok = (d == 0) | ((d <= free) & (rho <= arc * (1.0 + F.slack(params))))
+    ll = jnp.where(ok, ll, -jnp.inf)
+    grow = jnp.where(on, jnp.argmax(ll), 0)
+    gain = jnp.where(on, _lookup(ll, grow) - ll[0], 0.0)
+    src = jnp.where(slots >= first_after + grow, slots - grow, slots)
+    moved = jnp.where((slots >= first_after) & (slots < first_after + grow), -1,
+                      _lookup(order, src))
+    return jnp.where(on, moved, order).astype(order.dtype), gain
+
+
 END_NEIGHBOURS = 10
 """Detections per row that :func:`end_scores` pairs up: the nearest within its ring."""
 
@@ -730,16 +803,20 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
     return _Chains(score, flat.bend, flat.npts, order, sure, far, chosen)
 
 
-def _finish(valid, bad, chains: _Chains, n, params, tie_margin, has_anchor) -> Labeling:
-    """The frame's labeling from all the chains walked (unwalked ones score -inf);
-    ``valid``, ``bad`` (M,) from :func:`_sanitize`. With an anchor one detection is a
-    chain (the anchor places it); without, a chain needs two."""
+def _finish(pts, valid, bad, chains: _Chains, spec, params, tie_margin, has_anchor,
+            tangent) -> Labeling:
+    """The frame's labeling from all the chains walked (unwalked ones score -inf), its
+    last skip judged again (:func:`_last_skip`); ``pts``, ``valid``, ``bad`` (M,) from
+    :func:`_sanitize`. With an anchor one detection is a chain (the anchor places it);
+    without, a chain needs two."""
     m = valid.shape[0]
     fewest = 1 if has_anchor else 2
     n_valid = jnp.sum(valid)
     pick, best = _choose(chains.score, chains.bend, tie_margin)
     order, npts = _pick(chains.order, pick), _pick(chains.npts, pick)
-    chain_score = (_pick(chains.score, pick)
+    order, regain = _last_skip(pts, order, npts, spec.arclengths.astype(pts.dtype), params,
+                               tangent)
+    chain_score = (_pick(chains.score, pick) + regain
                    - F.outlier_penalty(params) * (n_valid - 1).astype(chains.score.dtype))
     status = jnp.where(
         jnp.any(bad), FrameStatus.NON_FINITE,
@@ -793,8 +870,8 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
                               params=params, plan=plan, max_skip=max_skip, tangent=tangent,
                               tie_margin=tie_margin, merges=merges)
     if plan.groups == 1:
-        return _finish(valid, bad, group(0).walks(), n, params, tie_margin,
-                       anchor is not None)
+        return _finish(pts, valid, bad, group(0).walks(), spec, params, tie_margin,
+                       anchor is not None, tangent)
 
     # The early exit: the first group; if it is not sure, where its choice labels every
     # marker, the walk back from that chain's far end; if still not sure, the other
@@ -823,7 +900,8 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
             jnp.asarray(False))
     walked = jax.lax.while_loop(lambda c: c[5] | ((c[0] < plan.groups) & ~c[2]), walk_next,
                                 init)[1]
-    return _finish(valid, bad, _flat(walked), n, params, tie_margin, anchor is not None)
+    return _finish(pts, valid, bad, _flat(walked), spec, params, tie_margin,
+                   anchor is not None, tangent)
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
@@ -904,8 +982,8 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
                                        done)
 
     def finish(p, ch):
-        _, valid, bad = _sanitize(p)
-        return _finish(valid, bad, ch, n, params, tie_margin, has_anchor)
+        pts, valid, bad = _sanitize(p)
+        return _finish(pts, valid, bad, ch, spec, params, tie_margin, has_anchor, tangent)
 
     return jax.vmap(finish)(points, per_frame)
 

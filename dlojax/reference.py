@@ -1,10 +1,10 @@
 """Plain numpy reference of PCLG labeling: one frame at a time, Python loops.
 
 The same algorithm as :func:`dlojax.labeling.label` (same field, tangents, beam, skips,
-stops, first-step re-scoring, tie-break and orientation), written independently of JAX
-with loops over frames, starts, steps and beam entries (numpy only over the candidates
-of one entry). The tests use it as an independent check; the benchmark as the speed
-baseline. Float64 throughout.
+stops, first-step re-scoring, tie-break, orientation and the last skip judged again),
+written independently of JAX with loops over frames, starts, steps and beam entries
+(numpy only over the candidates of one entry). The tests use it as an independent
+check; the benchmark as the speed baseline. Float64 throughout.
 """
 
 from __future__ import annotations
@@ -332,6 +332,48 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
     return best
 
 
+def _last_skip(pts, order, npts, arcl, p, tangent):
+    """(order, gain): the placed chain's last skip judged again over the free slots
+    after it (see dlojax.labeling._last_skip)."""
+    n = len(order)
+    seen = [s for s in range(n) if order[s] >= 0]
+    free = n - 1 - seen[-1]
+    skips = [i for i in range(1, len(seen)) if seen[i] - seen[i - 1] > 1]
+    if free == 0 or not skips or npts != len(seen):
+        return order, 0.0
+    i = skips[-1]  # seen[i] is the first detection after the last skip
+    if i >= 2:  # the tangent at the base, from the detections before it
+        end, inner = seen[i - 1], seen[i - 2]
+        inner2 = seen[i - 3] if i >= 3 else None
+        target = seen[i]
+    elif i + 1 < len(seen):  # the base is the first detection: from the far side
+        end, inner = seen[i], seen[i + 1]
+        inner2 = seen[i + 2] if i + 2 < len(seen) else None
+        target = seen[i - 1]
+    else:
+        return order, 0.0
+    circle = abs(end - inner) == 1 and inner2 is not None
+    rho, theta = _end_theta(pts[order[end]], pts[order[inner]],
+                            pts[order[inner2 if inner2 is not None else inner]],
+                            abs(arcl[end] - arcl[inner]), 3 if circle else 2,
+                            pts[order[target]], tangent)
+    base, k = seen[i - 1], seen[i] - seen[i - 1]
+    lls = []
+    for d in range(free + 1):
+        arc = arcl[base + k + d] - arcl[base]
+        if d > 0 and rho > arc * (1.0 + p["slack"]):
+            lls.append(-np.inf)
+            continue
+        lls.append(float(_ll(rho / arc, theta, k + d, p)))
+    grow = int(np.argmax(lls))
+    if grow == 0:
+        return order, 0.0
+    moved = -np.ones(n, int)
+    moved[:seen[i]] = order[:seen[i]]
+    moved[seen[i] + grow:] = order[seen[i]:n - grow]
+    return moved, lls[grow] - lls[0]
+
+
 def _end_scores(pts, valid, spacing):
     m = pts.shape[0]
     out = np.full(m, -np.inf)
@@ -459,13 +501,13 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     e = c[0][pick]
     if e["npts"] < fewest:
         return fail._replace(status=FrameStatus.NO_CHAIN)
-    order = placed(c, pick)
+    order, regain = _last_skip(pts, placed(c, pick), e["npts"], arcl, p, tangent)
     scores = c[1]
     labels = -np.ones(m, int)
     for slot, row in enumerate(order):
         if row >= 0:
             labels[row] = slot
-    score = scores[pick] - p["out"] * (valid.sum() - 1)
+    score = scores[pick] + regain - p["out"] * (valid.sum() - 1)
     return Labeling(order, labels, score, True, FrameStatus.OK)
 
 

@@ -179,6 +179,59 @@ def test_a_burst_longer_than_any_fixed_skip_is_bridged():
     assert not np.any(np.all(np.asarray(short.labels) == truth, axis=1))
 
 
+def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
+    """A hanging cable with slots 2-4 of 8 hidden (a frame of the accuracy table's
+    hidden-marker scenario, rounded to 0.1 mm). The walk's step over the burst, from the
+    slot-1 side, rounds to 3 slots and puts the last three markers at slots 4-6. With slot
+    7 free, the skip is judged again at 3 and 4 slots (the field's covariance grows with
+    the arcs), 4 wins, and the markers go to slots 5-7, as the numpy reference puts them.
+    A chain with no free slot after it, or with a merge on it, is kept as it is."""
+    from dlojax.field import default_params
+    from dlojax.labeling import _last_skip
+    from dlojax.reference import label_reference
+
+    seen = 1e-3 * np.array([[-0.3, -0.1, -0.2], [-33.8, 42.6, -127.3],
+                            [-45.9, 227.5, 193.3], [-35.6, 116.4, 281.7],
+                            [-33.8, -19.7, 315.4]])  # slots 0, 1, 5, 6, 7
+    rows = np.array([6, 2, 9, 0, 4])
+    pts = np.full((M, 3), np.nan)
+    pts[rows] = seen
+    truth = np.full(M, -1)
+    truth[rows] = [0, 1, 5, 6, 7]
+    anchor = np.zeros(3)
+    res = label(pts, SPEC, anchor=anchor)
+    np.testing.assert_array_equal(np.asarray(res.labels)[0], truth)
+    np.testing.assert_array_equal(label_reference(pts, SPEC, anchor=anchor).labels[0], truth)
+
+    params = default_params(SPEC)
+    clean = jnp.asarray(np.where(np.isfinite(pts), pts, 0.0))
+    walked = np.full(N, -1)
+    walked[[0, 1, 4, 5, 6]] = rows  # the walk's reading
+    order, gain = _last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
+                             "circle")
+    np.testing.assert_array_equal(np.asarray(order), _order_of(truth, N))
+    assert float(gain) > 0.0
+    # a merge on the chain (6 points walked, 5 seen): kept
+    order, gain = _last_skip(clean, jnp.asarray(walked), 6, SPEC.arclengths, params,
+                             "circle")
+    np.testing.assert_array_equal(np.asarray(order), walked)
+    assert float(gain) == 0.0
+    # no free slot after the chain: kept
+    full = _order_of(truth, N)
+    order, gain = _last_skip(clean, jnp.asarray(full), 5, SPEC.arclengths, params, "circle")
+    np.testing.assert_array_equal(np.asarray(order), full)
+    assert float(gain) == 0.0
+
+
+def _order_of(labels, n):
+    """(n,) row at each slot, -1 where none, from (M,) labels."""
+    order = np.full(n, -1)
+    for row, slot in enumerate(labels):
+        if slot >= 0:
+            order[slot] = row
+    return order
+
+
 def test_baselines_same_api(batch):
     names, pts, labels, anchors, _ = batch
     i = names.index("line")
