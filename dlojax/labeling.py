@@ -546,7 +546,7 @@ def _place(order_rel, last_slot, rev, h0):
     return jnp.where(ok, _lookup(order_rel, src), -1)
 
 
-def _last_skip(pts, order, npts, arcl, params, tangent):
+def _last_skip(pts, order, npts, arcl, params, tangent, max_skip):
     """The chosen chain's last skip, judged again once the slots after the chain are known.
 
     Walking, a step over hidden markers takes the slot count nearest the arc its
@@ -559,7 +559,7 @@ def _last_skip(pts, order, npts, arcl, params, tangent):
     side, from the detections after it), and the likeliest count is kept, the
     detections after the skip moved up the slots to match. A chain with a merge, with no
     skip, with no free slot after it, or of two detections (no tangent) is kept as it
-    is.
+    is. No step grows past ``max_skip`` slots.
 
     Args:
         pts: (M, 3) rows, metres; order: (N,) the placed chain (row per slot, -1 hidden);
@@ -603,7 +603,7 @@ def _last_skip(pts, order, npts, arcl, params, tangent):
     arc = _lookup(arcl, base + kk) - _lookup(arcl, base)
     arc = jnp.where(arc > 0, arc, 1.0)
     ll = F.log_likelihood(rho / arc, theta, params, kk.astype(pts.dtype))
-    ok = (d == 0) | ((d <= free) & (rho <= arc * (1.0 + F.slack(params))))
+    ok = (d == 0) | ((d <= free) & (kk <= max_skip) & (rho <= arc * (1.0 + F.slack(params))))
     ll = jnp.where(ok, ll, -jnp.inf)
     grow = jnp.where(on, jnp.argmax(ll), 0)
     gain = jnp.where(on, _lookup(ll, grow) - ll[0], 0.0)
@@ -804,7 +804,7 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
 
 
 def _finish(pts, valid, bad, chains: _Chains, spec, params, tie_margin, has_anchor,
-            tangent) -> Labeling:
+            tangent, max_skip) -> Labeling:
     """The frame's labeling from all the chains walked (unwalked ones score -inf), its
     last skip judged again (:func:`_last_skip`); ``pts``, ``valid``, ``bad`` (M,) from
     :func:`_sanitize`. With an anchor one detection is a chain (the anchor places it);
@@ -815,7 +815,7 @@ def _finish(pts, valid, bad, chains: _Chains, spec, params, tie_margin, has_anch
     pick, best = _choose(chains.score, chains.bend, tie_margin)
     order, npts = _pick(chains.order, pick), _pick(chains.npts, pick)
     order, regain = _last_skip(pts, order, npts, spec.arclengths.astype(pts.dtype), params,
-                               tangent)
+                               tangent, max_skip)
     chain_score = (_pick(chains.score, pick) + regain
                    - F.outlier_penalty(params) * (n_valid - 1).astype(chains.score.dtype))
     status = jnp.where(
@@ -871,7 +871,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
                               tie_margin=tie_margin, merges=merges)
     if plan.groups == 1:
         return _finish(pts, valid, bad, group(0).walks(), spec, params, tie_margin,
-                       anchor is not None, tangent)
+                       anchor is not None, tangent, max_skip)
 
     # The early exit: the first group; if it is not sure, where its choice labels every
     # marker, the walk back from that chain's far end; if still not sure, the other
@@ -901,7 +901,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     walked = jax.lax.while_loop(lambda c: c[5] | ((c[0] < plan.groups) & ~c[2]), walk_next,
                                 init)[1]
     return _finish(pts, valid, bad, _flat(walked), spec, params, tie_margin,
-                   anchor is not None, tangent)
+                   anchor is not None, tangent, max_skip)
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
@@ -983,7 +983,8 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
 
     def finish(p, ch):
         pts, valid, bad = _sanitize(p)
-        return _finish(pts, valid, bad, ch, spec, params, tie_margin, has_anchor, tangent)
+        return _finish(pts, valid, bad, ch, spec, params, tie_margin, has_anchor, tangent,
+                       max_skip)
 
     return jax.vmap(finish)(points, per_frame)
 

@@ -332,7 +332,7 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
     return best
 
 
-def _last_skip(pts, order, npts, arcl, p, tangent):
+def _last_skip(pts, order, npts, arcl, p, tangent, max_skip):
     """(order, gain): the placed chain's last skip judged again over the free slots
     after it (see dlojax.labeling._last_skip)."""
     n = len(order)
@@ -361,7 +361,7 @@ def _last_skip(pts, order, npts, arcl, p, tangent):
     lls = []
     for d in range(free + 1):
         arc = arcl[base + k + d] - arcl[base]
-        if d > 0 and rho > arc * (1.0 + p["slack"]):
+        if d > 0 and (rho > arc * (1.0 + p["slack"]) or k + d > max_skip):
             lls.append(-np.inf)
             continue
         lls.append(float(_ll(rho / arc, theta, k + d, p)))
@@ -501,7 +501,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     e = c[0][pick]
     if e["npts"] < fewest:
         return fail._replace(status=FrameStatus.NO_CHAIN)
-    order, regain = _last_skip(pts, placed(c, pick), e["npts"], arcl, p, tangent)
+    order, regain = _last_skip(pts, placed(c, pick), e["npts"], arcl, p, tangent, max_skip)
     scores = c[1]
     labels = -np.ones(m, int)
     for slot, row in enumerate(order):

@@ -185,7 +185,8 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     slot-1 side, rounds to 3 slots and puts the last three markers at slots 4-6. With slot
     7 free, the skip is judged again at 3 and 4 slots (the field's covariance grows with
     the arcs), 4 wins, and the markers go to slots 5-7, as the numpy reference puts them.
-    A chain with no free slot after it, or with a merge on it, is kept as it is."""
+    A chain with no free slot after it or with a merge on it is kept as it is, and no
+    step grows past max_skip."""
     from dlojax.field import default_params
     from dlojax.labeling import _last_skip
     from dlojax.reference import label_reference
@@ -202,23 +203,32 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     res = label(pts, SPEC, anchor=anchor)
     np.testing.assert_array_equal(np.asarray(res.labels)[0], truth)
     np.testing.assert_array_equal(label_reference(pts, SPEC, anchor=anchor).labels[0], truth)
+    short = label(pts, SPEC, anchor=anchor, max_skip=3)  # the skip of 4 is not allowed
+    np.testing.assert_array_equal(np.asarray(short.labels)[0][rows], [0, 1, 4, 5, 6])
+    np.testing.assert_array_equal(
+        label_reference(pts, SPEC, anchor=anchor, max_skip=3).labels[0][rows], [0, 1, 4, 5, 6])
 
     params = default_params(SPEC)
     clean = jnp.asarray(np.where(np.isfinite(pts), pts, 0.0))
     walked = np.full(N, -1)
     walked[[0, 1, 4, 5, 6]] = rows  # the walk's reading
     order, gain = _last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
-                             "circle")
+                             "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), _order_of(truth, N))
     assert float(gain) > 0.0
     # a merge on the chain (6 points walked, 5 seen): kept
     order, gain = _last_skip(clean, jnp.asarray(walked), 6, SPEC.arclengths, params,
-                             "circle")
+                             "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), walked)
     assert float(gain) == 0.0
+    # a step may not grow past max_skip (the walk's 3 slots here): kept
+    order, gain = _last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
+                             "circle", 3)
+    np.testing.assert_array_equal(np.asarray(order), walked)
     # no free slot after the chain: kept
     full = _order_of(truth, N)
-    order, gain = _last_skip(clean, jnp.asarray(full), 5, SPEC.arclengths, params, "circle")
+    order, gain = _last_skip(clean, jnp.asarray(full), 5, SPEC.arclengths, params,
+                             "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), full)
     assert float(gain) == 0.0
 
