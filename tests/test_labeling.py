@@ -188,6 +188,7 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     A chain with no free slot after it or with a merge on it is kept as it is, and no
     step grows past max_skip."""
     from dlojax.field import default_params
+    from dlojax.fit_cli import order_from_labels
     from dlojax.labeling import _last_skip
     from dlojax.reference import label_reference
 
@@ -214,7 +215,7 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     walked[[0, 1, 4, 5, 6]] = rows  # the walk's reading
     order, gain = _last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
                              "circle", N - 1)
-    np.testing.assert_array_equal(np.asarray(order), _order_of(truth, N))
+    np.testing.assert_array_equal(np.asarray(order), order_from_labels(truth[None], N)[0])
     assert float(gain) > 0.0
     # a merge on the chain (6 points walked, 5 seen): kept
     order, gain = _last_skip(clean, jnp.asarray(walked), 6, SPEC.arclengths, params,
@@ -226,20 +227,11 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
                              "circle", 3)
     np.testing.assert_array_equal(np.asarray(order), walked)
     # no free slot after the chain: kept
-    full = _order_of(truth, N)
+    full = order_from_labels(truth[None], N)[0]
     order, gain = _last_skip(clean, jnp.asarray(full), 5, SPEC.arclengths, params,
                              "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), full)
     assert float(gain) == 0.0
-
-
-def _order_of(labels, n):
-    """(n,) row at each slot, -1 where none, from (M,) labels."""
-    order = np.full(n, -1)
-    for row, slot in enumerate(labels):
-        if slot >= 0:
-            order[slot] = row
-    return order
 
 
 def test_baselines_same_api(batch):
