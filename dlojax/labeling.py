@@ -154,6 +154,12 @@ def _pick(x, i):
 _pick_rows = jax.vmap(_pick, (None, 0))
 
 
+def _point(pts, r):
+    """The point of row ``r`` of ``pts`` (M, 3); a row of -1 (none) reads row 0, for a
+    caller that masks it."""
+    return _pick(pts, jnp.clip(r, 0, pts.shape[0] - 1))
+
+
 def _lookup(table, idx):
     """``table[clip(idx)]`` for a 1-D table and indices of any shape, as a one-hot sum
     (for the same reason as :func:`_pick`: under a vmap over frames a gather is slow)."""
@@ -409,7 +415,7 @@ def _rescore_first(pts, b: _Beam, arcl, params, tangent):
     looking backwards (circle through points 3, 2, 1, or the cone of chord 2 -> 1), and
     the first point is scored with it, as a walk from the other end would.
     """
-    p0, p1, p2, p3 = (_pick(pts, jnp.clip(b.head[i], 0, pts.shape[0] - 1)) for i in range(4))
+    p0, p1, p2, p3 = (_point(pts, b.head[i]) for i in range(4))
     k0 = jnp.argmax(b.order == b.head[1]).astype(jnp.int32)  # slot of the second point
     d = p0 - p1
     rho = safe_norm(d)
@@ -487,22 +493,18 @@ def _anchor_fit(pts, b: _Beam, anchor, arcl, params, tangent):
         detection nearest the anchor.
     """
     n = arcl.shape[0]
-    m = pts.shape[0]
     last_slot = b.slot
     spare = n - 1 - last_slot
 
     def slot_of(r):
         return jnp.argmax(b.order == r)
 
-    def pick(r):
-        return _pick(pts, jnp.clip(r, 0, m - 1))
-
     hd = b.head
     s1 = slot_of(hd[1])
-    rho_a, th_a = _end_theta(pick(hd[0]), pick(hd[1]), pick(hd[2]), _pick(arcl, s1),
-                             b.npts, anchor, tangent)
-    rho_b, th_b = _end_theta(pick(b.cur), pick(b.prev), pick(b.prev2), b.arc_last, b.npts,
-                             anchor, tangent)
+    head = [_point(pts, r) for r in (hd[0], hd[1], hd[2])]
+    tail = [_point(pts, r) for r in (b.cur, b.prev, b.prev2)]
+    rho_a, th_a = _end_theta(*head, _pick(arcl, s1), b.npts, anchor, tangent)
+    rho_b, th_b = _end_theta(*tail, b.arc_last, b.npts, anchor, tangent)
     h = jnp.arange(n)
     arc_h = jnp.where(h >= 1, arcl, 1.0)
     # A chain that ends in a merge: its last point lies ``back`` short of its slot, so
@@ -569,7 +571,6 @@ def _last_skip(pts, order, npts, arcl, params, tangent, max_skip):
         ``(order, gain)``: the order (N,) and the change of the chain's score, nats.
     """
     n = order.shape[0]
-    m = pts.shape[0]
     slots = jnp.arange(n)
     seen = order >= 0
     # the slots of the seen markers before and after each slot (-1, n where none)
@@ -589,7 +590,7 @@ def _last_skip(pts, order, npts, arcl, params, tangent, max_skip):
           & (npts == jnp.sum(seen)))
 
     def row(s):
-        return _pick(pts, jnp.clip(_lookup(order, s), 0, m - 1))
+        return _point(pts, _lookup(order, s))
 
     end, inner, inner2 = (jnp.where(near, base, first_after), jnp.where(near, base1, next1),
                           jnp.where(near, base2, next2))
