@@ -50,6 +50,7 @@ __all__ = [
     "polar",
     "reflect",
     "circle_tangent",
+    "circle_end_tangent",
     "cone_theta",
     "stepped_over_hidden",
     "skip_of",
@@ -243,8 +244,13 @@ def circle_tangent(a, b, c):
     e2 = c - b
     n1 = safe_norm(e1, keepdims=True)
     n2 = safe_norm(e2, keepdims=True)
-    u1 = safe_div(e1, n1)
-    u2 = safe_div(e2, n2)
+    return circle_end_tangent(n1, safe_div(e1, n1), n2, safe_div(e2, n2))
+
+
+def circle_end_tangent(n1, u1, n2, u2):
+    """:func:`circle_tangent` from the two chords' lengths ``n1``, ``n2`` (..., 1) and
+    unit directions ``u1``, ``u2`` (..., 3) (zero for a zero chord), for a caller that
+    has them already."""
     m = safe_normalize(n2 * u1 + n1 * u2)
     return safe_normalize(reflect(m, u2))
 

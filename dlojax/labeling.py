@@ -128,6 +128,86 @@ class _Beam(NamedTuple):
     skipped: jax.Array  # (K,) bool: the last step passed over hidden markers
 
 
+# The walk's carry inside its scan: a _Beam's fields (and the current point, the length
+# and direction of the last chord) packed into two arrays, floats and ints. XLA on CPU
+# gives every array a step writes a kernel of its own, and for one frame a walk step is
+# all small kernels whose launch costs more than their arithmetic: with a field each,
+# and each value of the chosen candidate picked on its own, a step at N = 32 ran 68
+# kernels; packed, and compact (see _walk_start), about 26 (experiments/bench_label.py counts
+# them).
+_Carry = tuple  # (f (K, 16) float, i (K, 11 + M + N) int32)
+_FLOATS = {"score": 0, "bend": 1, "arc_last": 2, "back": 3, "gain0": 4, "chord_len": 5,
+           "tan": slice(6, 9), "point": slice(9, 12), "chord_dir": slice(12, 15)}
+_INTS = {"alive": 0, "cur": 1, "prev": 2, "prev2": 3, "npts": 4, "slot": 5, "skipped": 6,
+         "head": slice(7, 11)}  # then visited (M), then order (N)
+_BOOLS = ("alive", "skipped", "visited")
+
+
+def _pack(*, tan, point, chord_dir, head, visited, order, **scalar) -> _Carry:
+    """The carry of a walk's fields (those of :class:`_Beam` and ``point``, the
+    coordinates of row ``cur``; ``chord_len``, ``chord_dir``: length and unit direction
+    of the last chord, row ``prev`` to ``cur``), leading axes alike."""
+    dt = tan.dtype
+    f = jnp.stack([scalar[k].astype(dt) for k, c in _FLOATS.items() if isinstance(c, int)], -1)
+    i = jnp.stack([scalar[k].astype(jnp.int32) for k, c in _INTS.items() if isinstance(c, int)],
+                  -1)
+    return (jnp.concatenate([f, tan, point, chord_dir], -1),
+            jnp.concatenate([i, head, visited, order], -1, dtype=jnp.int32))
+
+
+def _write(carry: _Carry, floats, ints, writes, n) -> _Carry:
+    """``carry`` with new values of its fields written column by column in place, each
+    array by one elementwise expression (XLA: one kernel): ``floats``, ``ints`` map every
+    scalar and 3-vector field to (value, hit): the value is written where ``hit`` (None:
+    everywhere); ``writes`` (name, at, value, hit, width): ``value`` into column ``at``
+    of field ``name`` (head, visited, order) where ``hit``."""
+    f, i = carry
+
+    def put(x, col, val, hit):
+        w = jnp.arange(x.shape[-1]) == col
+        if hit is not None:
+            w = w & hit[..., None]
+        return jnp.where(w, val.astype(x.dtype)[..., None], x)
+
+    for name, (val, hit) in floats.items():
+        cols = _FLOATS[name]
+        if isinstance(cols, int):
+            f = put(f, cols, val, hit)
+        else:
+            for j in range(cols.stop - cols.start):
+                f = put(f, cols.start + j, val[..., j], hit)
+    for name, (val, hit) in ints.items():
+        i = put(i, _INTS[name], val, hit)
+    start = {"head": _INTS["head"].start, "visited": _INTS["head"].stop,
+             "order": i.shape[-1] - n}
+    for name, at, val, hit, width in writes:
+        c = jnp.arange(i.shape[-1]) - start[name]
+        w = (c == at[..., None]) & (c < width) & hit[..., None]
+        i = jnp.where(w, jnp.asarray(val, i.dtype)[..., None], i)
+    return f, i
+
+
+class _Walk:
+    """Named views of a :data:`_Carry` (``n``: markers, the length of ``order``)."""
+
+    def __init__(self, carry: _Carry, n: int):
+        self.f, self.i = carry
+        self.n = n
+
+    def __getattr__(self, name):
+        if name in _FLOATS:
+            return self.f[..., _FLOATS[name]]
+        if name in _INTS:
+            x = self.i[..., _INTS[name]]
+        elif name == "visited":
+            x = self.i[..., _INTS["head"].stop:-self.n]
+        elif name == "order":
+            return self.i[..., -self.n:]
+        else:
+            raise AttributeError(name)
+        return x.astype(bool) if name in _BOOLS else x
+
+
 def _sanitize(points):
     """Rows, a validity mask and whether a row is partly or wholly non-finite (not NaN)."""
     empty = jnp.all(jnp.isnan(points), axis=-1)
@@ -185,13 +265,18 @@ def _fast_arccos(c):
 
 
 def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=None,
-                merges=False, merge_on=True):
+                merges=False, merge_on=True, compact=False):
     """Beam walk from one start row. Returns the final beam (K entries).
 
     ``rank`` (greedy walks only, ``k_beam == 1``): which first step to take, 0 = best.
     ``merges`` (static): compile the line-of-sight merge reading; ``merge_on`` (traced):
     read each candidate also as a merge (one compiled walk serves the plain groups and
     the merge groups: each call site of a walk compiles anew, some seconds).
+    ``compact`` (static): one frame alone, where a step's some thirty small kernels are
+    its cost (latency): the step reads its chosen candidate from one array and writes
+    its carry in place (fewer, larger kernels). In a batch, where the arithmetic counts,
+    it picks each value on its own (each pick fuses with the work before it) and the
+    candidates' tangents are not computed.
     """
     m = pts.shape[0]
     n = spec.n_markers
@@ -251,23 +336,21 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
     uniform = jnp.ndim(spec.spacing) == 0
     spacing = jnp.asarray(spec.spacing, dt)
 
-    def entry_gains(b: _Beam):
-        """Gains (M,) of every candidate for one beam entry, and their skips, thetas."""
-        pc = _pick(pts, b.cur)
-        d = pts - pc
+    def entry_gains(w: _Walk):
+        """Gains (M,) of every candidate for one walk entry, their skips, merges and
+        thetas; and the last chord's half angle and direction."""
+        d = pts - w.point
         rho = safe_norm(d)
-        chord = pc - _pick(pts, b.prev)
-        cn = safe_norm(chord)
         # two Newton steps reach float32's floor from inv_sinc's start (4 by default)
-        a1 = F.inv_sinc(safe_div(cn, b.arc_last), iters=2)
-        u1 = safe_div(chord, cn)
+        a1 = F.inv_sinc(safe_div(w.chord_len, w.arc_last), iters=2)
+        u1 = w.chord_dir
         # One arccos per candidate: against the tangent, or (cone rule) against the last
         # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
         # Right after a step over hidden markers the circle through the last three points
         # would assume one curvature across the unseen span and the chord before it; the
         # cone of the last chord assumes only the constant-curvature arc it spans.
-        use_cone = (b.npts < 3) | b.skipped if tangent != "chord" else jnp.array(True)
-        t = jnp.where(use_cone, u1, b.tan)
+        use_cone = (w.npts < 3) | w.skipped if tangent != "chord" else jnp.array(True)
+        t = jnp.where(use_cone, u1, w.tan)
         c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
         sn = jnp.sqrt(1.0 - c * c)
         phi = _fast_arccos(c)
@@ -275,17 +358,17 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
         theta = jnp.where(use_cone, jnp.abs(phi - a1), phi)
         cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
         sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
-        mask = valid & ~b.visited & b.alive
+        mask = valid & ~w.visited & w.alive
         # a merge is judged once the tangent is known (and it leaves the first three
         # chain points markers, which the first step's re-scoring reads by slot)
-        merge = mask & (b.npts >= 3) & merge_on if merges else None
-        kmax = jnp.clip(n - 1 - b.slot, 1, max_skip)
+        merge = mask & (w.npts >= 3) & merge_on if merges else None
+        kmax = jnp.clip(n - 1 - w.slot, 1, max_skip)
         if uniform:
             # k slots span k spacings; past the last slot nothing is reachable.
-            arc_k, gap = None, jnp.where(b.slot < n - 1, spacing, 0.0)
+            arc_k, gap = None, jnp.where(w.slot < n - 1, spacing, 0.0)
         else:
-            s0 = _pick(arcl, b.slot)
-            ks = b.slot + jnp.arange(1, max_skip + 1)
+            s0 = _pick(arcl, w.slot)
+            ks = w.slot + jnp.arange(1, max_skip + 1)
             hot = (ks[:, None] == jnp.arange(n)[None, :])
             arc_k = jnp.where(ks <= n - 1, jnp.sum(jnp.where(hot, arcl, 0.0), -1) - s0, 0.0)
             gap = arc_k[0]
@@ -301,7 +384,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             ss = jnp.stack([sin_t, jnp.abs(sn2 * ca - c2 * sa)])
             tt = jnp.stack([theta, th2])
             out2 = F.fast_gain(jnp.stack([rho, rho]), cc, ss, tt, mask, arc_k, gap, kmax,
-                               params, back=b.back,
+                               params, back=w.back,
                                merge=None if merge is None else jnp.stack([merge, merge]))
             better = out2[0][1] > out2[0][0]
             g, k = (jnp.where(better, x[1], x[0]) for x in out2[:2])
@@ -309,34 +392,45 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             theta = jnp.where(better, th2, theta)
         else:
             out = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params,
-                              back=b.back, merge=merge)
+                              back=w.back, merge=merge)
             g, k = out[:2]
             mg = out[2] if merges else None
         if mg is None:
             mg = jnp.zeros(g.shape, bool)
-        return g, k, mg, theta, a1, u1
+        return g, k, mg, theta, a1, rho, safe_div(d, rho[:, None])
 
-    def new_tangent(b: _Beam, j, a1, u1):
-        """Tangent at the new point j, reached from b.cur (npts after the step >= 3)."""
-        pc = _pick(pts, b.cur)
-        q = _pick(pts, j)
+    def new_tangent(w: _Walk, rho, u2, a1):
+        """Tangent at a candidate, reached from the current point by a chord of length
+        ``rho`` and direction ``u2`` (npts after the step >= 3)."""
+        u1 = w.chord_dir
         if tangent in ("circle", "either"):
-            return F.circle_tangent(_pick(pts, b.prev), pc, q)
+            return F.circle_end_tangent(w.chord_len[None], u1, rho[None], u2)
         if tangent == "reflect":
-            d = q - pc
-            u2 = safe_div(d, safe_norm(d))
             # At the third point the tangent at the current one comes from the cone,
             # in the plane of the two chords; afterwards it is carried by reflection.
-            w = u2 - jnp.sum(u2 * u1) * u1
-            wn = safe_norm(w)
-            w = jnp.where(wn > 1e-9, safe_div(w, wn), 0.0)
-            t_cone = jnp.cos(a1) * u1 + jnp.sin(a1) * w
-            t_cur = jnp.where(b.npts >= 3, b.tan, t_cone)
+            v = u2 - jnp.sum(u2 * u1) * u1
+            vn = safe_norm(v)
+            v = jnp.where(vn > 1e-9, safe_div(v, vn), 0.0)
+            t_cone = jnp.cos(a1) * u1 + jnp.sin(a1) * v
+            t_cur = jnp.where(w.npts >= 3, w.tan, t_cone)
             return F.reflect(t_cur, u2)
-        return b.tan
+        return w.tan
 
-    def step(beam: _Beam, _):
-        g, k, mg, theta, a1, u1 = jax.vmap(entry_gains)(beam)  # (K, M)
+    def step(carry: _Carry, _):
+        beam = _Walk(carry, n)
+        # (K, M): gains, skips, merges, thetas, chord lengths (K, M, 3) and directions
+        g, k, mg, theta, a1, rho, u2 = jax.vmap(lambda c: entry_gains(_Walk(c, n)))(carry)
+        if compact:
+            # All a step reads of its chosen candidate, one array: gain, skip and merge,
+            # theta, the point, the chord to it, the tangent there (every candidate's:
+            # cheap beside kernels of their own); the barrier keeps XLA from taking it
+            # apart again. One gather reads the chosen row.
+            tan_c = jax.vmap(lambda c, *a: jax.vmap(
+                lambda r, u: new_tangent(_Walk(c, n), r, u, a[2]))(*a[:2]))(carry, rho, u2, a1)
+            per_cand = jax.lax.optimization_barrier(jnp.concatenate(
+                [g[..., None], (2 * k + mg)[..., None].astype(dt), theta[..., None],
+                 jnp.broadcast_to(pts, g.shape + (3,)), rho[..., None], u2, tan_c], -1))
+            g = per_cand[..., 0]
         ext = beam.score[:, None] + g
         stay = beam.score[:, None] + jnp.where(
             beam.alive, F.null_logit(params, n - 1 - beam.slot), 0.0)[:, None]
@@ -346,62 +440,84 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             # (value, index) reduction element by element
             top = jnp.max(opts, axis=1)
             choice = jnp.min(jnp.where(opts == top[:, None], jnp.arange(m + 1), m + 1), axis=1)
+            bc = carry
         else:
             top, idx = jax.lax.top_k(opts.reshape(-1), k_step)
             parent = idx // (m + 1)
             choice = idx % (m + 1)
+            per = per_cand if compact else (k, mg, theta, rho, u2, a1)
+            bc, per = jax.tree_util.tree_map(lambda x: _pick_rows(x, parent), (carry, per))
+            if compact:
+                per_cand = per
+            else:
+                k, mg, theta, rho, u2, a1 = per
+        b = _Walk(bc, n)
         is_stop = choice == m
-        if k_step == 1:
-            b, kp, mgp, thp, a1p, u1p = beam, k, mg, theta, a1, u1
-        else:
-            b = jax.tree_util.tree_map(lambda x: _pick_rows(x, parent), beam)
-            kp, mgp, thp, a1p, u1p = (_pick_rows(x, parent) for x in (k, mg, theta, a1, u1))
+        ok = ~is_stop
         jj = jnp.clip(choice, 0, m - 1)
-        kk = jnp.where(is_stop, 0, jax.vmap(_pick)(kp, jj))
-        th = jax.vmap(_pick)(thp, jj)
-        ext_ok = ~is_stop
-        merged = ext_ok & jax.vmap(_pick)(mgp, jj)
-        tan_new = jax.vmap(new_tangent)(b, jj, a1p, u1p)
+        if compact:
+            chosen = jnp.take_along_axis(per_cand, jj[:, None, None], axis=1)[:, 0]  # (K, 13)
+            code = chosen[:, 1].astype(jnp.int32)
+            kk, merged, th = code // 2, ok & (code % 2 == 1), chosen[:, 2]
+            q, chord_len, chord_dir, tan_new = (chosen[:, 3:6], chosen[:, 6], chosen[:, 7:10],
+                                                chosen[:, 10:13])
+        else:
+            # one-hot picks: each fuses with the work before it, vectorised over the batch
+            kk, th, merged, chord_len, chord_dir = (jax.vmap(_pick)(x, jj)
+                                                    for x in (k, theta, mg, rho, u2))
+            merged = ok & merged
+            q = _pick_rows(pts, jj)
+            tan_new = jax.vmap(lambda c, *a: new_tangent(_Walk(c, n), *a))(bc, chord_len,
+                                                                            chord_dir, a1)
+        kk = jnp.where(is_stop, 0, kk)
         # a merge of slots (first, first + 1): the chain goes on from the second
         first = b.slot + kk
         new_slot = first + merged.astype(jnp.int32)
-        # one-hot updates: scatters under vmap are slow on CPU
-        hit = ext_ok[:, None] & (jnp.arange(m)[None, :] == jj[:, None])
-        visited = b.visited | hit
-        at = (ext_ok & ~merged)[:, None] & (jnp.arange(n)[None, :] == new_slot[:, None])
-        order = jnp.where(at, jj[:, None].astype(jnp.int32), b.order)
-        a_first = _pick_rows(arcl, first)
-        back = jnp.where(merged, 0.5 * (_pick_rows(arcl, new_slot) - a_first), 0.0)
-        arc_from = _pick_rows(arcl, b.slot) - b.back
-        arc_new = a_first + back - arc_from
-        skipped = F.stepped_over_hidden(a_first - _pick_rows(arcl, b.slot),
-                                        a_first - _pick_rows(arcl, first - 1))
-        hpos = jnp.where(ext_ok & (b.npts < 4), b.npts, 4)
-        head = jnp.where(jnp.arange(4)[None, :] == hpos[:, None], jj[:, None].astype(jnp.int32),
-                         b.head)
-        out = _Beam(
-            score=top,
-            bend=jnp.where(ext_ok, b.bend + th * th, b.bend),
-            alive=b.alive & ext_ok,
-            cur=jnp.where(ext_ok, jj, b.cur).astype(jnp.int32),
-            prev=jnp.where(ext_ok, b.cur, b.prev),
-            prev2=jnp.where(ext_ok, b.prev, b.prev2),
-            npts=b.npts + ext_ok.astype(jnp.int32),
-            slot=new_slot.astype(jnp.int32),
-            arc_last=jnp.where(ext_ok, arc_new, b.arc_last),
-            tan=jnp.where(ext_ok[:, None], tan_new, b.tan),
-            visited=visited,
-            order=order,
-            head=head,
-            gain0=b.gain0,
-            back=jnp.where(ext_ok, back, b.back),
-            skipped=jnp.where(ext_ok, skipped, b.skipped),
-        )
-        return out, None
+        # arc lengths at slots first, new_slot, the current slot and first - 1 (0 past
+        # either end), in one lookup
+        at_slots = jnp.stack([first, new_slot, b.slot, first - 1], 1)
+        arcs = jnp.sum(jnp.where(at_slots[..., None] == jnp.arange(n), arcl, 0.0), -1)
+        a_first, a_new, a_cur, a_before = (arcs[:, i] for i in range(4))
+        back = jnp.where(merged, 0.5 * (a_new - a_first), 0.0)
+        # the new value of each field, and where it is written (None: everywhere; else
+        # where the walk took a step)
+        floats = dict(
+            score=(top, None), bend=(b.bend + th * th, ok),
+            arc_last=(a_first + back - (a_cur - b.back), ok), back=(back, ok),
+            gain0=(b.gain0, None), chord_len=(chord_len, ok), tan=(tan_new, ok), point=(q, ok),
+            chord_dir=(chord_dir, ok))
+        ints = dict(
+            alive=(b.alive & ok, None), cur=(jj, ok), prev=(b.cur, ok), prev2=(b.prev, ok),
+            npts=(b.npts + 1, ok), slot=(new_slot, None),
+            skipped=(F.stepped_over_hidden(a_first - a_cur, a_first - a_before), ok))
+        # one-hot writes of the new row's place in head, visited and order: scatters
+        # under vmap are slow on CPU
+        writes = (("head", b.npts, jj, ok, 4), ("visited", jj, 1, ok, m),
+                  ("order", new_slot, jj, ok & ~merged, n))
+        if compact:
+            # every column written by one elementwise expression, one kernel (new arrays
+            # concatenated were a kernel each)
+            return jax.lax.optimization_barrier(_write(bc, floats, ints, writes, n)), None
+
+        def kept(name, new, hit):
+            old = getattr(b, name)
+            return new if hit is None else jnp.where(
+                hit.reshape(hit.shape + (1,) * (old.ndim - 1)), new, old)
+
+        return _pack(**{k: kept(k, *v) for k, v in {**floats, **ints}.items()}, **{
+            name: jnp.where(hit[:, None] & (jnp.arange(w) == at[:, None]),
+                            jnp.expand_dims(jnp.asarray(val), -1), getattr(b, name))
+            for name, at, val, hit, w in writes}), None
 
     if n > 2:
-        # two steps a loop pass: a single frame (latency) runs about 15 % faster at N = 32
-        beam, _ = jax.lax.scan(step, beam, None, length=n - 2, unroll=2)
+        chord = _pick_rows(pts, beam.cur) - _pick_rows(pts, beam.prev)
+        cn = safe_norm(chord)
+        carry = _pack(**beam._asdict(), point=_pick_rows(pts, beam.cur), chord_len=cn,
+                      chord_dir=safe_div(chord, cn[:, None]))
+        # two steps a loop pass: fewer passes for a single frame (its latency)
+        carry, _ = jax.lax.scan(step, carry, None, length=n - 2, unroll=2)
+        w = _Walk(carry, n)
+        beam = _Beam(**{f: getattr(w, f) for f in _Beam._fields})
     # (an entry that never had a finite score stays -inf: its first gain is -inf too)
     fix = jax.vmap(lambda b: _rescore_first(pts, b, arcl, params, tangent))(beam)
     return beam._replace(score=beam.score + jnp.where(jnp.isfinite(beam.score), fix, 0.0))
@@ -730,7 +846,8 @@ def _choose(score, bend, tie_margin):
 
 
 def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max_skip,
-                tangent, tie_margin, merges, back_from=None, target=None) -> _Chains:
+                tangent, tie_margin, merges, back_from=None, target=None,
+                compact=False) -> _Chains:
     """Walk group ``g`` (traced) of a frame's ``starts``: a plain group, or (``merges``,
     g >= plan.plain) a merge group, the first block's rank g - plan.plain read with
     merges. Every chain is scored (the anchor's fit included) and placed; and whether
@@ -757,7 +874,7 @@ def _walk_group(pts, valid, starts, g, anchor, spec, params, plan: _Plan, *, max
         g = jnp.where(is_back, 0, g)
     walk = functools.partial(_walk_start, pts, valid, spec=spec, params=params,
                              k_beam=plan.k_beam, max_skip=max_skip, tangent=tangent,
-                             merges=merges, merge_on=merge_on)
+                             merges=merges, merge_on=merge_on, compact=compact)
     if plan.k_beam == 1:
         # one greedy walk per start and first-step rank: leaves (S, ranks, ...)
         ranks = (g % plan.passes) * plan.ranks + jnp.arange(plan.ranks)
@@ -856,8 +973,11 @@ def _early_exit_next(c: _Chains, first, back):
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                 max_skip=None, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
-                early_exit=True, merges=True):
+                early_exit=True, merges=True, compact=False):
     """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
+
+    ``compact``: compile for one frame alone (fewer, larger kernels: its latency); the
+    default suits a ``vmap`` over frames. The labels are the same either way.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
     order (N,), labels (M,), score (), ok (), status ().
@@ -869,7 +989,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     starts = _starts(pts, valid, spec, anchor, plan)
     group = functools.partial(_walk_group, pts, valid, starts, anchor=anchor, spec=spec,
                               params=params, plan=plan, max_skip=max_skip, tangent=tangent,
-                              tie_margin=tie_margin, merges=merges)
+                              tie_margin=tie_margin, merges=merges, compact=compact)
     if plan.groups == 1:
         return _finish(pts, valid, bad, group(0).walks(), spec, params, tie_margin,
                        anchor is not None, tangent, max_skip)
@@ -917,7 +1037,8 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     if b == 1:  # no loop around a single frame (latency)
         one = label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
                           beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
-                          tie_margin=tie_margin, early_exit=early_exit, merges=merges)
+                          tie_margin=tie_margin, early_exit=early_exit, merges=merges,
+                          compact=True)
         return jax.tree_util.tree_map(lambda x: x[None], one)
 
     plan = _plan(m, beam, n_starts, early_exit, merges)
@@ -1045,7 +1166,8 @@ def _check_inputs(points, spec, anchor):
     if has_anchor:
         a = _asarray(anchor).astype(pts.dtype)
         if a.shape == (3,):
-            a = (jnp if isinstance(a, jax.Array) else np).broadcast_to(a, (b, 3))
+            # (np.broadcast_to costs as much as a small frame's labeling)
+            a = jnp.broadcast_to(a, (b, 3)) if isinstance(a, jax.Array) else np.tile(a, (b, 1))
         elif a.shape != (b, 3):
             raise ValueError(f"anchor must have shape (3,) or ({b}, 3), got {a.shape}")
     else:

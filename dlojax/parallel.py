@@ -73,6 +73,8 @@ def map_slices(fn: Callable[..., Any], *args, n_workers: int | None = None,
     """
     arrays = [a for a in args if a is not None]
     b = arrays[0].shape[0]
+    if b < 2 * max(int(min_slice), 1):  # too short to cut (a single frame: its latency)
+        return fn(*args)
     w = workers() if n_workers is None else int(n_workers)
     w = min(w, b // max(int(min_slice), 1))
     if w < 2 or getattr(_INSIDE, "flag", False) or not all(map(concrete, arrays)):

@@ -51,9 +51,10 @@ def jit(fn, **kw):
     def call(*args, **kwargs):
         if not all(map(concrete, jax.tree_util.tree_leaves((args, kwargs)))):
             return inner(*args, **kwargs)
-        with lock:
-            if not outer:
-                outer.append(jax.jit(fn, compiler_options=compiler_options(), **kw))
+        if not outer:
+            with lock:
+                if not outer:
+                    outer.append(jax.jit(fn, compiler_options=compiler_options(), **kw))
         try:
             return outer[0](*args, **kwargs)
         except ValueError as e:  # a trace of concrete closure values inside a user's jit

@@ -4,7 +4,9 @@ Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 fo
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
 reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio,
 and without the line-of-sight merge reading (``merges=False``, timed alternately with the
-default); the latency of one jitted frame (median, 99th percentile); the compile time; where
+default); the latency of one jitted frame (median, 99th percentile), the compile time and
+the kernels XLA runs for it (a walk step's, and the rest of a frame that its first group
+of walks settles, counted in the compiled program); where
 the time goes (beam width K, number of starts, one core or all, the early exit, the walks
 of many frames vmapped together or one frame's at a time); and the rate on frames that
 may leave the early exit in doubt (hidden markers, ghosts, loops), with and without it.
@@ -19,13 +21,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import os
+import re
 import time
 
 import jax
 import numpy as np
 
-from dlojax import labeling, sensor, shapes
+from dlojax import field, labeling, sensor, shapes, xla
 from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label
 from dlojax.parallel import workers
 from dlojax.reference import label_reference
@@ -90,6 +94,43 @@ def _unchunked(f):
         jax.clear_caches()
 
 
+_FREE = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+
+
+def kernels(spec, pts, anc, beam):
+    """Kernels XLA on CPU runs for one frame (B = 1, as :func:`label` compiles it): those
+    of one walk step (the walk's loop pass runs two), and those outside the walk's loop
+    for a frame that its first group of walks settles (the group's pass and the rest).
+    Counted in the compiled program: every instruction but parameters, tuples, constants
+    and bitcasts is a kernel (a fusion mostly)."""
+    core = functools.partial(
+        labeling._label_batch, spec=spec, params=None, beam=beam,
+        max_skip=field.max_steps(spec.n_markers, None), tangent="circle",
+        n_starts=DEFAULT_STARTS, has_anchor=True, tie_margin=1.0)
+    text = jax.jit(core, compiler_options=xla.compiler_options()).lower(
+        pts[:1], anc[:1]).compile().as_text()
+    comps, name, entry = {}, None, None
+    for line in text.splitlines():
+        if line.endswith("{") and not line.startswith(" "):
+            name = line.split()[1 if line.startswith("ENTRY") else 0].lstrip("%")
+            entry = name if line.startswith("ENTRY") else entry
+            comps[name] = []
+        elif name and line.startswith("  "):
+            comps[name].append(line)
+
+    def ops(c):
+        return [m.group(1) for m in (re.search(r"= \S+ ([\w-]+)\(", ln) for ln in comps[c])
+                if m and m.group(1) not in _FREE]
+
+    def bodies(c):
+        return [re.search(r"body=%?([\w.\-]+)", ln).group(1) for ln in comps[c]
+                if " while(" in ln]
+
+    group = bodies(entry)[0]
+    walk = bodies(group)[0]
+    return len(ops(walk)) / 2, len(ops(entry)) + len(ops(group))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--beam", type=int, default=1)
@@ -108,7 +149,8 @@ def main():
            "|---|---|---|---|---|---|---|---|"]
     print("\n".join(out), flush=True)
     lat = ["", "## One jitted frame (B = 1): latency and compile time", "",
-           "| N | median ms | p99 ms | compile s |", "|---|---|---|---|"]
+           "| N | median ms | p99 ms | compile s | kernels a walk step | kernels outside the "
+           "walk's loop |", "|---|---|---|---|---|---|"]
     where = ["", "## Where the time goes (B = 1000, frames/s)", "",
              f"| N | default: K=1, {DEFAULT_STARTS} starts, {workers()} cores | "
              f"K=1, {DEFAULT_STARTS} starts, 1 core | K=1, all starts, 1 core | "
@@ -154,7 +196,9 @@ def main():
             label(pts[i:i + 1], spec, anchor=anc[i], beam=k).labels.block_until_ready()
             ts.append(time.perf_counter() - t0)
         ts = 1e3 * np.array(ts)
-        lat.append(f"| {n} | {np.median(ts):.2f} | {np.percentile(ts, 99):.2f} | {comp:.1f} |")
+        per_step, outside = kernels(spec, pts, anc, k)
+        lat.append(f"| {n} | {np.median(ts):.2f} | {np.percentile(ts, 99):.2f} | {comp:.1f} | "
+                   f"{per_step:g} | {outside} |")
         print(lat[-1], flush=True)
         cells = []
         bb = min(1000, max(sizes))

@@ -99,10 +99,15 @@ def test_label_in_vmapped_chunks_equals_frame_by_frame():
     for f in ("order", "labels", "ok", "status"):
         np.testing.assert_array_equal(getattr(whole, f), getattr(inside, f))
     np.testing.assert_allclose(whole.score, inside.score, rtol=1e-5, atol=1e-4)
+    # one frame alone compiles as its own program (label_frame(compact=True): fewer,
+    # larger kernels), so its score agrees to float32 rounding; the labels exactly
     for i in range(b):
         one = label(pts[i], spec, anchor=anchor[i])
-        for a, c in zip(whole, one, strict=True):
-            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(c)[0])
+        for f in ("order", "labels", "ok", "status"):
+            np.testing.assert_array_equal(np.asarray(getattr(whole, f))[i],
+                                          np.asarray(getattr(one, f))[0])
+        np.testing.assert_allclose(np.asarray(whole.score)[i], np.asarray(one.score)[0],
+                                   rtol=1e-5, atol=1e-4)
 
 
 def test_long_batch_in_pieces_equals_one_call(monkeypatch):
