@@ -126,9 +126,12 @@ def kernels(spec, pts, anc, beam):
         return [re.search(r"body=%?([\w.\-]+)", ln).group(1) for ln in comps[c]
                 if " while(" in ln]
 
-    group = bodies(entry)[0]
-    walk = bodies(group)[0]
-    return len(ops(walk)) / 2, len(ops(entry)) + len(ops(group))
+    # the walk's scan inside the loop over groups of starts; a frame walked in one group
+    # (beam > 1: no early exit) has no loop over groups
+    outer = bodies(entry)[0]
+    inner = bodies(outer)
+    walk, group = (inner[0], outer) if inner else (outer, None)
+    return len(ops(walk)) / 2, len(ops(entry)) + (len(ops(group)) if group else 0)
 
 
 def main():
