@@ -133,13 +133,14 @@ class _Beam(NamedTuple):
 # gives every array a step writes a kernel of its own, and for one frame a walk step is
 # all small kernels whose launch costs more than their arithmetic: with a field each,
 # and each value of the chosen candidate picked on its own, a step at N = 32 ran 68
-# kernels; packed, and compact (see _walk_start), about 26 (experiments/bench_label.py counts
-# them).
-_Carry = tuple  # (f (K, 16) float, i (K, 11 + M + N) int32)
+# kernels; packed, and compact (see _walk_start), about 26 (counted by
+# experiments/bench_label.py).
+_Carry = tuple  # (f (K, 15) float, i (K, 11 + M + N) int32)
 _FLOATS = {"score": 0, "bend": 1, "arc_last": 2, "back": 3, "gain0": 4, "chord_len": 5,
            "tan": slice(6, 9), "point": slice(9, 12), "chord_dir": slice(12, 15)}
 _INTS = {"alive": 0, "cur": 1, "prev": 2, "prev2": 3, "npts": 4, "slot": 5, "skipped": 6,
-         "head": slice(7, 11)}  # then visited (M), then order (N)
+         "head": slice(7, 11)}  # then visited (M) from _VISITED, then order (the last N)
+_VISITED = _INTS["head"].stop
 _BOOLS = ("alive", "skipped", "visited")
 
 
@@ -178,8 +179,7 @@ def _write(carry: _Carry, floats, ints, writes, n) -> _Carry:
                 f = put(f, cols.start + j, val[..., j], hit)
     for name, (val, hit) in ints.items():
         i = put(i, _INTS[name], val, hit)
-    start = {"head": _INTS["head"].start, "visited": _INTS["head"].stop,
-             "order": i.shape[-1] - n}
+    start = {"head": _INTS["head"].start, "visited": _VISITED, "order": i.shape[-1] - n}
     for name, at, val, hit, width in writes:
         c = jnp.arange(i.shape[-1]) - start[name]
         w = (c == at[..., None]) & (c < width) & hit[..., None]
@@ -200,7 +200,7 @@ class _Walk:
         if name in _INTS:
             x = self.i[..., _INTS[name]]
         elif name == "visited":
-            x = self.i[..., _INTS["head"].stop:-self.n]
+            x = self.i[..., _VISITED:-self.n]
         elif name == "order":
             return self.i[..., -self.n:]
         else:
@@ -272,11 +272,11 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
     ``merges`` (static): compile the line-of-sight merge reading; ``merge_on`` (traced):
     read each candidate also as a merge (one compiled walk serves the plain groups and
     the merge groups: each call site of a walk compiles anew, some seconds).
-    ``compact`` (static): one frame alone, where a step's some thirty small kernels are
+    ``compact`` (static): one frame alone, where a step's few dozen small kernels are
     its cost (latency): the step reads its chosen candidate from one array and writes
     its carry in place (fewer, larger kernels). In a batch, where the arithmetic counts,
     it picks each value on its own (each pick fuses with the work before it) and the
-    candidates' tangents are not computed.
+    candidates' tangents and chord directions are not computed.
     """
     m = pts.shape[0]
     n = spec.n_markers
@@ -397,7 +397,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             mg = out[2] if merges else None
         if mg is None:
             mg = jnp.zeros(g.shape, bool)
-        return g, k, mg, theta, a1, rho, safe_div(d, rho[:, None])
+        return g, k, mg, theta, a1, rho
 
     def new_tangent(w: _Walk, rho, u2, a1):
         """Tangent at a candidate, reached from the current point by a chord of length
@@ -418,9 +418,10 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
 
     def step(carry: _Carry, _):
         beam = _Walk(carry, n)
-        # (K, M): gains, skips, merges, thetas, chord lengths (K, M, 3) and directions
-        g, k, mg, theta, a1, rho, u2 = jax.vmap(lambda c: entry_gains(_Walk(c, n)))(carry)
+        # (K, M): gains, skips, merges, thetas, chord lengths from the current point
+        g, k, mg, theta, a1, rho = jax.vmap(lambda c: entry_gains(_Walk(c, n)))(carry)
         if compact:
+            u2 = safe_div(pts - beam.point[:, None], rho[..., None])  # chord directions
             # All a step reads of its chosen candidate, one array: gain, skip and merge,
             # theta, the point, the chord to it, the tangent there (every candidate's:
             # cheap beside kernels of their own); the barrier keeps XLA from taking it
@@ -445,12 +446,12 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             top, idx = jax.lax.top_k(opts.reshape(-1), k_step)
             parent = idx // (m + 1)
             choice = idx % (m + 1)
-            per = per_cand if compact else (k, mg, theta, rho, u2, a1)
+            per = per_cand if compact else (k, mg, theta, rho, a1)
             bc, per = jax.tree_util.tree_map(lambda x: _pick_rows(x, parent), (carry, per))
             if compact:
                 per_cand = per
             else:
-                k, mg, theta, rho, u2, a1 = per
+                k, mg, theta, rho, a1 = per
         b = _Walk(bc, n)
         is_stop = choice == m
         ok = ~is_stop
@@ -463,10 +464,10 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
                                                 chosen[:, 10:13])
         else:
             # one-hot picks: each fuses with the work before it, vectorised over the batch
-            kk, th, merged, chord_len, chord_dir = (jax.vmap(_pick)(x, jj)
-                                                    for x in (k, theta, mg, rho, u2))
+            kk, th, merged, chord_len = (jax.vmap(_pick)(x, jj) for x in (k, theta, mg, rho))
             merged = ok & merged
             q = _pick_rows(pts, jj)
+            chord_dir = safe_div(q - b.point, chord_len[:, None])  # the chosen chord's only
             tan_new = jax.vmap(lambda c, *a: new_tangent(_Walk(c, n), *a))(bc, chord_len,
                                                                             chord_dir, a1)
         kk = jnp.where(is_stop, 0, kk)
@@ -504,7 +505,7 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             return new if hit is None else jnp.where(
                 hit.reshape(hit.shape + (1,) * (old.ndim - 1)), new, old)
 
-        return _pack(**{k: kept(k, *v) for k, v in {**floats, **ints}.items()}, **{
+        return _pack(**{f: kept(f, *v) for f, v in {**floats, **ints}.items()}, **{
             name: jnp.where(hit[:, None] & (jnp.arange(w) == at[:, None]),
                             jnp.expand_dims(jnp.asarray(val), -1), getattr(b, name))
             for name, at, val, hit, w in writes}), None
