@@ -32,6 +32,7 @@ __all__ = [
     "hanging",
     "loops",
     "crossing_loops",
+    "ride_over",
     "markers_on",
     "arclength",
     "random_rotation",
@@ -447,6 +448,33 @@ def _ride_over(planar, s, diameter, ramp, min_separation, depth):
     # round the edges with a raised-cosine window
     win = jnp.cos(0.5 * jnp.pi * jnp.minimum(near / ramp, 1.0)) ** 2
     return diameter * (held @ win.T) / jnp.sum(win, axis=-1)
+
+
+def ride_over(planar, length, diameter=CABLE_DIAMETER, ramp=0.03, min_separation=None,
+              depth=3):
+    """Heights that lift a cable laid on a table over the parts laid before it.
+
+    The crossing rule of :func:`crossing_loops`, for any planar centreline: where the cable
+    passes closer than 1.5 ``diameter`` (in plan) over a part at least ``min_separation``
+    earlier along it, it rides one ``diameter`` above that part, on raised-cosine ramps
+    ``ramp`` long each side; up to ``depth`` parts stack (static).
+
+    Args:
+        planar: (B, P, 3) polylines evenly spaced in arc length, metres (z is ignored).
+        length: their arc length, metres (the points are ``length / (P-1)`` apart).
+        diameter: cable diameter, metres.
+        ramp: ramp length, metres.
+        min_separation: arc length, metres, below which two parts do not ride over each
+            other (default 5 ``diameter``).
+        depth: most parts stacked, static.
+
+    Returns:
+        (B, P) heights above the table, metres. Memory goes as B P^2.
+    """
+    planar = jnp.asarray(planar)
+    s = jnp.arange(planar.shape[1], dtype=planar.dtype) * (length / (planar.shape[1] - 1))
+    sep = 5.0 * diameter if min_separation is None else min_separation
+    return _ride_over(planar, s, diameter, ramp, sep, int(depth))
 
 
 @partial(jax.jit, static_argnames=("batch", "n_points", "max_loops"))
