@@ -6,13 +6,24 @@ Under piecewise constant curvature an arc of length ``L`` leaving ``p`` along ``
 the locus ``rho*(theta) = L sin(theta) / theta``. The measurement is Gaussian around that
 locus in the dimensionless coordinates ``(r, theta)`` with ``r = rho / L``:
 
-    log p(q | p) = max over mu in [0, pi] of log N([r, theta]; [sinc(mu), mu], Sigma).
+    log p(q | p) = max over mu in [0, pi] of log N([r, theta]; [sinc(mu), mu], Sigma)
+
+(the Gaussian's core; see below for its tail).
 
 The maximum over ``mu`` is taken in closed form to first order (the Sampson distance: the
 Mahalanobis distance to the locus linearised at ``mu = theta``), which is exact on the
 locus, smooth, and O(1) per pair instead of a grid over ``mu``:
 
     d^2 = (r - sinc(theta))^2 / (n^T Sigma n),   n = (1, -sinc'(theta)).
+
+The residual ``e = r - sinc(theta)`` is not Gaussian on a real cable: markers placed by
+hand sit some per cent off the nominal spacing, and a cable's curvature changes at the
+markers (tape, stiff sections), which a tangent from the last points cannot foresee. A
+Gaussian tight enough for the sensor noise then calls such a marker an outlier. The
+residual's density is therefore a two-part mixture (:func:`residual_log_density`): a core
+of variance ``n^T Sigma n`` (sensor noise and the constant-curvature model) and, with
+weight ``w``, a tail whose variance adds ``tau^2`` (spacing error and unmodelled bending,
+relative to the arc), so that a marker 15 % off the spacing costs a few nats, not twelve.
 
 Making ``r`` relative to the arc length ``L`` keeps one parameter set valid for any
 spacing and cable length; only the noise part of ``Sigma`` depends on ``noise / L``
@@ -42,6 +53,9 @@ __all__ = [
     "occlusion_penalty",
     "outlier_penalty",
     "bend_weight",
+    "tail_std",
+    "tail_weight",
+    "residual_log_density",
     "inv_sinc",
     "fast_inv_sinc",
     "dsinc",
@@ -64,6 +78,12 @@ __all__ = [
 # The default tracker noise (Polaris-class), metres per coordinate.
 NOISE_STD = 0.25e-3
 
+MERGE_OCCLUSIONS = 1.5
+"""Occlusion penalties a line-of-sight merge is charged for its two hidden markers: one
+event (two markers on one camera ray), dearer than one hidden marker, cheaper than two
+independent ones. At two, the residual's tail made a merged detection read as a marker
+off the spacing cheaper than the merge (experiments/label_accuracy.py's merge cells)."""
+
 
 class FieldParams(NamedTuple):
     """Learnable parameters of the field and the walk (a pytree; every leaf a float array).
@@ -76,6 +96,9 @@ class FieldParams(NamedTuple):
             chain or missing at its ends).
         log_outlier: log of the penalty (nats) per detection that no chain explains.
         log_bend: log of the weight w of the bending prior ``-w theta^2`` per step.
+        log_tail: log of tau, the standard deviation the residual's tail adds, relative
+            to the arc (per spanned arc: a step of k arcs adds ``k tau^2``).
+        tail_logit: logit of the tail's weight in the residual's mixture.
     """
 
     sigma_chol: jax.Array
@@ -83,6 +106,8 @@ class FieldParams(NamedTuple):
     log_occlusion: jax.Array
     log_outlier: jax.Array
     log_bend: jax.Array
+    log_tail: jax.Array
+    tail_logit: jax.Array
 
 
 def default_params(
@@ -93,6 +118,8 @@ def default_params(
     occlusion: float = math.log(10.0),
     outlier: float = 5.0,
     bend: float = 0.5,
+    tail: float = 0.15,
+    tail_weight: float = 0.3,
 ) -> FieldParams:
     """Parameters derived from geometry and the tracker noise.
 
@@ -102,7 +129,12 @@ def default_params(
     curvature varies) and ``var_theta = (3 noise / delta)^2 + model_theta^2`` (a local
     tangent from three noisy points is off by a few noise/delta; ``model_theta`` (rad) is
     the tangent's model error where the curvature changes between segments).
-    The slack ``sigma_L`` is 4 standard deviations of ``r``. The occlusion penalty is the
+    The residual's tail (:func:`residual_log_density`) has ``tau = tail``: a user knows the
+    spacing to a few per cent at best, hand-placed markers sit up to 15 % off it (one
+    tau), and a kink at a marker moves the candidate off the locus by ``1 - sinc(theta)``
+    (0.16 at 1 rad); ``tail_weight`` 0.3 says about one step in three may be such a step.
+    The slack ``sigma_L`` is :func:`slack_of` the two (a chord is never longer than its
+    arc, but a gap may be longer than the nominal spacing). The occlusion penalty is the
     log-odds of a marker being hidden at a tracker that loses about 1 marker in 10; an
     outlier costs 5 nats, so a candidate is accepted up to about 4 sigma off the locus;
     the bending prior is a Gaussian on theta of 1 rad standard deviation, so it breaks
@@ -124,11 +156,20 @@ def default_params(
     f = jnp.float32
     return FieldParams(
         sigma_chol=jnp.stack([jnp.log(s_r), jnp.zeros_like(s_r), jnp.log(s_t)]).astype(f),
-        log_slack=jnp.log(4.0 * s_r).astype(f),
+        log_slack=jnp.log(slack_of(s_r, tail)).astype(f),
         log_occlusion=jnp.array(math.log(occlusion), f),
         log_outlier=jnp.array(math.log(outlier), f),
         log_bend=jnp.array(math.log(bend), f),
+        log_tail=jnp.array(math.log(tail), f),
+        tail_logit=jnp.array(math.log(tail_weight / (1.0 - tail_weight)), f),
     )
+
+
+def slack_of(s_r, tau, n_sigma: float = 4.0):
+    """sigma_L / delta for a core standard deviation ``s_r`` of ``r`` and a tail ``tau``:
+    ``n_sigma`` of the core and two of the tail's (a gap up to 2 tau longer than the
+    nominal spacing stays within reach)."""
+    return n_sigma * s_r + 2.0 * tau
 
 
 def _chol(params: FieldParams):
@@ -160,6 +201,33 @@ def outlier_penalty(params: FieldParams) -> jax.Array:
 def bend_weight(params: FieldParams) -> jax.Array:
     """Weight w of the bending prior ``-w theta^2`` per step."""
     return jnp.exp(params.log_bend)
+
+
+def tail_std(params: FieldParams) -> jax.Array:
+    """tau, the standard deviation the residual's tail adds per arc (relative)."""
+    return jnp.exp(params.log_tail)
+
+
+def tail_weight(params: FieldParams) -> jax.Array:
+    """w, the tail's weight in the residual's mixture, in (0, 1)."""
+    return jax.nn.sigmoid(params.tail_logit)
+
+
+def residual_log_density(e, var, params: FieldParams, arcs=1.0):
+    """Log-density of the locus residual ``e`` of core variance ``var`` (any shapes that
+    broadcast), relative to the core Gaussian's normaliser at ``var``.
+
+    The mixture ``(1 - w) N(e; 0, var) + w N(e; 0, var + arcs tau^2)``: without a tail
+    (``w -> 0``) it is ``-e^2 / (2 var)``, the Gaussian's exponent; the caller adds the
+    normaliser it always did. ``arcs``: the arcs the step spans (the tail's variance grows
+    with them, as the core's does).
+    """
+    tau2 = jnp.exp(2.0 * params.log_tail) * arcs
+    ratio = 1.0 + tau2 / var  # (var + arcs tau^2) / var
+    core = jax.nn.log_sigmoid(-params.tail_logit) - 0.5 * e * e / var
+    tail = (jax.nn.log_sigmoid(params.tail_logit) - 0.5 * e * e / (var * ratio)
+            - 0.5 * jnp.log(ratio))
+    return jnp.logaddexp(core, tail)
 
 
 def dsinc(theta):
@@ -241,7 +309,8 @@ def log_likelihood(r, theta, params: FieldParams, skip=1):
     var = kf * locus_variance(ds, params)
     e = r - sinc_arc(theta)
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2]) + 2.0 * jnp.log(kf)
-    return -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * logdet
+    return (residual_log_density(e, var, params, kf) - math.log(2.0 * math.pi)
+            - 0.5 * logdet)
 
 
 def free_angle_log_likelihood(r, params: FieldParams, skip=1):
@@ -256,7 +325,8 @@ def free_angle_log_likelihood(r, params: FieldParams, skip=1):
     l11 = _chol(params)[0]
     e = jnp.maximum(r - 1.0, 0.0)
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2]) + 2.0 * jnp.log(kf)
-    return -0.5 * e * e / (kf * l11 * l11) - math.log(2.0 * math.pi) - 0.5 * logdet
+    return (residual_log_density(e, kf * l11 * l11, params, kf) - math.log(2.0 * math.pi)
+            - 0.5 * logdet)
 
 
 def polar(base, tangent, q):
@@ -507,9 +577,9 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
     a gap after a line-of-sight merge, see below); every step is that much longer.
     ``merge`` (bool, the shape of ``rho``): candidates that may also be read as a
     line-of-sight merge, one detection at the mean of the markers of slots k and k + 1:
-    it sits half a gap past slot k, both markers are hidden (two occlusion penalties, the
-    convention of the labels: a merged detection stands for no single marker) and the
-    detection is explained. Each such candidate takes the better of its two readings.
+    it sits half a gap past slot k, both markers are hidden (the convention of the labels:
+    a merged detection stands for no single marker; charged :data:`MERGE_OCCLUSIONS`
+    occlusion penalties) and the detection is explained. Each such candidate takes the better of its two readings.
 
     Returns:
         (gain, k), or (gain, k, merged) with ``merge``: the first slot the step reaches
@@ -537,7 +607,7 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
         ok = arc > 0
         arc = jnp.where(ok, arc, 1.0)
         e = rho / arc - sinc
-        ll = -0.5 * e * e / (arcs * lvar) - jnp.log(arcs)
+        ll = residual_log_density(e, arcs * lvar, params, arcs) - jnp.log(arcs)
         gain = ll + base - occ * hidden
         return gain, ok & (rho <= arc * (1.0 + sl))
 
@@ -574,6 +644,7 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
         km = skip_of(want, mid, kmax - 1)
         kmf = km.astype(rho.dtype)
         arc_m = entry(mid, km)
-    gain_m, ok_m = judged(jnp.where(arc_m > 0, arc_m + b, 0.0), kmf + 0.5 + half, kmf + 1.0)
+    gain_m, ok_m = judged(jnp.where(arc_m > 0, arc_m + b, 0.0), kmf + 0.5 + half,
+                          kmf - 1.0 + MERGE_OCCLUSIONS)
     better = merge & mask & ok_m & (kmax >= 2) & (gain_m > gain)
     return jnp.where(better, gain_m, gain), jnp.where(better, km, k), better

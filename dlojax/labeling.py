@@ -981,19 +981,103 @@ def _early_exit_next(c: _Chains, first, back):
     return go_back, (first | back) & ~c.sure & ~go_back
 
 
+WIDE_BEAM = 4
+"""K of the wide search: the beam a frame in doubt is labelled again with (see
+:func:`chain_doubt`); 0 turns the wide search off."""
+
+TURN_DOUBT = 1.0
+"""Radians: a chain that turns by more than this between two consecutive one-gap chords is
+in doubt (a greedy walk commits at a crossing of loops, where the chain turns sharply)."""
+
+
+def chain_doubt(pts, valid, order, labels, ok, spec, params):
+    """Whether a greedy chain is in doubt, so that the frame is searched wide (one frame).
+
+    A chain is in doubt where it was not found at all (``~ok``); where a detection it left
+    out could fill one of its hidden slots (within reach of the seen markers on both sides
+    of that slot: a greedy step that skipped a detected marker, e.g. a gap shorter than
+    the spacing); where two seen neighbours lie further apart than their arc allows; or
+    where it turns by more than :data:`TURN_DOUBT` between consecutive chords (loops,
+    crossings). Such a frame is labelled again by a beam over whole chains
+    (:data:`WIDE_BEAM`), and the likelier chain is kept.
+
+    Args:
+        pts, valid: (M, 3) rows (metres) and (M,) which are detections.
+        order: (N,) the chain, row per slot (-1 hidden); labels: (M,); ok: ().
+    """
+    n = order.shape[0]
+    arcl = spec.arclengths.astype(pts.dtype)
+    sl = F.slack(params)
+    slots = jnp.arange(n)
+    seen = order >= 0
+    at = _pick_rows(pts, jnp.clip(order, 0, pts.shape[0] - 1))  # (N, 3)
+    before = jax.lax.cummax(jnp.where(seen, slots, -1))
+    after = jax.lax.cummin(jnp.where(seen, slots, n)[::-1])[::-1]
+    left = valid & (labels < 0)
+    d = safe_norm(pts[:, None, :] - at[None, :, :])  # (M, N): row to each slot's marker
+
+    def within(nb):
+        """(M, N): each row within reach of the seen marker ``nb`` (N,) of each slot."""
+        has = (nb >= 0) & (nb < n)
+        nbc = jnp.clip(nb, 0, n - 1)
+        arc = jnp.abs(arcl - _lookup(arcl, nbc))
+        dist = jnp.take_along_axis(d, jnp.broadcast_to(nbc, d.shape), axis=1)
+        return jnp.where(has, dist <= arc * (1.0 + sl), True), has
+
+    r_b, has_b = within(before)
+    r_a, has_a = within(after)
+    fillable = jnp.any(left[:, None] & r_b & r_a & (~seen & (has_b | has_a))[None, :])
+    # consecutive seen slots: spans no longer than their arcs allow, turning gently
+    nxt = jnp.concatenate([after[1:], jnp.full((1,), n, after.dtype)])
+    pair = seen & (nxt < n)
+    q = _lookup(order, nxt)
+    chord = _pick_rows(pts, jnp.clip(q, 0, pts.shape[0] - 1)) - at
+    clen = safe_norm(chord)
+    arc = _lookup(arcl, nxt) - arcl
+    too_long = jnp.any(pair & (clen > arc * (1.0 + sl)))
+    u = safe_div(chord, clen[:, None])
+    one_gap = pair & (nxt == slots + 1)
+    both = one_gap & jnp.concatenate([one_gap[1:], jnp.zeros((1,), bool)])
+    cos_turn = jnp.sum(u * jnp.concatenate([u[1:], u[-1:]]), -1)
+    sharp = jnp.any(both & (cos_turn < jnp.cos(TURN_DOUBT)))
+    return ~ok | fillable | too_long | sharp
+
+
+def _likelier(a: Labeling, b: Labeling) -> Labeling:
+    """The labeling of the higher score, ``a`` on a tie (one frame or a batch)."""
+    take_b = b.score > a.score
+    return jax.tree_util.tree_map(
+        lambda x, y: jnp.where(take_b.reshape(take_b.shape + (1,) * (x.ndim - take_b.ndim)),
+                               y, x), a, b)
+
+
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                 max_skip=None, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
-                early_exit=True, merges=True, compact=False):
+                early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM):
     """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
 
     ``compact``: compile for one frame alone (fewer, larger kernels: its latency); the
     default suits a ``vmap`` over frames. The labels are the same either way.
+    ``wide_beam``: K of the wide search of a chain in doubt (:func:`chain_doubt`), where
+    the walk is greedy (``beam=1``); 0 for none. Under a ``vmap`` both searches run for
+    every frame (a ``lax.cond`` becomes a select); :func:`label` searches only the frames
+    in doubt.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
     order (N,), labels (M,), score (), ok (), status ().
     """
     n = spec.n_markers
     max_skip = F.max_steps(n, max_skip)
+    if int(beam) == 1 and wide_beam:
+        kw = dict(max_skip=max_skip, tangent=tangent, n_starts=n_starts,
+                  tie_margin=tie_margin, merges=merges, compact=compact)
+        lab = label_frame(points, spec, params, anchor, early_exit=early_exit, wide_beam=0,
+                          **kw)
+        pts, valid, _ = _sanitize(points)
+        doubt = chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
+        return jax.lax.cond(doubt, lambda: _likelier(lab, label_frame(
+            points, spec, params, anchor, beam=wide_beam, early_exit=False, wide_beam=0,
+            **kw)), lambda: lab)
     plan = _plan(points.shape[0], beam, n_starts, early_exit, merges)
     pts, valid, bad = _sanitize(points)
     starts = _starts(pts, valid, spec, anchor, plan)
@@ -1036,7 +1120,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
-                 has_anchor, tie_margin, early_exit=True, merges=True):
+                 has_anchor, tie_margin, early_exit=True, merges=True, wide_beam=WIDE_BEAM):
     _TRACES["n"] += 1
     if params is None:
         # Built here rather than eagerly per call: a dozen small ops cost more than a
@@ -1048,7 +1132,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         one = label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
                           beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                           tie_margin=tie_margin, early_exit=early_exit, merges=merges,
-                          compact=True)
+                          compact=True, wide_beam=wide_beam)
         return jax.tree_util.tree_map(lambda x: x[None], one)
 
     plan = _plan(m, beam, n_starts, early_exit, merges)
@@ -1118,11 +1202,52 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         return _finish(pts, valid, bad, ch, spec, params, tie_margin, has_anchor, tangent,
                        max_skip)
 
-    return jax.vmap(finish)(points, per_frame)
+    greedy = jax.vmap(finish)(points, per_frame)
+    if beam != 1 or not wide_beam:
+        return greedy
+    return _search_wide(points, anchor, greedy, spec, params, has_anchor=has_anchor,
+                        beam=wide_beam, max_skip=max_skip, tangent=tangent,
+                        n_starts=n_starts, tie_margin=tie_margin, merges=merges)
+
+
+def _search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, beam,
+                 **kw) -> Labeling:
+    """``greedy`` with each frame whose chain is in doubt (:func:`chain_doubt`) labelled
+    again by a beam of ``beam`` chains a start, the likelier chain kept: the frames in
+    doubt are gathered to the front and walked a chunk at a time (a ``while_loop``
+    that runs no pass where no frame is in doubt)."""
+    b, m = points.shape[0], points.shape[1]
+
+    def doubt_of(p, lab):
+        pts, valid, _ = _sanitize(p)
+        return chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
+
+    doubt = jax.vmap(doubt_of)(points, greedy)
+    count = jnp.sum(doubt, dtype=jnp.int32)
+    plan = _plan(m, beam, kw["n_starts"], False, kw["merges"])
+    c = chunk_frames(m, plan.width * plan.groups, b)
+    queue = jnp.concatenate([jnp.nonzero(doubt, size=b, fill_value=b)[0].astype(jnp.int32),
+                             jnp.full((c,), b, jnp.int32)])
+
+    def walk(p, a):
+        return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
+                           early_exit=False, wide_beam=0, **kw)
+
+    def take(state):
+        head, out = state
+        f = jax.lax.dynamic_slice(queue, (head,), (c,))
+        fc = jnp.minimum(f, b - 1)
+        mine = jax.tree_util.tree_map(lambda x: x[fc], out)
+        got = _likelier(mine, jax.vmap(walk)(points[fc], anchor[fc]))
+        out = jax.tree_util.tree_map(lambda acc, x: acc.at[f].set(x, mode="drop"), out, got)
+        return head + c, out
+
+    return jax.lax.while_loop(lambda st: st[0] < count, take,
+                              (jnp.asarray(0, jnp.int32), greedy))[1]
 
 
 _STATIC = ("beam", "max_skip", "tangent", "n_starts", "has_anchor", "tie_margin",
-           "early_exit", "merges")
+           "early_exit", "merges", "wide_beam")
 _batched_core = xla.jit(_label_batch, static_argnames=_STATIC)
 
 
@@ -1188,7 +1313,8 @@ def _check_inputs(points, spec, anchor):
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
           beam: int = 1, max_skip: int | None = None, tangent: str = "circle",
           n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
-          early_exit: bool = True, merges: bool = True) -> Labeling:
+          early_exit: bool = True, merges: bool = True,
+          wide_beam: int = WIDE_BEAM) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 
     Args:
@@ -1225,6 +1351,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             still settle it. Otherwise every start is walked, in groups, and the choice is
             as with False (which walks them all at once: faster on frames with hidden
             markers or loops).
+        wide_beam: where the walk is greedy (``beam=1``), each frame whose chain is in
+            doubt (:func:`chain_doubt`: a detection left out that could fill a hidden
+            slot, a span longer than its arc, a sharp turn, no chain) is labelled again
+            by a beam of this many chains a start over whole chains, and the likelier
+            chain is kept; 0 turns it off.
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
@@ -1248,6 +1379,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
     if int(beam) < 1:
         raise ValueError(f"beam must be >= 1, got {beam}")
+    if int(wide_beam) < 0:
+        raise ValueError(f"wide_beam must be >= 0, got {wide_beam}")
     if max_skip is not None and int(max_skip) < 1:
         raise ValueError(f"max_skip must be >= 1 or None, got {max_skip}")
     if n_starts is not None and int(n_starts) < 1:
@@ -1257,7 +1390,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         max_skip=F.max_steps(spec.n_markers, max_skip),
         tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
         has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit),
-        merges=bool(merges))
+        merges=bool(merges), wide_beam=int(wide_beam))
     b = pts.shape[0]
     if b <= BATCH_FRAMES or not concrete(pts):
         return map_slices(core, pts, a)

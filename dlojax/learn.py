@@ -100,7 +100,8 @@ __all__ = [
 ]
 
 _FORMAT = "dlojax.FieldParams"
-_VERSION = 1
+_VERSION = 2
+_SINCE_V2 = ("log_tail", "tail_logit")  # leaves a version-1 file lacks
 
 
 class FitResult(NamedTuple):
@@ -245,7 +246,9 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams,
         # Where the noise model is calibrated: a one-slot step with a circle tangent
         # through three consecutive markers (a tangent across a gap holds model error).
         dens_w = has_next & (t >= 2) & (cslot[tp1] - cslot[tm2] == 3)
-        dens = jnp.where(dens_w, 0.5 * e * e / var + 0.5 * jnp.log(2.0 * math.pi * var), 0.0)
+        nll = -F.residual_log_density(e, var, params, k.astype(pts.dtype)) \
+            + 0.5 * jnp.log(2.0 * math.pi * var)
+        dens = jnp.where(dens_w, nll, 0.0)
         return sel, sel_w.astype(pts.dtype), dens, dens_w.astype(pts.dtype)
 
     return jax.vmap(step)(jnp.arange(n))
@@ -286,9 +289,11 @@ def chain_loss(params: F.FieldParams, points, order, spec: DLOSpec, *,
 
 
 def set_slack(params: F.FieldParams, n_sigma: float = 4.0) -> F.FieldParams:
-    """``sigma_L`` set to ``n_sigma`` standard deviations of ``r`` of the fitted Sigma."""
+    """``sigma_L`` set from the fitted Sigma and tail (:func:`dlojax.field.slack_of`:
+    ``n_sigma`` standard deviations of ``r``'s core, two of its tail)."""
     s_r = jnp.exp(params.sigma_chol[0])
-    return params._replace(log_slack=jnp.log(n_sigma * s_r).astype(params.log_slack.dtype))
+    sl = F.slack_of(s_r, F.tail_std(params), n_sigma)
+    return params._replace(log_slack=jnp.log(sl).astype(params.log_slack.dtype))
 
 
 def scale_params(params: F.FieldParams, factor: float) -> F.FieldParams:
@@ -302,6 +307,8 @@ def scale_params(params: F.FieldParams, factor: float) -> F.FieldParams:
         log_occlusion=params.log_occlusion + lf,
         log_outlier=params.log_outlier + lf,
         log_bend=params.log_bend + lf,
+        log_tail=params.log_tail + lf,
+        tail_logit=params.tail_logit,
     )
 
 
@@ -423,23 +430,24 @@ def _full_loss(params, points, order, spec, weights, max_skip, same_skip=False):
 # ---------------------------------------------------------------------------------------
 # The prior and the full-batch Newton fit
 
-# The fit moves these six coordinates; the slack is a hard gate (zero gradient), held.
+# The fit moves these eight coordinates; the slack is a hard gate (zero gradient), held.
 def _to_vec(p: F.FieldParams):
     return jnp.concatenate([p.sigma_chol, p.log_occlusion[None], p.log_outlier[None],
-                            p.log_bend[None]])
+                            p.log_bend[None], p.log_tail[None], p.tail_logit[None]])
 
 
 def _from_vec(v, log_slack) -> F.FieldParams:
     return F.FieldParams(sigma_chol=v[:3], log_slack=log_slack, log_occlusion=v[3],
-                         log_outlier=v[4], log_bend=v[5])
+                         log_outlier=v[4], log_bend=v[5], log_tail=v[6], tail_logit=v[7])
 
 
 class Prior(NamedTuple):
     """A Gaussian prior on the free coordinates of the parameters (see :func:`default_prior`).
 
     Attributes:
-        center: (6,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend]``.
-        scale: (6,) standard deviation of each coordinate.
+        center: (8,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend,
+            log tau, tail logit]``.
+        scale: (8,) standard deviation of each coordinate.
     """
 
     center: jax.Array
@@ -456,7 +464,9 @@ def default_prior(spec: DLOSpec | None = None, noise_std: float = F.NOISE_STD,
     value with ``log_std`` (1: the derivations are order-of-magnitude arguments, right
     within a factor of e at one standard deviation); the off-diagonal ``l21`` is normal
     around 0 with the derived ``sqrt(Sigma_tt)`` as its standard deviation (a correlation
-    of about +-0.7 at one standard deviation). It enters the fit as a proper prior: its
+    of about +-0.7 at one standard deviation); the tail's logit is normal around its
+    derived value with ``log_std`` too (a weight of 0.2 then spans about 0.08-0.4). It
+    enters the fit as a proper prior: its
     negative log-density is added to the summed negative log-likelihood of all steps (so
     to the per-step mean divided by the number of steps), which makes it negligible where
     the frames determine a parameter and decisive where they do not.
@@ -469,7 +479,7 @@ def default_prior(spec: DLOSpec | None = None, noise_std: float = F.NOISE_STD,
     different starts end at different points of these flat valleys.
     """
     c = _to_vec(F.default_params(spec, noise_std=noise_std))
-    s = jnp.full((6,), float(log_std), jnp.float32)
+    s = jnp.full(c.shape, float(log_std), jnp.float32)
     s = s.at[1].set(jnp.exp(c[2]))
     return Prior(center=c.astype(jnp.float32), scale=s)
 
@@ -854,12 +864,16 @@ def load_fit(path):
             raise ValueError(f"{path}: parameter file version {int(z['version'])} is newer "
                              f"than this dlojax reads ({_VERSION})")
         leaves = {}
+        ref = F.default_params()
         for name in F.FieldParams._fields:
             k = f"param_{name}"
-            if k not in keys:
+            if k in keys:
+                leaves[name] = jnp.asarray(z[k], jnp.float32)
+            elif name in _SINCE_V2 and int(z["version"]) < 2:
+                # a fit from before the residual's tail: it had none, so the default one
+                leaves[name] = getattr(ref, name)
+            else:
                 raise ValueError(f"{path}: missing parameter {name!r}")
-            leaves[name] = jnp.asarray(z[k], jnp.float32)
-        ref = F.default_params()
         for name in F.FieldParams._fields:
             if leaves[name].shape != getattr(ref, name).shape:
                 raise ValueError(f"{path}: parameter {name!r} has shape "

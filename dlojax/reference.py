@@ -20,6 +20,9 @@ __all__ = ["label_reference"]
 FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
 EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
 END_NEIGHBOURS = 10  # see dlojax.labeling.END_NEIGHBOURS
+MERGE_OCCLUSIONS = 1.5  # see dlojax.field.MERGE_OCCLUSIONS
+WIDE_BEAM = 4  # see dlojax.labeling.WIDE_BEAM
+TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
 
 
 def _p(params):
@@ -32,6 +35,8 @@ def _p(params):
         occ=math.exp(float(params.log_occlusion)),
         out=math.exp(float(params.log_outlier)),
         bend=math.exp(float(params.log_bend)),
+        tau2=math.exp(2.0 * float(params.log_tail)),
+        w=1.0 / (1.0 + math.exp(-float(params.tail_logit))),
     )
 
 
@@ -69,11 +74,28 @@ def _inv_sinc(x):
     return th
 
 
+def _mixture(e, var, k, p):
+    """The residual's log-density, core and tail (dlojax.field.residual_log_density)."""
+    vt = var + k * p["tau2"]
+    core = math.log(1.0 - p["w"]) - 0.5 * e * e / var
+    tail = math.log(p["w"]) + 0.5 * np.log(var / vt) - 0.5 * e * e / vt
+    return np.logaddexp(core, tail)
+
+
 def _ll(r, theta, k, p):
     ds = _dsinc(theta)
     var = k * (p["s11"] - 2.0 * p["s12"] * ds + p["s22"] * ds * ds)
     e = r - _sinc(theta)
-    return -0.5 * e * e / var - math.log(2.0 * math.pi) - 0.5 * (p["logdet"] + 2.0 * np.log(k))
+    return _mixture(e, var, k, p) - math.log(2.0 * math.pi) - 0.5 * (p["logdet"] + 2.0 * np.log(k))
+
+
+def _ll_free(r, k, p):
+    """:func:`_ll` at the angle that puts ``r`` on the locus (a step with no tangent):
+    within reach the residual is 0, beyond it r - 1 at theta = 0, where n^T Sigma n is
+    Sigma_11 (dlojax.field.free_angle_log_likelihood)."""
+    e = np.maximum(r - 1.0, 0.0)
+    return (_mixture(e, k * p["s11"], k, p) - math.log(2.0 * math.pi)
+            - 0.5 * (p["logdet"] + 2.0 * np.log(k)))
 
 
 def _norm(v):
@@ -117,13 +139,14 @@ def _gain(rho, theta, mask, slot, arcl, p, max_skip, back=0.0, merge=None):
     arc_ok = slot + k <= n - 1
     arc = np.where(arc > 0, arc, 1.0)
     r = rho / arc
-    if theta is None:
+    free = theta is None
+    if free:
         theta = _inv_sinc(r)
     half = 0.5 if back > 0 else 0.0
     arc = np.where(arc_ok, arc + back, arc)
     r = rho / arc
-    g = (_ll(r, theta, k + half, p) - p["occ"] * (k - 1) - p["bend"] * theta * theta
-         + p["out"])
+    ll = _ll_free(r, k + half, p) if free else _ll(r, theta, k + half, p)
+    g = ll - p["occ"] * (k - 1) - p["bend"] * theta * theta + p["out"]
     ok = mask & arc_ok & (rho <= arc * (1.0 + p["slack"]))
     g = np.where(ok, g, -np.inf)
     if merge is None:
@@ -134,7 +157,8 @@ def _gain(rho, theta, mask, slot, arcl, p, max_skip, back=0.0, merge=None):
         mid = 0.5 * (arc_k[:-1] + arc_k[1:])
         km = 1 + (0.5 * (mid[:-1] + mid[1:])[None, :] < want[:, None]).sum(-1)
         arc_m = mid[km - 1] + back
-        gm = (_ll(rho / arc_m, theta, km + 0.5 + half, p) - p["occ"] * (km + 1)
+        gm = (_ll(rho / arc_m, theta, km + 0.5 + half, p)
+              - p["occ"] * (km - 1 + MERGE_OCCLUSIONS)
               - p["bend"] * theta * theta + p["out"])
         merged = merge & (rho <= arc_m * (1.0 + p["slack"])) & (gm > g)
         g, k = np.where(merged, gm, g), np.where(merged, km, k)
@@ -325,8 +349,10 @@ def _anchor_fit(pts, e, anchor, arcl, p, tangent):
             else:
                 if rho > arcl[hh] * (1.0 + p["slack"]):
                     continue
-                th = float(_inv_sinc(rho / arcl[hh])) if theta is None else theta
-                f = float(_ll(rho / arcl[hh], th, hh, p)) - p["bend"] * th**2
+                r = rho / arcl[hh]
+                th = float(_inv_sinc(r)) if theta is None else theta
+                ll = _ll_free(r, hh, p) if theta is None else _ll(r, th, hh, p)
+                f = float(ll) - p["bend"] * th**2
             if f > best[0]:
                 best = (f, end == 1, hh)
     return best
@@ -511,9 +537,38 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     return Labeling(order, labels, score, True, FrameStatus.OK)
 
 
+def _in_doubt(points, lab, arcl, p):
+    """dlojax.labeling.chain_doubt, one frame, loops over slots and rows."""
+    if not lab.ok:
+        return True
+    n = arcl.shape[0]
+    valid = np.all(np.isfinite(points), axis=1)
+    seen = [k for k in range(n) if lab.order[k] >= 0]
+    at = {k: points[lab.order[k]] for k in seen}
+    reach = 1.0 + p["slack"]
+    for h in range(n):  # a hidden slot a left-out detection could fill
+        if lab.order[h] >= 0:
+            continue
+        nbs = [k for k in (max([k for k in seen if k < h], default=None),
+                           min([k for k in seen if k > h], default=None)) if k is not None]
+        for row in np.where(valid & (lab.labels < 0))[0]:
+            if nbs and all(_norm(points[row] - at[k]) <= abs(arcl[h] - arcl[k]) * reach
+                           for k in nbs):
+                return True
+    for a, b in zip(seen[:-1], seen[1:]):  # spans no longer than their arcs allow
+        if _norm(at[b] - at[a]) > (arcl[b] - arcl[a]) * reach:
+            return True
+    for a in seen:  # sharp turns between consecutive one-gap chords
+        if a + 2 in at and a + 1 in at:
+            u, v = _unit(at[a + 1] - at[a]), _unit(at[a + 2] - at[a + 1])
+            if np.dot(u, v) < math.cos(TURN_DOUBT):
+                return True
+    return False
+
+
 def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=None,
                     tangent="circle", n_starts=8, tie_margin=1.0,
-                    early_exit=True, merges=True) -> Labeling:
+                    early_exit=True, merges=True, wide_beam=WIDE_BEAM) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
@@ -533,11 +588,16 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     spacing = float(spec.mean_spacing)
     max_skip = spec.n_markers - 1 if max_skip is None else int(max_skip)
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
-    res = [
-        _frame(pts[i], arcl, p, None if anchors is None else anchors[i], beam, max_skip,
-               tangent, n_starts, tie_margin, spacing, early_exit, merges)
-        for i in range(b)
-    ]
+    res = []
+    for i in range(b):
+        a = None if anchors is None else anchors[i]
+        lab = _frame(pts[i], arcl, p, a, beam, max_skip, tangent, n_starts, tie_margin,
+                     spacing, early_exit, merges)
+        if beam == 1 and wide_beam and _in_doubt(pts[i], lab, arcl, p):
+            wide = _frame(pts[i], arcl, p, a, wide_beam, max_skip, tangent, n_starts,
+                          tie_margin, spacing, False, merges)
+            lab = wide if wide.score > lab.score else lab
+        res.append(lab)
     return Labeling(
         order=np.stack([r.order for r in res]).astype(np.int32),
         labels=np.stack([r.labels for r in res]).astype(np.int32),

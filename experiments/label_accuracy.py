@@ -16,7 +16,8 @@ A frame counts when every detection row has its true label (-1 for ghosts, merge
 empty rows). With no options it also prints accuracy and time against the beam width K at N = 16.
 
     PYTHONPATH=. python experiments/label_accuracy.py [--frames 2000] [--beam 1] [--starts 8|all]
-        [--tangent circle|either|chord|reflect] [--no-merges] [--max-skip K] [--out FILE]
+        [--tangent circle|either|chord|reflect] [--no-merges] [--max-skip K] [--no-sweep]
+        [--out FILE]
 
 Prints markdown and writes experiments/results/label_accuracy.md.
 """
@@ -109,6 +110,8 @@ def main():
                     help="longest step in slots (default: the library's, any)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_accuracy.md"))
+    ap.add_argument("--no-sweep", action="store_true",
+                    help="skip the sweep over the beam width K at N = 16")
     args = ap.parse_args()
     args.starts = None if args.starts == "all" else int(args.starts)
     starts = "every detection" if args.starts is None else f"{args.starts} starts"
@@ -148,7 +151,7 @@ def main():
     # The sweep is of the library's defaults, whatever the options: the default run
     # prints it, a run with options skips it.
     if (args.beam, args.starts, args.tangent, args.no_merges, args.max_skip) == \
-            (1, DEFAULT_STARTS, "circle", False, None):
+            (1, DEFAULT_STARTS, "circle", False, None) and not args.no_sweep:
         lines += k_sweep(args)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

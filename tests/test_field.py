@@ -16,6 +16,47 @@ def params():
     return F.default_params(DLOSpec(16, 1.0 / 15))
 
 
+@pytest.fixture(scope="module")
+def core_params(params):
+    """The defaults with a negligible tail: the field is then the Gaussian alone."""
+    return params._replace(tail_logit=jnp.asarray(-40.0, jnp.float32))
+
+
+def _mixture_np(e, var, arcs, p):
+    """The residual's mixture density, as a density (numpy, float64): core and tail."""
+    tau2 = math.exp(2 * float(p.log_tail)) * arcs
+    w = 1.0 / (1.0 + math.exp(-float(p.tail_logit)))
+    vt = var + tau2
+    dens = ((1 - w) * np.exp(-0.5 * e * e / var) / np.sqrt(2 * math.pi * var)
+            + w * np.exp(-0.5 * e * e / vt) / np.sqrt(2 * math.pi * vt))
+    return np.log(dens)
+
+
+def test_residual_mixture_is_a_density_and_heavy_tailed(params):
+    # against numpy: the log of the two Gaussians' mixture, less the core's normaliser
+    rng = np.random.default_rng(1)
+    e = rng.normal(0.0, 0.2, 500)
+    var = rng.uniform(5e-4, 5e-3, 500)
+    arcs = rng.integers(1, 4, 500).astype(float)
+    got = np.asarray(F.residual_log_density(jnp.asarray(e, jnp.float32),
+                                            jnp.asarray(var, jnp.float32), params,
+                                            jnp.asarray(arcs, jnp.float32)), float)
+    want = _mixture_np(e, var, arcs, params) + 0.5 * np.log(2 * math.pi * var)
+    np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-5)
+    # it integrates to one over e (a proper density, so that fits cannot cheat)
+    x = np.linspace(-3, 3, 200001)
+    dens = np.exp(_mixture_np(x, 1e-3, 1.0, params))
+    np.testing.assert_allclose(np.sum(dens) * (x[1] - x[0]), 1.0, rtol=1e-4)
+    # a marker 15 % off the spacing costs far less than under the core alone, and less
+    # than the default outlier penalty
+    core_only = -0.5 * 0.15**2 / 1e-3
+    heavy = float(F.residual_log_density(jnp.float32(0.15), jnp.float32(1e-3), params))
+    assert heavy > core_only + 5.0
+    assert -heavy < float(F.outlier_penalty(params))
+    check_grads(lambda p: F.residual_log_density(jnp.array([0.0, 0.1, 0.5]), 1e-3, p).sum(),
+                (params,), order=1, modes=["rev"], eps=1e-2, atol=1e-2, rtol=1e-2)
+
+
 def test_defaults_positive_definite_and_relative(params):
     cov = np.asarray(F.covariance(params))
     assert np.all(np.linalg.eigvalsh(cov) > 0)
@@ -66,20 +107,29 @@ def test_fast_inv_sinc_against_bisection():
         jnp.array([0.0, 0.4, 0.99])))))
 
 
-def test_free_angle_likelihood_is_the_field_at_the_locus_angle(params):
+def test_free_angle_likelihood_is_the_field_at_the_locus_angle(params, core_params):
     # the first step's closed form against the field at theta = inv_sinc(r), r within
     # reach (zero residual) and beyond it (theta = 0, residual r - 1), skips 1 to 4
     rng = np.random.default_rng(4)
     r = jnp.asarray(rng.uniform(0.0, 1.3, 400), jnp.float32)
     k = jnp.asarray(rng.integers(1, 5, 400))
-    want = F.log_likelihood(r, F.inv_sinc(r), params, k)
-    np.testing.assert_allclose(F.free_angle_log_likelihood(r, params, k), want, atol=2e-5,
-                               rtol=1e-5)
+    want = F.log_likelihood(r, F.inv_sinc(r), core_params, k)
+    np.testing.assert_allclose(F.free_angle_log_likelihood(r, core_params, k), want,
+                               atol=2e-5, rtol=1e-5)
+    # with the tail, the residual's mixture is taken at the core variance k Sigma_11
+    s11 = float(F.covariance(params)[0, 0])
+    kn = np.asarray(k, float)
+    e = np.maximum(np.asarray(r, float) - 1.0, 0.0)
+    logdet = float(jnp.linalg.slogdet(F.covariance(params))[1])
+    want = (_mixture_np(e, kn * s11, kn, params) + 0.5 * np.log(2 * math.pi * kn * s11)
+            - math.log(2 * math.pi) - 0.5 * logdet - np.log(kn))
+    np.testing.assert_allclose(F.free_angle_log_likelihood(r, params, k), want, atol=1e-4)
     check_grads(lambda p: F.free_angle_log_likelihood(jnp.array([0.5, 1.1]), p, 2).sum(),
                 (params,), order=1, modes=["rev"], eps=1e-2, atol=1e-2, rtol=1e-2)
 
 
-def test_field_peaks_on_locus_and_matches_grid_max(params):
+def test_field_peaks_on_locus_and_matches_grid_max(core_params):
+    params = core_params
     th = jnp.linspace(0.05, 2.5, 9)
     on = F.log_likelihood(sinc_arc(th), th, params)
     peak = -math.log(2 * math.pi) - 0.5 * float(jnp.linalg.slogdet(F.covariance(params))[1])

@@ -41,15 +41,21 @@ def frames():
 
 
 def test_merged_detection_left_out_and_both_slots_hidden(frames):
+    # The arcs here turn 1.3 rad a gap: a merged detection there is as well explained by a
+    # marker some 20 % off the spacing, which the default field's tail allows for. With a
+    # field that trusts the spacing (no tail) only the merge reading explains it. The
+    # greedy walk's reading (wide_beam=0): on the arc's overlapping turns the wide search
+    # finds a chain across the turns that this field scores higher (frame 4).
     pts, labels, anchors = frames
-    res = label(pts, SPEC, anchor=anchors)
+    params = F.default_params(SPEC)._replace(tail_logit=np.float32(-40.0))
+    res = label(pts, SPEC, params, anchor=anchors, wide_beam=0)
     assert np.all(np.asarray(res.ok))
     np.testing.assert_array_equal(np.asarray(res.labels), labels)
     order = np.asarray(res.order)
     for i, pair in enumerate(PAIRS * 2):
         assert np.all(order[i, list(pair)] == -1)
     # without the merge reading the walk takes the mean for a marker in some of them
-    plain = label(pts, SPEC, anchor=anchors, merges=False)
+    plain = label(pts, SPEC, params, anchor=anchors, merges=False, wide_beam=0)
     wrong = ~np.all(np.asarray(plain.labels) == labels, axis=1)
     assert wrong.sum() >= 2
 
@@ -75,7 +81,7 @@ def test_merge_reading_of_one_candidate():
     np.testing.assert_array_equal(np.asarray(merged), [True, False, False])
     np.testing.assert_array_equal(np.asarray(k), [1, 1, 2])
     occ, out = F.occlusion_penalty(params), F.outlier_penalty(params)
-    want = [F.log_likelihood(1.0, 0.0, params, 1.5) - 2 * occ + out,
+    want = [F.log_likelihood(1.0, 0.0, params, 1.5) - F.MERGE_OCCLUSIONS * occ + out,
             F.log_likelihood(1.0, 0.0, params, 1) + out,
             F.log_likelihood(1.0, 0.0, params, 2) - occ + out]
     np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-5)
@@ -83,4 +89,5 @@ def test_merge_reading_of_one_candidate():
     g2, k2 = F.fast_gain(rho[:1], one[:1], zero[:1], zero[:1], yes[:1], None, SPACING, 4,
                          params, back=0.5 * SPACING)
     np.testing.assert_array_equal(np.asarray(k2), [1])
-    np.testing.assert_allclose(np.asarray(g2), np.asarray(want[0] + 2 * occ), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(g2), np.asarray(want[0] + F.MERGE_OCCLUSIONS * occ),
+                               rtol=1e-5)
