@@ -230,9 +230,11 @@ def cmd_label(args) -> int:
     writer = io.open_estimate_writer(
         args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, args.units, rec.rate
     )
+    from dlojax.diagnose import SpacingCheck
     from dlojax.progress import Progress
 
     counts: dict[str, int] = {}
+    check = SpacingCheck(spec.n_markers, gaps)
     try:
         with Progress(t, "label", enabled=args.progress) as bar:
             chunks = estimate_chunks(
@@ -241,6 +243,7 @@ def cmd_label(args) -> int:
             )
             for a, b, est in chunks:
                 writer.write(est)
+                check.add(rec.chunk(a, b), est["order"], est["ok"])
                 for name, n in status_summary(est["status"]).items():
                     counts[name] = counts.get(name, 0) + n
                 bar.update(b - a)
@@ -249,6 +252,8 @@ def cmd_label(args) -> int:
         raise
     writer.close()
     print(f"{args.out}: {_format_summary(counts, t)}")
+    for line in check.messages():
+        _warn(line)
     return 0
 
 

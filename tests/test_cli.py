@@ -345,3 +345,35 @@ def test_demo_prints_both_methods_and_writes_a_png(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "naive sorting" in out and "dlojax (PCLG)" in out
     assert (tmp_path / "demo.png").stat().st_size > 0  # matplotlib is in the test extra
+
+
+def _taped_recording(err, t=40, seed=2):
+    """Bending arcs whose gaps are ``SPACING (1 + err)``, every marker seen, M rows."""
+    rng = np.random.default_rng(seed)
+    s = np.concatenate([[0.0], np.cumsum(SPACING * (1.0 + np.asarray(err)))])
+    pts = np.full((t, M, 3), np.nan)
+    for f in range(t):
+        k = 1.0 + 0.05 * f
+        p = np.stack([np.sin(k * s) / k, (1 - np.cos(k * s)) / k, 0 * s], -1)
+        pts[f, rng.permutation(M)[:N]] = p + rng.normal(scale=0.25e-3, size=p.shape)
+    return pts
+
+
+def test_summary_names_the_gaps_off_the_spacing(runs, capsys):
+    """Markers taped by hand: two gaps off the spacing in every frame. The run says which;
+    the same cable taped at the spacing draws no such line."""
+    d = runs[0]
+    err = np.zeros(N - 1)
+    err[2], err[5] = -0.13, 0.10
+    io.write_points(d / "taped.npz", _taped_recording(err))
+    io.write_points(d / "even.npz", _taped_recording(np.zeros(N - 1)))
+    # the chunk shape and anchor of the runs before: no compiling
+    args = ["--markers", str(N), "--spacing", str(SPACING), "--chunk", "5",
+            "--anchor", "0", "0", "0"]
+    assert main(["label", str(d / "taped.npz"), *args, "--out", str(d / "taped_est.npz")]) == 0
+    err_lines = [x for x in capsys.readouterr().err.splitlines() if "spacing" in x]
+    assert any("gap 2 (slots 2-3)" in x and "short of" in x for x in err_lines), err_lines
+    assert any("gap 5 (slots 5-6)" in x and "longer than" in x for x in err_lines), err_lines
+    assert len(err_lines) == 3, err_lines  # the two gaps and the remedy
+    assert main(["label", str(d / "even.npz"), *args, "--out", str(d / "even_est.npz")]) == 0
+    assert "does not fit" not in capsys.readouterr().err
