@@ -579,7 +579,8 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
     line-of-sight merge, one detection at the mean of the markers of slots k and k + 1:
     it sits half a gap past slot k, both markers are hidden (the convention of the labels:
     a merged detection stands for no single marker; charged :data:`MERGE_OCCLUSIONS`
-    occlusion penalties) and the detection is explained. Each such candidate takes the better of its two readings.
+    occlusion penalties) and the detection is explained. Each such candidate takes the
+    better of its two readings.
 
     Returns:
         (gain, k), or (gain, k, merged) with ``merge``: the first slot the step reaches

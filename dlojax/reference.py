@@ -555,7 +555,7 @@ def _in_doubt(points, lab, arcl, p):
             if nbs and all(_norm(points[row] - at[k]) <= abs(arcl[h] - arcl[k]) * reach
                            for k in nbs):
                 return True
-    for a, b in zip(seen[:-1], seen[1:]):  # spans no longer than their arcs allow
+    for a, b in zip(seen[:-1], seen[1:], strict=True):  # spans no longer than their arcs allow
         if _norm(at[b] - at[a]) > (arcl[b] - arcl[a]) * reach:
             return True
     for a in seen:  # sharp turns between consecutive one-gap chords
