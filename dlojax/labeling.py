@@ -1043,6 +1043,13 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
     return ~ok | fillable | too_long | sharp
 
 
+def frame_in_doubt(points, lab: Labeling, spec, params):
+    """:func:`chain_doubt` of one frame's detection rows ``points`` (M, 3), NaN rows empty,
+    and its labeling ``lab`` (no batch axis)."""
+    pts, valid, _ = _sanitize(points)
+    return chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
+
+
 def _likelier(a: Labeling, b: Labeling) -> Labeling:
     """The labeling of the higher score, ``a`` on a tie (one frame or a batch)."""
     take_b = b.score > a.score
@@ -1073,11 +1080,11 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
                   tie_margin=tie_margin, merges=merges, compact=compact)
         lab = label_frame(points, spec, params, anchor, early_exit=early_exit, wide_beam=0,
                           **kw)
-        pts, valid, _ = _sanitize(points)
-        doubt = chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
-        return jax.lax.cond(doubt, lambda: _likelier(lab, label_frame(
-            points, spec, params, anchor, beam=wide_beam, early_exit=False, wide_beam=0,
-            **kw)), lambda: lab)
+        return jax.lax.cond(
+            frame_in_doubt(points, lab, spec, params),
+            lambda: _likelier(lab, label_frame(points, spec, params, anchor, beam=wide_beam,
+                                               early_exit=False, wide_beam=0, **kw)),
+            lambda: lab)
     plan = _plan(points.shape[0], beam, n_starts, early_exit, merges)
     pts, valid, bad = _sanitize(points)
     starts = _starts(pts, valid, spec, anchor, plan)
@@ -1218,11 +1225,7 @@ def _search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, 
     that runs no pass where no frame is in doubt)."""
     b, m = points.shape[0], points.shape[1]
 
-    def doubt_of(p, lab):
-        pts, valid, _ = _sanitize(p)
-        return chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
-
-    doubt = jax.vmap(doubt_of)(points, greedy)
+    doubt = jax.vmap(lambda p, lab: frame_in_doubt(p, lab, spec, params))(points, greedy)
     count = jnp.sum(doubt, dtype=jnp.int32)
     plan = _plan(m, beam, kw["n_starts"], False, kw["merges"])
     c = chunk_frames(m, plan.width * plan.groups, b)

@@ -43,12 +43,8 @@ def scene(key, n, name, batch):
 
 def in_doubt(points, lab, spec):
     params = default_params(spec)
-
-    def one(p, o, lb, ok):
-        pts, valid, _ = labeling._sanitize(p)
-        return labeling.chain_doubt(pts, valid, o, lb, ok, spec, params)
-
-    return np.asarray(jax.jit(jax.vmap(one))(points, lab.order, lab.labels, lab.ok))
+    return np.asarray(jax.jit(jax.vmap(
+        lambda p, lb: labeling.frame_in_doubt(p, lb, spec, params)))(points, lab))
 
 
 def seconds(fn):
