@@ -30,7 +30,9 @@ def _finish(order, m, status):
     order = jnp.where(ok, order, -1).astype(jnp.int32)
     labels = labels_from_order(order, m)
     score = jnp.where(ok, 0.0, -jnp.inf)
-    return Labeling(order=order, labels=labels, score=score, ok=ok, status=status)
+    # a baseline has no model to say how sure it is
+    return Labeling(order=order, labels=labels, score=score, ok=ok, status=status,
+                    confidence=jnp.full(score.shape, jnp.nan, score.dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("n",))

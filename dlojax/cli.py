@@ -95,8 +95,10 @@ def _warn(msg: str) -> None:
 # --------------------------------------------------------------------------- helpers
 
 
-# dlojax.labeling.TANGENTS, here so that --help does not import JAX (a test checks both).
+# dlojax.labeling.TANGENTS and DEFAULT_TANGENT, here so that --help does not import JAX (a
+# test checks both).
 TANGENTS = ("circle", "chord", "reflect", "either")
+DEFAULT_TANGENT = "either"
 
 
 def _estimator():
@@ -108,21 +110,29 @@ def _estimator():
 
 
 def _load_params(path, spec):
-    """Field parameters from a file written by ``dlojax fit``; warns where the file was
-    fitted for another cable than the one being labelled."""
+    """Field parameters from a file written by ``dlojax fit``, and the spec to label with:
+    the file's gaps where it read them from a recording of this cable (fitted from the
+    spacing given now), else ``spec``; warns where the file was fitted for another cable
+    than the one being labelled."""
     from dlojax import learn
 
     if not Path(path).is_file():
         raise CLIError(f"parameter file '{path}' does not exist")
-    params, fitted_for, _ = learn.load_fit(path)
-    if fitted_for is not None and (
-        fitted_for.n_markers != spec.n_markers
-        or not np.allclose(np.asarray(fitted_for.gaps), np.asarray(spec.gaps), rtol=1e-3)
-    ):
+    params, fitted_for, meta = learn.load_fit(path)
+    if fitted_for is None:
+        return params, spec
+    nominal = np.asarray(meta.get("nominal_spacing", fitted_for.gaps), float)
+    same = fitted_for.n_markers == spec.n_markers and np.allclose(
+        np.broadcast_to(nominal, (spec.n_markers - 1,)), np.asarray(spec.gaps), rtol=1e-3)
+    if not same:
         print(f"warning: '{path}' was fitted for {fitted_for.n_markers} markers at spacing "
-              f"{float(fitted_for.mean_spacing):g} m; labelling {spec.n_markers} markers at "
+              f"{float(np.mean(nominal)):g} m; labelling {spec.n_markers} markers at "
               f"{float(spec.mean_spacing):g} m", file=sys.stderr)
-    return params
+        return params, spec
+    if not np.allclose(np.asarray(fitted_for.gaps), np.asarray(spec.gaps), rtol=1e-3):
+        print(f"labelling with the {spec.n_markers - 1} gap arc lengths fitted in '{path}'",
+              file=sys.stderr)
+    return params, fitted_for
 
 
 def _median_neighbour_distance(rec: io.Recording, max_frames: int = 200) -> float:
@@ -188,7 +198,7 @@ def _format_summary(counts: dict[str, int], total: int) -> str:
 
 def cmd_label(args) -> int:
     from dlojax.chunked import estimate_chunks
-    from dlojax.spec import DLOSpec, status_summary
+    from dlojax.spec import DLOSpec, FrameStatus, status_summary
 
     _positive("--markers", args.markers, minimum=2)
     for d in args.spacing:
@@ -221,11 +231,12 @@ def cmd_label(args) -> int:
 
     params = None
     if args.params is not None:
-        params = _load_params(args.params, spec)
+        params, spec = _load_params(args.params, spec)
+        gaps = np.asarray(spec.gaps, np.float64)
 
     _check_scale(rec, float(gaps.mean()), args.units)
     estimate = _estimator()
-    if args.tangent != "circle":
+    if args.tangent != DEFAULT_TANGENT:
         estimate = functools.partial(estimate, tangent=args.tangent)
     writer = io.open_estimate_writer(
         args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, args.units, rec.rate
@@ -243,7 +254,9 @@ def cmd_label(args) -> int:
             )
             for a, b, est in chunks:
                 writer.write(est)
-                check.add(rec.chunk(a, b), est["order"], est["ok"])
+                # frames in doubt keep their chains: the gaps are judged on them too
+                check.add(rec.chunk(a, b), est["order"],
+                          est["ok"] | (est["status"] == FrameStatus.IN_DOUBT))
                 for name, n in status_summary(est["status"]).items():
                     counts[name] = counts.get(name, 0) + n
                 bar.update(b - a)
@@ -252,6 +265,12 @@ def cmd_label(args) -> int:
         raise
     writer.close()
     print(f"{args.out}: {_format_summary(counts, t)}")
+    doubt = counts.get(FrameStatus.NAMES[FrameStatus.IN_DOUBT], 0)
+    if doubt:
+        _warn(f"{doubt} of {t} frames ({100 * doubt / max(t, 1):.1f} %) are in doubt (ok "
+              "false, labels kept): a detection near the chain left out, a span longer than "
+              "its arc, or another chain nearly as likely; their 'confidence' in the output "
+              "says how sure each chain is")
     for line in check.messages():
         _warn(line)
     return 0
@@ -387,11 +406,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="centerline samples (128)")
     lab.add_argument("--no-refine", action="store_true",
                      help="skip the refinement under length and bending (faster)")
-    lab.add_argument("--tangent", choices=TANGENTS, default="circle",
-                     help="tangent rule of the labeling walk (circle); 'either' also tries "
-                     "the cone of the last chord at every marker, for cables laid in serpentines "
-                     "whose curvature changes at markers, at about 2x the labeling time and "
-                     "a little worse on hidden markers")
+    lab.add_argument("--tangent", choices=TANGENTS, default=DEFAULT_TANGENT,
+                     help=f"tangent rule of the labeling walk ({DEFAULT_TANGENT}: the "
+                     "curvature continues or changes at each marker, whichever fits; "
+                     "'circle' only the first, at about half the labeling time, for smooth "
+                     "cables)")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")
     lab.add_argument("--units", choices=sorted(io.UNITS), default="m",

@@ -36,7 +36,8 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
     Returns:
         :class:`~dlojax.spec.Estimate`: order (B, N), labels (B, M), markers (B, N, 3),
         curve (B, S, 3), score (B,), ok (B,), status (B,) (the labeling's reason where it
-        failed, else the reconstruction's). Without a batch axis for (M, 3) input.
+        failed or is in doubt, else the reconstruction's), confidence (B,). Without a
+        batch axis for (M, 3) input.
     """
     # labeling's own module; imported late to keep this light
     from dlojax.labeling import _check_inputs, label
@@ -52,7 +53,8 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
         ok = lab.ok & recon.ok
         status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
         return Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
-                        score=lab.score, ok=ok, status=status.astype(jnp.int32))
+                        score=lab.score, ok=ok, status=status.astype(jnp.int32),
+                        confidence=lab.confidence)
 
     # label and reconstruct both run a batch as one loop on one core: the batch is cut
     # over the cores here, once for the two stages.

@@ -2,13 +2,16 @@
 
     dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
-               [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate]
+               [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate] [--fixed-spacing]
                [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
 
 ``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
 supervised fit, the ground truth as ``order`` (T, N) (row of each slot, -1 hidden) or
 ``labels`` (T, M) (slot of each row, -1 for none). Without ground truth (or with
-``--unsupervised``) the fit is hard EM. The default fit is full-batch Newton to
+``--unsupervised``) the fit is hard EM. Either way the arc length of every gap is read
+from the recording (:mod:`dlojax.calibrate`; ``--fixed-spacing`` keeps the spacing given)
+and saved with the parameters, so that ``dlojax label --params`` labels a cable whose
+markers were taped off the spacing with its own gaps. The default fit is full-batch Newton to
 convergence with the weak prior of :func:`dlojax.learn.default_prior` (``--method adam``
 for minibatch Adam on recordings too large for memory). ``PARAMS.npz`` is read back by
 :func:`dlojax.learn.load_params` (``dlojax label --params PARAMS.npz``).
@@ -59,6 +62,9 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    "whose spline spans match the spacing)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="hard EM: do not fit the first round to the full NLL")
+    p.add_argument("--fixed-spacing", action="store_true",
+                   help="keep the spacing given (default: read every gap's arc length "
+                   "from the recording, starting from the spacing)")
     p.add_argument("--rtol", type=float, default=1e-3,
                    help="hard EM stops when the loss changes by less than this, relative")
     p.add_argument("--density-weight", type=float, default=0.0,
@@ -97,6 +103,7 @@ def fit_main(args) -> int:
     """Run ``dlojax fit`` on parsed arguments; prints a summary, returns 0 on success."""
     from dlojax import field as F
     from dlojax import learn as L
+    from dlojax.calibrate import calibrated_spec
     from dlojax.spec import DLOSpec
 
     try:
@@ -145,7 +152,10 @@ def fit_main(args) -> int:
                       prior_weight=args.prior_weight, batch_size=args.batch,
                       learning_rate=args.lr, seed=args.seed,
                       density_weight=args.density_weight)
+        nominal = spec
         if order is not None and not args.unsupervised:
+            if not args.fixed_spacing:
+                spec = calibrated_spec(points, order, spec)
             res = L.fit_supervised(points, order, spec, start, **common)
             params = res.params
             meta = dict(mode="supervised", frames=int(points.shape[0]),
@@ -159,8 +169,8 @@ def fit_main(args) -> int:
             kw = {} if anchor is None else dict(anchor=anchor)
             res = L.fit_em(points, spec, start, rounds=args.rounds, rtol=args.rtol,
                            refit=args.refit, calibrate=not args.no_calibrate,
-                           label_kwargs=kw, **common)
-            params = res.params
+                           gaps=not args.fixed_spacing, label_kwargs=kw, **common)
+            params, spec = res.params, res.spec
             meta = dict(mode="unsupervised", frames=int(points.shape[0]),
                         method=args.method, rounds=len(res.history), stopped=res.stopped,
                         final_loss=res.history[-1]["loss"], refit=args.refit,
@@ -173,6 +183,7 @@ def fit_main(args) -> int:
                       f"orders changed {h['changed']:.1%}, labelled {h['ok']:.1%}, "
                       f"refitted {h['used']:.1%}")
             print(f"hard EM stopped: {res.stopped}")
+        meta["nominal_spacing"] = np.asarray(nominal.gaps, float).tolist()
         L.save_params(args.out, params, spec, meta)
     except (ValueError, OSError) as e:
         print(f"dlojax fit: error: {e}", file=sys.stderr)
@@ -182,8 +193,22 @@ def fit_main(args) -> int:
           f"slack {float(F.slack(params)):.4f}; occlusion {float(F.occlusion_penalty(params)):.3f}"
           f"; outlier {float(F.outlier_penalty(params)):.3f}; "
           f"bend {float(F.bend_weight(params)):.3f}")
+    print(describe_gaps(nominal, spec))
     print(f"wrote {args.out}")
     return 0
+
+
+def describe_gaps(nominal, spec) -> str:
+    """A line on the gaps a fit read from the recording against the ``nominal`` spec."""
+    old, new = np.asarray(nominal.gaps, float), np.asarray(spec.gaps, float)
+    dev = new / old - 1.0
+    moved = np.abs(dev) > 1e-3
+    if not np.any(moved):
+        return "gaps: the spacing given (no gap's arc read off it)"
+    k = int(np.argmax(np.abs(dev)))
+    return (f"gaps: {int(moved.sum())} of {old.size} read off the spacing given, "
+            f"{dev.min() * 100:+.1f} % to {dev.max() * 100:+.1f} % (largest: gap {k}, "
+            f"{new[k] * 1e3:.1f} mm for {old[k] * 1e3:.1f} mm); saved with the parameters")
 
 
 def main(argv=None) -> int:

@@ -35,6 +35,7 @@ import numpy as np
 
 from dlojax import _c3d
 from dlojax._ondisk import NpzStreamWriter, OnDiskArray, npz_member, open_npy
+from dlojax.spec import FrameStatus
 
 __all__ = [
     "UNITS",
@@ -55,7 +56,8 @@ UNITS = {"m": 1.0, "mm": 1e-3}
 
 POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
 ESTIMATE_FORMATS = (".npz", ".csv", ".c3d")
-_ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status")
+_ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status",
+                  "confidence")
 # Arrays of a saved estimate or truth that are lengths, converted by the file's unit.
 _LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length")
 _CSV_MAX_BYTES = 8 * 2**30  # a CSV recording is held in memory as float64 (T, M, 3)
@@ -271,7 +273,8 @@ class EstimateWriter:
             t, n = self.t, self.n
             fields = {"order": ((t, n), np.int32), "labels": ((t, int(n_rows)), np.int32),
                       "markers": ((t, n, 3), f), "curve": ((t, int(samples), 3), f),
-                      "score": ((t,), f), "ok": ((t,), np.bool_), "status": ((t,), np.int32)}
+                      "score": ((t,), f), "ok": ((t,), np.bool_), "status": ((t,), np.int32),
+                      "confidence": ((t,), f)}
             self._npz = NpzStreamWriter(
                 path, fields, extras={"frame": self.frames, "units": np.array(units)}
             )
@@ -288,6 +291,9 @@ class EstimateWriter:
         (numpy or jax arrays with a leading K axis, positions in metres)."""
         e = {k: np.asarray(getattr(est, k) if hasattr(est, k) else est[k]) for k in _ESTIMATE_KEYS}
         k = e["ok"].shape[0]
+        # a frame in doubt keeps its chain: CSV and C3D hold its positions (they have no
+        # place for the judgement; the .npz has its status and confidence)
+        labelled = e["ok"] | (e["status"] == FrameStatus.IN_DOUBT)
         if self.pos + k > self.t:
             raise ValueError(f"more frames written than the {self.t} announced")
         sl = slice(self.pos, self.pos + k)
@@ -299,13 +305,13 @@ class EstimateWriter:
             fr = np.repeat(self.frames[sl], self.n)
             slot = np.tile(np.arange(self.n), k)
             xyz = e["markers"].reshape(-1, 3).astype(np.float64) * self.scale
-            # A slot is observed where a detection was labelled with it in a good frame.
-            obs = ((e["order"] >= 0) & e["ok"][:, None]).reshape(-1).astype(np.int64)
+            # A slot is observed where a detection was labelled with it.
+            obs = ((e["order"] >= 0) & labelled[:, None]).reshape(-1).astype(np.int64)
             rows = np.column_stack([fr, slot, xyz, obs])
             np.savetxt(self._csv, rows, fmt=["%d", "%d", "%.9g", "%.9g", "%.9g", "%d"],
                        delimiter=",")
         else:
-            good = e["ok"][:, None] & np.all(np.isfinite(e["markers"]), axis=-1)
+            good = labelled[:, None] & np.all(np.isfinite(e["markers"]), axis=-1)
             self._xyz[sl] = e["markers"]
             # C3D residual: > 0 measured, 0 computed (a hidden marker filled in), < 0 none.
             self._res[sl] = np.where(good, np.where(e["order"] >= 0, 1.0, 0.0), -1.0)

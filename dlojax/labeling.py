@@ -88,6 +88,13 @@ __all__ = ["label", "label_frame", "TANGENTS"]
 
 TANGENTS = ("circle", "chord", "reflect", "either")
 
+DEFAULT_TANGENT = "either"
+"""The tangent rule by default: each candidate judged by the better of the curvature
+continuing through the current marker and the curvature changing at it (``"either"``),
+which holds on smooth cables and on cables whose curvature changes at the markers (loops
+on a table, stiff cables, tape), where ``"circle"`` alone loses loops (measured in
+experiments/label_families.py and experiments/label_accuracy.py)."""
+
 # First steps kept per start by the greedy walk (K = 1): the first step has no tangent,
 # so the nearest detection on the locus may be a neighbouring turn of a loop; the true
 # second marker is then nearly always the runner-up.
@@ -955,7 +962,35 @@ def _finish(pts, valid, bad, chains: _Chains, spec, params, tie_margin, has_anch
     order = jnp.where(ok, order, -1).astype(jnp.int32)
     labels = jnp.where(ok, labels_from_order(order, m), -1)
     chain_score = jnp.where(ok, chain_score, -jnp.inf)
-    return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status)
+    confidence = jnp.where(ok, chain_confidence(chains.score, chains.order, pick), 0.0)
+    return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status,
+                    confidence=confidence.astype(chain_score.dtype))
+
+
+def chain_confidence(score, order, pick):
+    """The posterior of chain ``pick`` among the distinct chains a frame walked.
+
+    ``exp(s_pick) / sum_c exp(s_c)`` over the distinct chains c (a chain found from
+    several starts or ranks counts once, at its best score): 1 where every walk found the
+    same chain, 1/2 where another chain is as likely. Chains the walks did not find have
+    no say, so this is an upper bound on the chain's posterior under the field.
+
+    Args:
+        score: (W,) nats, -inf for chains not walked; order: (W, N) each chain's order;
+        pick: () the chosen chain.
+    """
+    w = score.shape[0]
+    live = jnp.isfinite(score)
+    same = jnp.all(order[:, None, :] == order[None, :, :], axis=-1) & live[None, :]
+    idx = jnp.arange(w)
+    # chain i stands for its order unless a chain of the same order scores higher (or
+    # the same, earlier)
+    beaten = same & ((score[None, :] > score[:, None])
+                     | ((score[None, :] == score[:, None]) & (idx[None, :] < idx[:, None])))
+    distinct = live & ~jnp.any(beaten, axis=1)
+    total = jax.nn.logsumexp(jnp.where(distinct, score, -jnp.inf))
+    mine = jnp.max(jnp.where(same[pick], score, -jnp.inf))
+    return jnp.where(jnp.isfinite(total), jnp.exp(mine - total), 0.0)
 
 
 def _unwalked(groups, plan: _Plan, n, dtype):
@@ -990,6 +1025,22 @@ TURN_DOUBT = 1.0
 in doubt (a greedy walk commits at a crossing of loops, where the chain turns sharply)."""
 
 
+class ChainChecks(NamedTuple):
+    """What :func:`chain_checks` finds wrong with a frame's chain (bools, one frame)."""
+
+    fillable: jax.Array  # a detection left out could fill one of its hidden slots
+    too_long: jax.Array  # two seen neighbours lie further apart than their arc allows
+    sharp: jax.Array  # it turns by more than TURN_DOUBT between consecutive chords
+    # a detection left out could fill a hidden slot between two seen neighbours (a
+    # merge hides two slots in a row and leaves its detection out: not this)
+    gap_fillable: jax.Array
+    # a slot between seen ones is hidden and a detection left out (not read as the
+    # merge of two hidden slots in a row) lies within a gap of a seen marker: a walk
+    # that skipped a slot, and the rest of the chain shifted by it, leaves out the
+    # marker it had no slot for
+    left_near: jax.Array
+
+
 def chain_doubt(pts, valid, order, labels, ok, spec, params):
     """Whether a greedy chain is in doubt, so that the frame is searched wide (one frame).
 
@@ -1005,6 +1056,12 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
         pts, valid: (M, 3) rows (metres) and (M,) which are detections.
         order: (N,) the chain, row per slot (-1 hidden); labels: (M,); ok: ().
     """
+    c = chain_checks(pts, valid, order, labels, spec, params)
+    return ~ok | c.fillable | c.too_long | c.sharp
+
+
+def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
+    """The checks of :func:`chain_doubt` one by one (arguments as there)."""
     n = order.shape[0]
     arcl = spec.arclengths.astype(pts.dtype)
     sl = F.slack(params)
@@ -1027,6 +1084,19 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
     r_b, has_b = within(before)
     r_a, has_a = within(after)
     fillable = jnp.any(left[:, None] & r_b & r_a & (~seen & (has_b | has_a))[None, :])
+    lone = ~seen & (before == slots - 1) & (after == slots + 1)
+    gap_fillable = jnp.any(left[:, None] & r_b & r_a & lone[None, :])
+    reach = spec.mean_spacing.astype(pts.dtype) * (1.0 + sl)
+    near = jnp.any(seen[None, :] & (d <= reach), axis=1)  # (M,) within a gap of a marker
+    interior = ~seen & (before >= 0) & (after < n)
+    # a detection in reach of both seen ends of two hidden slots in a row is their
+    # line-of-sight merge, as the labeler read it
+    pair_hidden = ~seen & (after - before == 3)
+    span = _lookup(arcl, after) - _lookup(arcl, before)  # (N,) between the seen ends
+    d_b = jnp.take_along_axis(d, jnp.broadcast_to(jnp.clip(before, 0, n - 1), d.shape), 1)
+    d_a = jnp.take_along_axis(d, jnp.broadcast_to(jnp.clip(after, 0, n - 1), d.shape), 1)
+    merged = jnp.any(pair_hidden[None, :] & (d_b <= span) & (d_a <= span), axis=1)
+    left_near = jnp.any(interior) & jnp.any(left & near & ~merged)
     # consecutive seen slots: spans no longer than their arcs allow, turning gently
     nxt = jnp.concatenate([after[1:], jnp.full((1,), n, after.dtype)])
     pair = seen & (nxt < n)
@@ -1040,7 +1110,7 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
     both = one_gap & jnp.concatenate([one_gap[1:], jnp.zeros((1,), bool)])
     cos_turn = jnp.sum(u * jnp.concatenate([u[1:], u[-1:]]), -1)
     sharp = jnp.any(both & (cos_turn < jnp.cos(TURN_DOUBT)))
-    return ~ok | fillable | too_long | sharp
+    return ChainChecks(fillable, too_long, sharp, gap_fillable, left_near)
 
 
 def frame_in_doubt(points, lab: Labeling, spec, params):
@@ -1048,6 +1118,27 @@ def frame_in_doubt(points, lab: Labeling, spec, params):
     and its labeling ``lab`` (no batch axis)."""
     pts, valid, _ = _sanitize(points)
     return chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
+
+
+CONFIDENT = 0.5
+"""A chain whose confidence (:func:`chain_confidence`) is below this, one other chain
+walked being about as likely, is in doubt."""
+
+
+def judged(points, lab: Labeling, spec, params) -> Labeling:
+    """``lab`` (one frame) with status ``IN_DOUBT`` (and ``ok`` False, its labels kept)
+    where its chain fits badly (:func:`chain_checks`): a detection left out could fill a
+    hidden slot between two seen neighbours, or lies within a gap of a seen marker of a
+    chain with a hidden slot between seen ones; two seen neighbours lie further apart
+    than their arc allows; or another chain the labeler walked is nearly as likely
+    (confidence under
+    :data:`CONFIDENT`)."""
+    pts, valid, _ = _sanitize(points)
+    c = chain_checks(pts, valid, lab.order, lab.labels, spec, params)
+    doubt = lab.ok & (c.gap_fillable | c.left_near | c.too_long
+                      | (lab.confidence < CONFIDENT))
+    status = jnp.where(doubt, FrameStatus.IN_DOUBT, lab.status).astype(jnp.int32)
+    return lab._replace(status=status, ok=status == FrameStatus.OK)
 
 
 def _likelier(a: Labeling, b: Labeling) -> Labeling:
@@ -1059,16 +1150,31 @@ def _likelier(a: Labeling, b: Labeling) -> Labeling:
 
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
-                max_skip=None, tangent="circle", n_starts=DEFAULT_STARTS, tie_margin=1.0,
-                early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM):
-    """Label one frame. ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None.
+                max_skip=None, tangent=DEFAULT_TANGENT, n_starts=DEFAULT_STARTS,
+                tie_margin=1.0, early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM):
+    """Label one frame, its chain :func:`judged`: the row :func:`label` gives the frame.
 
-    ``compact``: compile for one frame alone (fewer, larger kernels: its latency); the
-    default suits a ``vmap`` over frames. The labels are the same either way.
-    ``wide_beam``: K of the wide search of a chain in doubt (:func:`chain_doubt`), where
-    the walk is greedy (``beam=1``); 0 for none. Under a ``vmap`` both searches run for
-    every frame (a ``lax.cond`` becomes a select); :func:`label` searches only the frames
-    in doubt.
+    ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None; the keywords as
+    :func:`label`'s (``compact``: compile for one frame alone, its latency; the default
+    suits a ``vmap`` over frames). Under a ``vmap`` the wide search (``wide_beam``) runs
+    for every frame (a ``lax.cond`` becomes a select); :func:`label` searches only the
+    frames in doubt.
+
+    Returns a :class:`dlojax.spec.Labeling` without the batch axis.
+    """
+    lab = _label_frame(points, spec, params, anchor, beam=beam, max_skip=max_skip,
+                       tangent=tangent, n_starts=n_starts, tie_margin=tie_margin,
+                       early_exit=early_exit, merges=merges, compact=compact,
+                       wide_beam=wide_beam)
+    return judged(points, lab, spec, params)
+
+
+def _label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
+                 max_skip=None, tangent=DEFAULT_TANGENT, n_starts=DEFAULT_STARTS,
+                 tie_margin=1.0, early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM):
+    """:func:`label_frame` without the judgement: the chain chosen, ``ok`` where one was
+    found. ``wide_beam``: K of the wide search of a chain in doubt (:func:`chain_doubt`),
+    where the walk is greedy (``beam=1``); 0 for none.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
     order (N,), labels (M,), score (), ok (), status ().
@@ -1078,12 +1184,12 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
     if int(beam) == 1 and wide_beam:
         kw = dict(max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                   tie_margin=tie_margin, merges=merges, compact=compact)
-        lab = label_frame(points, spec, params, anchor, early_exit=early_exit, wide_beam=0,
+        lab = _label_frame(points, spec, params, anchor, early_exit=early_exit, wide_beam=0,
                           **kw)
         return jax.lax.cond(
             frame_in_doubt(points, lab, spec, params),
-            lambda: _likelier(lab, label_frame(points, spec, params, anchor, beam=wide_beam,
-                                               early_exit=False, wide_beam=0, **kw)),
+            lambda: _likelier(lab, _label_frame(points, spec, params, anchor, beam=wide_beam,
+                                                early_exit=False, wide_beam=0, **kw)),
             lambda: lab)
     plan = _plan(points.shape[0], beam, n_starts, early_exit, merges)
     pts, valid, bad = _sanitize(points)
@@ -1136,7 +1242,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
     b, m = points.shape[0], points.shape[1]
     n = spec.n_markers
     if b == 1:  # no loop around a single frame (latency)
-        one = label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
+        one = _label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
                           beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                           tie_margin=tie_margin, early_exit=early_exit, merges=merges,
                           compact=True, wide_beam=wide_beam)
@@ -1233,8 +1339,8 @@ def _search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, 
                              jnp.full((c,), b, jnp.int32)])
 
     def walk(p, a):
-        return label_frame(p, spec, params, a if has_anchor else None, beam=beam,
-                           early_exit=False, wide_beam=0, **kw)
+        return _label_frame(p, spec, params, a if has_anchor else None, beam=beam,
+                            early_exit=False, wide_beam=0, **kw)
 
     def take(state):
         head, out = state
@@ -1314,7 +1420,7 @@ def _check_inputs(points, spec, anchor):
 
 
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
-          beam: int = 1, max_skip: int | None = None, tangent: str = "circle",
+          beam: int = 1, max_skip: int | None = None, tangent: str = DEFAULT_TANGENT,
           n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
           early_exit: bool = True, merges: bool = True,
           wide_beam: int = WIDE_BEAM) -> Labeling:
@@ -1332,11 +1438,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             bridged (a limit of 8 slots broke the chain or shifted its far part in 1 % of
             the frames at N = 32 of experiments/label_accuracy.py, where a hand-sized
             occlusion hides 8 or more markers in a row).
-        tangent: ``"circle"`` (circle through the last three points), ``"chord"`` (cone of
-            the last chord), ``"either"`` (each candidate judged by the better of the two:
-            the curvature continues, or it changes at the current marker: better on
-            serpentines whose legs run a spacing or more apart, a little worse on
-            hidden markers, about 2x the time) or ``"reflect"`` (the paper's
+        tangent: ``"either"`` (the default, :data:`DEFAULT_TANGENT`: each candidate
+            judged by the better of the two that follow: the curvature continues, or it
+            changes at the current marker), ``"circle"`` (circle through the last three
+            points: about half the time, and loses loops whose curvature changes at the
+            markers), ``"chord"`` (cone of the last chord) or ``"reflect"`` (the paper's
             reflection rule).
         n_starts: walks from that many of the most end-like detections (see
             :func:`end_scores`; with an anchor the detection nearest it is always one);
@@ -1388,23 +1494,105 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         raise ValueError(f"max_skip must be >= 1 or None, got {max_skip}")
     if n_starts is not None and int(n_starts) < 1:
         raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
-    core = functools.partial(
-        _batched_core, spec=spec, params=params, beam=int(beam),
-        max_skip=F.max_steps(spec.n_markers, max_skip),
-        tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
-        has_anchor=has_anchor, tie_margin=float(tie_margin), early_exit=bool(early_exit),
-        merges=bool(merges), wide_beam=int(wide_beam))
+    kw = dict(spec=spec, params=params, max_skip=F.max_steps(spec.n_markers, max_skip),
+              tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
+              has_anchor=has_anchor, tie_margin=float(tie_margin), merges=bool(merges))
+    wide = int(wide_beam) if int(beam) == 1 else 0
+    if not (concrete(pts) and concrete(a) and all(map(concrete, jax.tree_util.tree_leaves(
+            (spec, params))))):
+        # under the caller's jit or vmap: one program, the wide search inside it
+        lab = _batched_core(pts, a, beam=int(beam), early_exit=bool(early_exit),
+                            wide_beam=wide, **kw)
+        return _judge_batch(pts, lab, spec, params)
+    core = functools.partial(_batched_core, beam=int(beam), early_exit=bool(early_exit),
+                             wide_beam=0, **kw)
     b = pts.shape[0]
-    if b <= BATCH_FRAMES or not concrete(pts):
-        return map_slices(core, pts, a)
-    # A long batch in pieces of BATCH_FRAMES (the last filled up with copies of its final
-    # frame, so that every piece has one compiled shape): the core keeps every chain it
-    # walked for each frame until the frame's choice is made.
-    parts = []
-    for lo in range(0, b, BATCH_FRAMES):
-        idx = np.minimum(np.arange(lo, lo + BATCH_FRAMES), b - 1)
-        parts.append(map_slices(core, pts[idx], a[idx]))
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:b], *parts)
+    if b <= BATCH_FRAMES:
+        greedy = map_slices(core, pts, a)
+    else:
+        # A long batch in pieces of BATCH_FRAMES (the last filled up with copies of its
+        # final frame, so that every piece has one compiled shape): the core keeps every
+        # chain it walked for each frame until the frame's choice is made.
+        parts = []
+        for lo in range(0, b, BATCH_FRAMES):
+            idx = np.minimum(np.arange(lo, lo + BATCH_FRAMES), b - 1)
+            parts.append(map_slices(core, pts[idx], a[idx]))
+        greedy = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:b], *parts)
+    if wide and not concrete(greedy.order):
+        # concrete inputs, traced by the caller's jit all the same (constants of a trace):
+        # the wide search inside the trace
+        rest = {k: v for k, v in kw.items() if k not in ("spec", "params", "has_anchor")}
+        p = F.default_params(spec) if params is None else params
+        greedy = _search_wide(jnp.asarray(pts), jnp.asarray(a), greedy, spec, p,
+                              has_anchor=has_anchor, beam=wide, **rest)
+    elif wide:
+        greedy = _widen(pts, a, greedy, wide, kw)
+    return _judge_core(pts, greedy, spec, params)
+
+
+def _widen(pts, a, greedy: Labeling, wide, kw) -> Labeling:
+    """``greedy`` (concrete) with its frames in doubt searched wide, by a program
+    compiled apart, so that a batch without a frame in doubt never compiles it. The
+    frames in doubt go as one batch padded to a power of two (at least
+    :data:`WIDE_MIN_BATCH`): few shapes, few compiles."""
+    doubt = np.asarray(_doubt_core(pts, greedy, kw["spec"], kw["params"]))
+    idx = np.flatnonzero(doubt)
+    if idx.size == 0:
+        return greedy
+    def pow2(x):
+        return 1 << int(x - 1).bit_length()
+
+    # (never more than the batch's own power of two: a single frame walks alone)
+    size = min(max(pow2(idx.size), WIDE_MIN_BATCH), pow2(pts.shape[0]), BATCH_FRAMES)
+    core = functools.partial(_wide_core, beam=wide, **kw)
+    got = []
+    for lo in range(0, idx.size, size):
+        part = idx[np.minimum(np.arange(lo, lo + size), idx.size - 1)]
+        got.append(map_slices(core, pts[part], a[part]))
+    got = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:idx.size], *got)
+    best = _likelier(jax.tree_util.tree_map(lambda x: x[idx], greedy), got)
+    return jax.tree_util.tree_map(lambda acc, x: acc.at[idx].set(x), greedy, best)
+
+
+WIDE_MIN_BATCH = 16
+"""Fewest frames the wide search's program is compiled for (frames in doubt padded)."""
+
+
+def _doubt_batch(points, lab: Labeling, spec, params):
+    params = F.default_params(spec) if params is None else params
+    return jax.vmap(lambda p, q: frame_in_doubt(p, q, spec, params))(points, lab)
+
+
+def _wide_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
+                has_anchor, tie_margin, merges):
+    """Every frame of ``points`` (b, M, 3) labelled by a beam of ``beam`` chains a start,
+    vmapped over chunks of :func:`chunk_frames` frames, the chunks one after another."""
+    params = F.default_params(spec) if params is None else params
+    b, m = points.shape[0], points.shape[1]
+    plan = _plan(m, beam, n_starts, False, merges)
+    c = chunk_frames(m, plan.width * plan.groups, b)
+    k = -(-b // c)
+    idx = jnp.minimum(jnp.arange(k * c), b - 1).reshape(k, c)
+
+    def chunk(i):
+        return jax.vmap(lambda p, q: _label_frame(
+            p, spec, params, q if has_anchor else None, beam=beam, max_skip=max_skip,
+            tangent=tangent, n_starts=n_starts, tie_margin=tie_margin, early_exit=False,
+            merges=merges, wide_beam=0))(points[i], anchor[i])
+
+    out = jax.lax.map(chunk, idx)
+    return jax.tree_util.tree_map(lambda x: x.reshape((k * c,) + x.shape[2:])[:b], out)
+
+
+_wide_core = xla.jit(_wide_batch, static_argnames=("beam", "max_skip", "tangent", "n_starts",
+                                                   "has_anchor", "tie_margin", "merges"))
+def _judge_batch(points, lab: Labeling, spec, params):
+    params = F.default_params(spec) if params is None else params
+    return jax.vmap(lambda p, q: judged(p, q, spec, params))(points, lab)
+
+
+_doubt_core = xla.jit(_doubt_batch)
+_judge_core = xla.jit(_judge_batch)
 
 
 BATCH_FRAMES = 65536

@@ -75,6 +75,7 @@ import numpy as np
 import optax
 
 from dlojax import field as F
+from dlojax.calibrate import calibrated_spec
 from dlojax.geometry import safe_arccos, safe_div, safe_norm, sinc_arc
 from dlojax.spec import DLOSpec
 
@@ -141,11 +142,15 @@ class EMResult(NamedTuple):
             the round's fit; absent from a skipped last round).
         stopped: why it stopped: ``"labels unchanged"``, ``"relative loss change"`` or
             ``"max rounds"``.
+        spec: the :class:`DLOSpec` the parameters were fitted with: with ``gaps``, one
+            arc length per gap read from the recording (:mod:`dlojax.calibrate`); label
+            with it.
     """
 
     params: F.FieldParams
     history: list
     stopped: str
+    spec: DLOSpec | None = None
 
 
 # ---------------------------------------------------------------------------------------
@@ -706,7 +711,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
            prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
            batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
            max_skip: int | None = None, density_weight: float = 0.0, same_skip: bool = True,
-           refit: str = "spans", calibrate: bool = True,
+           refit: str = "spans", calibrate: bool = True, gaps: bool = True,
            label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
@@ -763,6 +768,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
             round).
         refit: ``"spans"``, ``"ok"`` or ``"consistent"``, see above.
         calibrate: fit the first round's M-step to the full NLL, see above.
+        gaps: read every gap's arc length from the recording, see above.
         label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
 
     Returns:
@@ -784,24 +790,30 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     history = []
     prev_order = None
     prev_loss = None
+    moved = False  # whether the last round's gaps changed the spec
     stopped = "max rounds"
     for r in range(int(rounds)):
         lab = label(pts, spec, params, **kw)
-        order = jnp.where(lab.ok[:, None], lab.order, -1)
+        order = jnp.where(lab.labelled[:, None], lab.order, -1)
         changed = 1.0 if prev_order is None else float(jnp.mean(
             jnp.any(order != prev_order, axis=1)))
-        keep = lab.ok
+        keep = lab.labelled
         if refit == "spans":
             keep = keep & span_consistent(pts, order, spec)
         elif refit == "consistent":
             keep = keep & consistent_frames(pts, order)
         fit_order = jnp.where(keep[:, None], order, -1)
-        if prev_order is not None and changed == 0.0:
+        if prev_order is not None and changed == 0.0 and not moved:
             history.append(dict(round=r, loss=prev_loss, changed=0.0,
-                                ok=float(jnp.mean(lab.ok)), used=float(jnp.mean(keep)),
+                                ok=float(jnp.mean(lab.labelled)), used=float(jnp.mean(keep)),
                                 losses=np.zeros(0), stopped="skipped"))
             stopped = "labels unchanged"
             break
+        if gaps:
+            new_spec = calibrated_spec(np.asarray(pts), np.asarray(fit_order), spec)
+            moved = not np.allclose(np.asarray(new_spec.gaps), np.asarray(spec.gaps),
+                                    rtol=1e-3, atol=0.0)
+            spec = new_spec
         dw = 1.0 if (calibrate and r == 0) else density_weight
         res = fit_supervised(pts, fit_order, spec, params, method=method, steps=steps, tol=tol,
                              prior=prior, prior_weight=prior_weight, batch_size=batch_size,
@@ -810,18 +822,18 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         params = res.params
         loss = float(res.loss[-1]) if method == "newton" else res.final_loss
         history.append(dict(round=r, loss=loss, changed=changed,
-                            ok=float(jnp.mean(lab.ok)), used=float(jnp.mean(keep)),
-                            losses=res.loss, params=params,
+                            ok=float(jnp.mean(lab.labelled)), used=float(jnp.mean(keep)),
+                            losses=res.loss, params=params, spec=spec,
                             stopped=res.stopped))
         # The calibrating round's objective (with the density) is not comparable.
         comparable = not (calibrate and r == 1)
-        if prev_loss is not None and comparable and abs(loss - prev_loss) <= rtol * max(
-                abs(prev_loss), 1e-12):
+        if prev_loss is not None and comparable and not moved and abs(
+                loss - prev_loss) <= rtol * max(abs(prev_loss), 1e-12):
             stopped = "relative loss change"
             break
         prev_loss = loss
         prev_order = order
-    return EMResult(params, history, stopped)
+    return EMResult(params, history, stopped, spec)
 
 
 # ---------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
 END_NEIGHBOURS = 10  # see dlojax.labeling.END_NEIGHBOURS
 MERGE_OCCLUSIONS = 1.5  # see dlojax.field.MERGE_OCCLUSIONS
 WIDE_BEAM = 4  # see dlojax.labeling.WIDE_BEAM
+DEFAULT_TANGENT = "either"  # see dlojax.labeling.DEFAULT_TANGENT
 TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
 
 
@@ -423,7 +424,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     m, n = points.shape[0], arcl.shape[0]
     empty = np.all(np.isnan(points), axis=1)
     valid = np.all(np.isfinite(points), axis=1)
-    fail = Labeling(-np.ones(n, int), -np.ones(m, int), -np.inf, False, None)
+    fail = Labeling(-np.ones(n, int), -np.ones(m, int), -np.inf, False, None, 0.0)
     if np.any(~valid & ~empty):
         return fail._replace(status=FrameStatus.NON_FINITE)
     fewest = 1 if anchor is not None else 2  # the anchor places a lone detection
@@ -534,7 +535,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
         if row >= 0:
             labels[row] = slot
     score = scores[pick] + regain - p["out"] * (valid.sum() - 1)
-    return Labeling(order, labels, score, True, FrameStatus.OK)
+    return Labeling(order, labels, score, True, FrameStatus.OK, np.nan)
 
 
 def _in_doubt(points, lab, arcl, p):
@@ -567,7 +568,7 @@ def _in_doubt(points, lab, arcl, p):
 
 
 def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=None,
-                    tangent="circle", n_starts=8, tie_margin=1.0,
+                    tangent=DEFAULT_TANGENT, n_starts=8, tie_margin=1.0,
                     early_exit=True, merges=True, wide_beam=WIDE_BEAM) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 
@@ -604,4 +605,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
         score=np.array([r.score for r in res], float),
         ok=np.array([r.ok for r in res], bool),
         status=np.array([r.status for r in res], np.int32),
+        # the reference chooses the chain; how sure the labeler is (the confidence, and
+        # the frames it calls in doubt) is tested against the truth, not mirrored here
+        confidence=np.array([r.confidence for r in res], float),
     )

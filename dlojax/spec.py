@@ -101,12 +101,14 @@ class FrameStatus:
     NON_FINITE = 1  # a detection had an inf, or a value that is not a number in one coordinate
     TOO_FEW = 2  # fewer than two usable detections (one, where an anchor places it)
     NO_CHAIN = 3  # no chain explains the detections well enough
+    IN_DOUBT = 4  # a chain, but it fits badly or another is nearly as likely (labels kept)
 
     NAMES = {
         OK: "ok",
         NON_FINITE: "non-finite coordinates",
         TOO_FEW: "too few detections",
         NO_CHAIN: "no plausible chain",
+        IN_DOUBT: "in doubt",
     }
 
 
@@ -151,8 +153,11 @@ class Labeling(NamedTuple):
         order: int32 (B, N): row index of the detection at each slot, -1 where hidden.
         labels: int32 (B, M): slot of each detection row, -1 for outliers and empty rows.
         score: float (B,): log-likelihood of the chosen chain (higher is better).
-        ok: bool (B,): the frame was labelled.
-        status: int32 (B,): a ``FrameStatus`` code, ``OK`` exactly where ``ok``.
+        ok: bool (B,): the frame was labelled, and its chain is not in doubt.
+        status: int32 (B,): a ``FrameStatus`` code, ``OK`` exactly where ``ok``; a frame
+            ``IN_DOUBT`` keeps its order and labels.
+        confidence: float (B,): the chain's posterior among the distinct chains the
+            labeler walked, in [0, 1] (0 where no chain was found).
     """
 
     order: jax.Array
@@ -160,6 +165,12 @@ class Labeling(NamedTuple):
     score: jax.Array
     ok: jax.Array
     status: jax.Array
+    confidence: jax.Array
+
+    @property
+    def labelled(self) -> jax.Array:
+        """bool (B,): the frame has a chain, ``ok`` or ``IN_DOUBT``."""
+        return self.ok | (self.status == FrameStatus.IN_DOUBT)
 
 
 class Estimate(NamedTuple):
@@ -174,6 +185,7 @@ class Estimate(NamedTuple):
         score: float (B,), as in :class:`Labeling`.
         ok: bool (B,), as in :class:`Labeling`.
         status: int32 (B,), as in :class:`Labeling`.
+        confidence: float (B,), as in :class:`Labeling`.
     """
 
     order: jax.Array
@@ -183,3 +195,4 @@ class Estimate(NamedTuple):
     score: jax.Array
     ok: jax.Array
     status: jax.Array
+    confidence: jax.Array

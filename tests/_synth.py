@@ -101,7 +101,13 @@ def assert_same_labeling(got, ref, score_atol=1e-3):
     """A :class:`dlojax.spec.Labeling` equals the numpy reference's: status, order,
     labels, and the scores of the frames that are ok (float32 against float64: tight
     bends, whose angles the walk's float32 approximations judge, need more slack)."""
-    np.testing.assert_array_equal(np.asarray(got.status), ref.status)
+    # the reference chooses the chain, it does not judge it: a frame in doubt is one the
+    # reference labels ok (the judgement is tested in test_labeling_doubt.py)
+    from dlojax.spec import FrameStatus
+
+    status = np.asarray(got.status)
+    np.testing.assert_array_equal(np.where(status == FrameStatus.IN_DOUBT, FrameStatus.OK,
+                                           status), ref.status)
     np.testing.assert_array_equal(np.asarray(got.order), ref.order)
     np.testing.assert_array_equal(np.asarray(got.labels), ref.labels)
     ok = ref.ok

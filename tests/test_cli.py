@@ -227,14 +227,14 @@ def test_chunked_and_unchunked_runs_agree(runs, chunked):
 
 def test_tangent_rule_reaches_the_labeling(runs, chunked):
     from dlojax import cli
-    from dlojax.labeling import TANGENTS
+    from dlojax.labeling import DEFAULT_TANGENT, TANGENTS
 
-    assert cli.TANGENTS == TANGENTS
+    assert cli.TANGENTS == TANGENTS and cli.DEFAULT_TANGENT == DEFAULT_TANGENT
     d = runs[0]
     assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
-                 "--chunk", "5", "--anchor", "0", "0", "0", "--tangent", "either",
-                 "--no-refine", "--out", str(d / "either.npz")]) == 0
-    e = io.read_estimate(d / "either.npz")
+                 "--chunk", "5", "--anchor", "0", "0", "0", "--tangent", "circle",
+                 "--no-refine", "--out", str(d / "circle.npz")]) == 0
+    e = io.read_estimate(d / "circle.npz")
     # a circle arc: both hypotheses of the tangent agree on it
     np.testing.assert_array_equal(e["order"], chunked["order"])
 
@@ -244,14 +244,18 @@ def test_each_output_format_holds_the_same_estimate(runs, chunked):
     base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
             "--chunk", "5", "--anchor", "0", "0", "0", "--out"]
     a = chunked
-    observed = (a["order"] >= 0) & a["ok"][:, None]
+    # CSV and C3D hold positions, not the judgement: a frame in doubt reads back with its
+    # chain's positions, as a frame with a position in every slot
+    labelled = a["ok"] | (a["status"] == FrameStatus.IN_DOUBT)
+    observed = (a["order"] >= 0) & labelled[:, None]
     for ext, tol in ((".csv", 1e-7), (".c3d", 1e-6)):
         assert main(base + [str(d / f"a{ext}")]) == 0
         r = io.read_estimate(d / f"a{ext}")
         np.testing.assert_array_equal(r["frame"], np.arange(T))
-        np.testing.assert_allclose(r["markers"][a["ok"]], a["markers"][a["ok"]], atol=tol)
+        np.testing.assert_allclose(r["markers"][labelled], a["markers"][labelled], atol=tol)
         np.testing.assert_array_equal(r["observed"], observed)
-        np.testing.assert_array_equal(r["ok"], a["ok"])
+        np.testing.assert_array_equal(r["ok"], labelled & np.all(np.isfinite(a["markers"]),
+                                                                 axis=(1, 2)))
 
 
 def test_each_input_format_gives_the_same_estimate(runs):
@@ -263,12 +267,13 @@ def test_each_input_format_gives_the_same_estimate(runs):
     # compare the frames that every format could express.
     same = np.ones(T, bool)
     same[5] = False
+    labelled = a["ok"] | (a["status"] == FrameStatus.IN_DOUBT)  # as above
     for r, tol in ((b, 1e-5), (c, 1e-5)):  # 0.01 mm
-        np.testing.assert_array_equal(r["ok"][same], a["ok"][same])
-        good = same & a["ok"]
+        np.testing.assert_array_equal(r["ok"][same], labelled[same])
+        good = same & labelled
         np.testing.assert_allclose(r["markers"][good], a["markers"][good], atol=tol)
         np.testing.assert_array_equal(r["observed"][good],
-                                      ((a["order"] >= 0) & a["ok"][:, None])[good])
+                                      ((a["order"] >= 0) & labelled[:, None])[good])
     assert list(c["slot_names"]) == [f"slot_{i:02d}" for i in range(N)]
 
 
@@ -330,7 +335,7 @@ def test_evaluate_scores_the_truth_itself_perfectly(simulated, capsys):
     truth = io.read_estimate(simulated / "sim_truth.npz")
     perfect = Estimate(order=truth["order"], labels=truth["labels"], markers=truth["markers"],
                        curve=truth["curve"], score=np.zeros(20), ok=np.ones(20, bool),
-                       status=np.zeros(20, np.int32))
+                       status=np.zeros(20, np.int32), confidence=np.ones(20))
     io.write_estimate(simulated / "perfect.npz", perfect)
     assert main(["evaluate", str(simulated / "perfect.npz"), str(simulated / "sim_truth.npz")]) == 0
     row = capsys.readouterr().out.strip().splitlines()[-1]

@@ -36,6 +36,7 @@ def _fake_estimate(rng, t, n=4, m=6, s=9):
         score=rng.normal(size=t).astype(np.float32),
         ok=ok,
         status=status,
+        confidence=rng.random(t).astype(np.float32),
     )
 
 
@@ -317,6 +318,7 @@ def _per_frame_stand_in(points, spec, params=None, anchor=None, samples=128, ref
         score=count.astype(jnp.float32),
         ok=status == FrameStatus.OK,
         status=status,
+        confidence=jnp.ones((b,), jnp.float32),
     )
 
 

@@ -324,6 +324,36 @@ def test_em_from_far_off_recovers_the_labels(data):
         assert a_c >= a_sup - 0.03, (factor, a_off, a_c, a_sup)
 
 
+def test_em_reads_the_gaps_of_a_taped_cable():
+    """Markers taped up to 12 % off the nominal spacing (the same in every frame): hard EM
+    on the points alone, given the nominal spacing, returns each gap's arc length to 1 %,
+    and the default field labels at least as well with them as with the nominal spacing;
+    with ``gaps=False`` the spec stays nominal."""
+    from dlojax import metrics
+    from dlojax.labeling import label
+
+    rng = np.random.default_rng(5)
+    gaps = float(SPEC.spacing) * (1.0 + rng.uniform(-0.12, 0.12, N - 1))
+    taped = DLOSpec(N, gaps)
+    curve = _arcs(jax.random.PRNGKey(0), 128)
+    mk = shapes.markers_on(curve, taped.arclengths)
+    model = sensor.TrackerModel(noise_std=NOISE, hide_fraction=0.1, n_ghosts=1)
+    obs = sensor.observe(jax.random.PRNGKey(1), mk, model)
+    anchor = curve[:, 0]
+    em = L.fit_em(obs.points, SPEC, rounds=3, label_kwargs=dict(anchor=anchor))
+    np.testing.assert_allclose(np.asarray(em.spec.gaps), gaps, rtol=0.01)
+    assert all("spec" in h for h in em.history if "params" in h)
+
+    def acc(spec, p):
+        lab = label(obs.points, spec, p, anchor=anchor)
+        return float(jnp.mean(metrics.label_accuracy(lab.labels, obs.labels).frame_exact))
+
+    default = F.default_params(SPEC, noise_std=NOISE)
+    assert acc(em.spec, default) >= acc(SPEC, default)
+    fixed = L.fit_em(obs.points, SPEC, rounds=1, gaps=False, label_kwargs=dict(anchor=anchor))
+    np.testing.assert_array_equal(np.asarray(fixed.spec.gaps), np.asarray(SPEC.gaps))
+
+
 def test_span_consistent_rejects_the_walks_wrong_labelings_on_loops():
     """On looped cables (side-by-side parts closer than a spacing) the labelings the walk
     gets wrong, checked against the true order, do not reconstruct a cable of the known
@@ -335,8 +365,10 @@ def test_span_consistent_rejects_the_walks_wrong_labelings_on_loops():
     curve = shapes.loops(jax.random.PRNGKey(3), 32, spacing=float(spec.mean_spacing))
     obs = sensor.observe(jax.random.PRNGKey(4), shapes.markers_on(curve, spec.arclengths),
                          sensor.TrackerModel())
-    lab = label(obs.points, spec, F.default_params(spec), anchor=curve[:, 0])
-    order = jnp.where(lab.ok[:, None], lab.order, -1)
+    # the circle's tangent rule, which gets enough of these frames wrong to test with
+    lab = label(obs.points, spec, F.default_params(spec), anchor=curve[:, 0],
+                tangent="circle")
+    order = jnp.where(lab.labelled[:, None], lab.order, -1)
     right = np.asarray(jnp.all(order == obs.order, axis=1))
     assert 0.1 < right.mean() < 0.9, right.mean()  # both kinds occur on these frames
     keep = np.asarray(L.span_consistent(obs.points, order, spec))
@@ -395,7 +427,9 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
                      str(out), "--out", str(est)]) == 0
     with np.load(est) as z:
         got = z["labels"]
-    np.testing.assert_array_equal(got, np.asarray(label(data.points[:8], SPEC, p).labels))
+    # the file's spec: the gaps the fit read from the recording (here its noise only)
+    np.testing.assert_allclose(np.asarray(spec.gaps), np.asarray(SPEC.gaps), rtol=0.01)
+    np.testing.assert_array_equal(got, np.asarray(label(data.points[:8], spec, p).labels))
     np.savez(rec, points=np.asarray(data.points))
     rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
                        "--steps", "20", "--rounds", "2", "--noise",

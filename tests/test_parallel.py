@@ -91,7 +91,8 @@ def test_label_in_vmapped_chunks_equals_frame_by_frame():
     anchor = pts[:, :1].copy()[:, 0]
     anchor[np.isnan(anchor)] = 0.0
     whole = label(pts, spec, anchor=anchor)
-    assert not bool(whole.ok[4]) and int(np.sum(np.asarray(whole.ok))) == b - 1
+    # every frame but the empty one has a chain (some of these random frames are in doubt)
+    assert not bool(whole.labelled[4]) and int(np.sum(np.asarray(whole.labelled))) == b - 1
     # inside a user's jit (here with the frames as constants of the trace) the core
     # compiles into the user's computation, without dlojax's compiler options
     # (scores to rounding: XLA folds the constant frames)
