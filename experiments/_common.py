@@ -9,6 +9,8 @@ Everything here runs on the dynamic simulator (:mod:`dlojax.sim`) and the tracke
 from __future__ import annotations
 
 import os
+import shlex
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -140,3 +142,10 @@ def plt():
     import matplotlib.pyplot as pyplot
 
     return pyplot
+
+
+def command_line(module, argv=None):
+    """How the experiment ``module`` was run, for its table's header: ``python3 -m
+    experiments.<module>`` and its arguments (``argv``, default the process's)."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return f"python3 -m experiments.{module}" + (" " + shlex.join(args) if args else "")

@@ -34,7 +34,7 @@ import numpy as np
 
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
-from dlojax.labeling import DEFAULT_STARTS, TANGENTS, label
+from dlojax.labeling import DEFAULT_STARTS, DEFAULT_TANGENT, TANGENTS, label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
 
@@ -102,8 +102,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--starts", default=str(DEFAULT_STARTS),
                     help=f"n_starts, or 'all' (default: the library's, {DEFAULT_STARTS})")
-    ap.add_argument("--tangent", default="circle", choices=TANGENTS,
-                    help="the walk's tangent rule (default: the library's, circle)")
+    ap.add_argument("--tangent", default=DEFAULT_TANGENT, choices=TANGENTS,
+                    help=f"the walk's tangent rule (default: the library's, {DEFAULT_TANGENT})")
     ap.add_argument("--no-merges", action="store_true",
                     help="label without the line-of-sight merge reading (merges=False)")
     ap.add_argument("--max-skip", type=int, default=None,
@@ -117,7 +117,7 @@ def main():
     starts = "every detection" if args.starts is None else f"{args.starts} starts"
     lines = [f"## Label accuracy: frames with every detection right (%), {args.frames} "
              f"frames per cell, PCLG beam K = {args.beam}, {starts}"
-             + ("" if args.tangent == "circle" else f", tangent '{args.tangent}'")
+             + ("" if args.tangent == DEFAULT_TANGENT else f", tangent '{args.tangent}'")
              + (", merges=False" if args.no_merges else "")
              + ("" if args.max_skip is None else f", max_skip={args.max_skip}"), "",
              "| scenario | N | PCLG | naive | PCLG - naive | bar |",
@@ -151,7 +151,7 @@ def main():
     # The sweep is of the library's defaults, whatever the options: the default run
     # prints it, a run with options skips it.
     if (args.beam, args.starts, args.tangent, args.no_merges, args.max_skip) == \
-            (1, DEFAULT_STARTS, "circle", False, None) and not args.no_sweep:
+            (1, DEFAULT_STARTS, DEFAULT_TANGENT, False, None) and not args.no_sweep:
         lines += k_sweep(args)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

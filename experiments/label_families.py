@@ -27,8 +27,6 @@ import argparse
 import ast
 import math
 import os
-import shlex
-import sys
 import time
 from typing import NamedTuple
 
@@ -41,6 +39,7 @@ from dlojax.baselines import label_naive
 from dlojax.labeling import label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
+from experiments._common import command_line
 
 CHUNK = 250  # frames generated at once (the loops' ride-over holds B P^2 values)
 TOOL_ROWS = max(F.STRAYS_DEVELOP.markers[1], F.STRAYS_WIDE.markers[1])
@@ -102,13 +101,14 @@ FAMILIES = {
 }
 
 
-def cell_frames(fam: Family, n, frames, wide, key):
+def cell_frames(fam: Family, n, frames, wide, key, chunk=CHUNK):
     """Detections of ``frames`` frames: points (B, M, 3), true labels (B, M), anchors (B, 3)
-    and each frame's closest non-neighbouring markers (B,), in nominal spacings."""
+    and each frame's closest non-neighbouring markers (B,), in nominal spacings. The
+    cables are drawn ``chunk`` frames at a time."""
     ranges = fam.ranges[1 if wide else 0]
     strays = F.STRAYS_WIDE if wide else F.STRAYS_DEVELOP
     rows = n + 2 + TOOL_ROWS - (strays.markers[1] if fam.strays else 0)
-    chunk = min(frames, CHUNK)
+    chunk = min(frames, chunk)
     out = []
     for i in range(math.ceil(frames / chunk)):
         kc, ko, ks = jax.random.split(jax.random.fold_in(key, i), 3)
@@ -234,9 +234,7 @@ def main(argv=None):
     if args.no_merges:
         label_kw["merges"] = False
     label_kw.update(_kw(args.kw))
-    command = "python3 -m experiments.label_families" + (
-        " " + shlex.join(sys.argv[1:] if argv is None else argv) if (argv or sys.argv[1:])
-        else "")
+    command = command_line("label_families", argv)
     root, ext = os.path.splitext(args.out)
     for wide in {"develop": (False,), "wide": (True,), "both": (False, True)}[args.ranges]:
         lines = table(names, ns, args.frames, wide, args.seed, label_kw, command)
