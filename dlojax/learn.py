@@ -400,9 +400,9 @@ def _check_data(points, order, spec):
     return pts, o
 
 
-@functools.partial(jax.jit, static_argnames=("max_skip", "fixed_slack", "same_skip"))
+@functools.partial(jax.jit, static_argnames=("max_skip", "fixed_slack", "same_skip", "hold"))
 def _fit_scan(params, points, order, idx, lr, weights, spec, max_skip, fixed_slack,
-              same_skip=False):
+              same_skip=False, hold=()):
     opt = optax.adam(lr)
     state = opt.init(params)
 
@@ -415,7 +415,9 @@ def _fit_scan(params, points, order, idx, lr, weights, spec, max_skip, fixed_sla
         (loss, (s, d)), g = jax.value_and_grad(loss_fn, has_aux=True)(
             p, points[ib], order[ib])
         # The slack is a hard gate (zero gradient); keep it out of Adam's state.
-        g = g._replace(log_slack=jnp.zeros_like(g.log_slack))
+        g = g._replace(log_slack=jnp.zeros_like(g.log_slack), **{
+            leaf: jnp.zeros_like(getattr(g, leaf)) for name in hold
+            for leaf in HOLD_GROUPS[name][1]})
         upd, st = opt.update(g, st, p)
         p = optax.apply_updates(p, upd)
         if not fixed_slack:
@@ -434,6 +436,24 @@ def _full_loss(params, points, order, spec, weights, max_skip, same_skip=False):
 
 # ---------------------------------------------------------------------------------------
 # The prior and the full-batch Newton fit
+
+HOLD_GROUPS = {
+    "sigma": ((0, 1, 2), ("sigma_chol",)),
+    "penalties": ((3, 4), ("log_occlusion", "log_outlier")),
+    "bend": ((5,), ("log_bend",)),
+    "tail": ((6, 7), ("log_tail", "tail_logit")),
+}
+"""Parameters a fit can hold at their start (``hold=``): each group's coordinates of the
+fitted vector (:func:`_to_vec`) and its leaves of :class:`dlojax.field.FieldParams`."""
+
+
+def _check_hold(hold):
+    hold = (hold,) if isinstance(hold, str) else tuple(hold)
+    bad = [h for h in hold if h not in HOLD_GROUPS]
+    if bad:
+        raise ValueError(f"hold takes names of {tuple(HOLD_GROUPS)}, got {bad}")
+    return tuple(sorted(set(hold)))
+
 
 # The fit moves these eight coordinates; the slack is a hard gate (zero gradient), held.
 def _to_vec(p: F.FieldParams):
@@ -539,7 +559,8 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
                    batch_size: int = 256, learning_rate: float = 0.05,
                    seed: int = 0, max_skip: int | None = None, select_weight: float = 1.0,
                    density_weight: float = 0.0, fixed_slack: bool = False,
-                   same_skip: bool = True, refit_slack: bool = False) -> FitResult:
+                   same_skip: bool = True, refit_slack: bool = False,
+                   hold: tuple = ()) -> FitResult:
     """Fit the field's parameters to frames of known order.
 
     The objective is the chain NLL of :func:`chain_loss` (nats per step) plus the weak
@@ -580,6 +601,8 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
             module docstring: 0 for the density fits the labeling, 1 the noise model).
         same_skip: see :func:`frame_loss_terms`.
         fixed_slack: keep ``sigma_L`` as given instead of 4 std of ``r`` of the fitted Sigma.
+        hold: names of :data:`HOLD_GROUPS` (``"sigma"``, ``"penalties"``, ``"bend"``,
+            ``"tail"``) whose parameters stay as given.
 
     Returns:
         :class:`FitResult` (``loss``: the objective per Newton iteration, or the minibatch
@@ -588,6 +611,7 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
     pts, o = _check_data(points, order, spec)
     if method not in ("newton", "adam"):
         raise ValueError(f"method must be 'newton' or 'adam', got {method!r}")
+    hold = _check_hold(hold)
     if steps is None:
         steps = 50 if method == "newton" else 300
     if int(steps) < 1:
@@ -605,7 +629,7 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
     ms, ss = F.max_steps(spec.n_markers, max_skip), bool(same_skip)
     if method == "adam":
         return _fit_adam(pts, o, spec, params, int(steps), int(batch_size), learning_rate,
-                         seed, ms, w, bool(fixed_slack), ss)
+                         seed, ms, w, bool(fixed_slack), ss, hold)
     center = jnp.asarray(prior.center, pts.dtype)
     scale = jnp.asarray(prior.scale, pts.dtype) / math.sqrt(max(float(prior_weight), 1e-30))
     if float(prior_weight) == 0.0:
@@ -616,11 +640,17 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
                  else set_slack(_from_vec(center, params.log_slack)).log_slack)
     args = (log_slack, pts, o, spec, w, center, scale, n_steps)
     vec = _to_vec(params)
+    held = np.zeros(vec.shape[0], bool)
+    for name in hold:
+        held[list(HOLD_GROUPS[name][0])] = True
     hist, sel, den = [], [], []
     stopped = "max iterations"
     for _ in range(int(steps)):
         val, s, d, g, h = _newton_parts(vec, *args, max_skip=ms, same_skip=ss)
         val, g, h = float(val), np.asarray(g, np.float64), np.asarray(h, np.float64)
+        # a held coordinate: no gradient, unit curvature and none shared, so no step
+        g = np.where(held, 0.0, g)
+        h = np.where(held[:, None] | held[None, :], np.diag(held.astype(float)), h)
         hist.append(val)
         sel.append(float(s))
         den.append(float(d))
@@ -652,7 +682,7 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
 
 
 def _fit_adam(pts, o, spec, params, steps, batch_size, learning_rate, seed, max_skip, w,
-              fixed_slack, same_skip):
+              fixed_slack, same_skip, hold=()):
     b = pts.shape[0]
     bs = min(batch_size, b)
     rng = np.random.default_rng(seed)
@@ -663,7 +693,7 @@ def _fit_adam(pts, o, spec, params, steps, batch_size, learning_rate, seed, max_
     new, (loss, s, d) = _fit_scan(params, pts, o, jnp.asarray(idx, jnp.int32),
                                   jnp.asarray(learning_rate, pts.dtype), w, spec,
                                   max_skip=max_skip, fixed_slack=fixed_slack,
-                                  same_skip=same_skip)
+                                  same_skip=same_skip, hold=hold)
     final = float(_full_loss(new, pts, o, spec, w, max_skip=max_skip, same_skip=same_skip))
     return FitResult(new, np.asarray(loss), np.asarray(s), np.asarray(d), final,
                      "max iterations", steps)
@@ -706,13 +736,25 @@ def consistent_frames(points, order):
     return (n_lab == order.shape[-1]) | (n_lab == n_valid)
 
 
+EM_HOLD = ("tail", "penalties")
+"""What hard EM keeps at its start by default: the residual's tail (its weight and
+width) and the occlusion and outlier penalties. Hard EM refits the chains the current
+field labelled, and cannot see what that selection leaves out. The tail stands for what
+the field does not model (a spacing off the nominal, curvature that changes at a
+marker); the refitted chains' residuals are short-tailed by selection, so each round
+would thin the tail and the next label less robustly. The penalties are pulled down by
+the stops of chains the walk broke off (see :func:`fit_em`). Sigma, the bending weight
+and the gaps are fitted (tests/test_learn.py checks the fitted field against the
+nominal start)."""
+
+
 def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds: int = 8,
            rtol: float = 1e-3, steps: int | None = None, tol: float = 1e-6,
            prior: Prior | None = None, prior_weight: float = 1.0, method: str = "newton",
            batch_size: int = 256, learning_rate: float = 0.05, seed: int = 0,
            max_skip: int | None = None, density_weight: float = 0.0, same_skip: bool = True,
            refit: str = "spans", calibrate: bool = True, gaps: bool = True,
-           label_kwargs: dict | None = None) -> EMResult:
+           hold: tuple = EM_HOLD, label_kwargs: dict | None = None) -> EMResult:
     """Hard EM on unlabelled frames: label with the current parameters, refit, repeat.
 
     Each round labels every frame with :func:`dlojax.labeling.label` (frames it cannot
@@ -769,6 +811,8 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         refit: ``"spans"``, ``"ok"`` or ``"consistent"``, see above.
         calibrate: fit the first round's M-step to the full NLL, see above.
         gaps: read every gap's arc length from the recording, see above.
+        hold: parameters every round keeps at their start (see :data:`EM_HOLD`; names
+            of :data:`HOLD_GROUPS`), ``()`` to fit them all.
         label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
 
     Returns:
@@ -783,6 +827,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         raise ValueError(f"rounds must be >= 1, got {rounds}")
     if refit not in ("spans", "ok", "consistent"):
         raise ValueError(f"refit must be 'spans', 'ok' or 'consistent', got {refit!r}")
+    hold = _check_hold(hold)
     if params is None:
         params = F.default_params(spec)
     kw = dict(label_kwargs or {})
@@ -818,7 +863,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         res = fit_supervised(pts, fit_order, spec, params, method=method, steps=steps, tol=tol,
                              prior=prior, prior_weight=prior_weight, batch_size=batch_size,
                              learning_rate=learning_rate, seed=seed + r, max_skip=max_skip,
-                             density_weight=dw, same_skip=same_skip)
+                             density_weight=dw, same_skip=same_skip, hold=hold)
         params = res.params
         loss = float(res.loss[-1]) if method == "newton" else res.final_loss
         history.append(dict(round=r, loss=loss, changed=changed,

@@ -306,7 +306,8 @@ def test_em_from_far_off_recovers_the_labels(data):
         off = L.scale_params(F.default_params(SPEC, noise_std=NOISE), factor)
         a_off = acc(off)
         # The default refits the labelings whose spans match the spacing.
-        em = L.fit_em(pts, SPEC, off, rounds=4, label_kwargs=dict(anchor=anchor))
+        # (every parameter fitted: the penalties and tail are off by the factor too)
+        em = L.fit_em(pts, SPEC, off, rounds=4, hold=(), label_kwargs=dict(anchor=anchor))
         assert em.history[0]["stopped"] == "converged"
         assert all(0 < h["used"] <= h["ok"] for h in em.history)
         fitted = [h["params"] for h in em.history if "params" in h]
@@ -318,7 +319,7 @@ def test_em_from_far_off_recovers_the_labels(data):
         assert a_em >= a_off, (factor, a_off, a_em)
         # On these frames (a ghost in most) the consistency filter keeps the labelings
         # that do not trade a marker for a ghost, and EM reaches the supervised fit.
-        em_c = L.fit_em(pts, SPEC, off, rounds=4, refit="consistent",
+        em_c = L.fit_em(pts, SPEC, off, rounds=4, refit="consistent", hold=(),
                         label_kwargs=dict(anchor=anchor))
         a_c = acc(em_c.params)
         assert a_c >= a_sup - 0.03, (factor, a_off, a_c, a_sup)
@@ -350,6 +351,12 @@ def test_em_reads_the_gaps_of_a_taped_cable():
 
     default = F.default_params(SPEC, noise_std=NOISE)
     assert acc(em.spec, default) >= acc(SPEC, default)
+    # the fitted field with its gaps labels no worse than the nominal start; the tail
+    # and the penalties are held where they started (EM_HOLD)
+    assert acc(em.spec, em.params) >= acc(SPEC, default)
+    for leaf in ("log_tail", "tail_logit", "log_occlusion", "log_outlier"):
+        assert float(getattr(em.params, leaf)) == float(getattr(default, leaf)), leaf
+    assert float(em.params.log_bend) != float(default.log_bend)  # the rest is fitted
     fixed = L.fit_em(obs.points, SPEC, rounds=1, gaps=False, label_kwargs=dict(anchor=anchor))
     np.testing.assert_array_equal(np.asarray(fixed.spec.gaps), np.asarray(SPEC.gaps))
 
@@ -441,3 +448,17 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
                          "--out", str(out)]) == 2
     assert "needs" in capsys.readouterr().err
 
+
+
+@pytest.mark.parametrize("method", ["newton", "adam"])
+def test_a_fit_holds_what_it_is_told_to(data, method):
+    """``hold`` keeps the named groups' leaves exactly where they started, whichever the
+    method, and fits the rest; an unknown name is an error."""
+    start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 2.0)
+    res = L.fit_supervised(data.points[:32], data.order[:32], SPEC, start, method=method,
+                           steps=5 if method == "newton" else 20, hold=("tail", "bend"))
+    for leaf in ("log_tail", "tail_logit", "log_bend"):
+        assert float(getattr(res.params, leaf)) == float(getattr(start, leaf)), leaf
+    assert not np.allclose(np.asarray(res.params.sigma_chol), np.asarray(start.sigma_chol))
+    with pytest.raises(ValueError, match="hold"):
+        L.fit_supervised(data.points[:4], data.order[:4], SPEC, hold=("noise",))
