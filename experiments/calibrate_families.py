@@ -3,7 +3,8 @@
 For each scenario family of experiments/label_families.py (develop ranges, 1 m nominal
 cables, the labeler given N and the nominal spacing), ``--frames`` frames of one
 recording are fitted by hard EM (:func:`dlojax.learn.fit_em`, its defaults: Sigma, the
-penalties and every gap's arc length read from the frames, no truth, the anchor given)
+bending weight and every gap's arc length read from the frames, the tail and penalties
+held, no truth, the anchor given)
 and ``--frames`` other frames of the same recording are labelled with the defaults and
 with the fit. In the hand-placed family the recording is one taped cable (its gaps off
 the nominal spacing by up to +-15 %, the same in every frame, ``hand_placed(...,

@@ -263,11 +263,12 @@ def main():
             cand["x5 -> supervised, full NLL"] = L.fit_supervised(
                 points, order, SPEC, off, density_weight=1.0).params
         t0 = time.perf_counter()
-        em[factor] = L.fit_em(points, SPEC, off, rounds=EM_ROUNDS,
+        # every parameter fitted (hold=()): the start is off in all of them
+        em[factor] = L.fit_em(points, SPEC, off, rounds=EM_ROUNDS, hold=(),
                               label_kwargs=dict(anchor=anchors))
         em_time[factor] = time.perf_counter() - t0
         cand[f"x{factor:g} -> unsupervised hard EM"] = em[factor].params
-        em_ok[factor] = L.fit_em(points, SPEC, off, rounds=EM_ROUNDS, refit="ok",
+        em_ok[factor] = L.fit_em(points, SPEC, off, rounds=EM_ROUNDS, refit="ok", hold=(),
                                  label_kwargs=dict(anchor=anchors))
         cand[f"x{factor:g} -> hard EM, every labelled frame refitted"] = em_ok[factor].params
     ex = {name: exact(p, test) for name, p in cand.items()}
