@@ -3,6 +3,7 @@
     dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
                [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate] [--fixed-spacing]
+               [--hold tail,penalties|none]
                [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
 
 ``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
@@ -28,6 +29,25 @@ import sys
 import numpy as np
 
 __all__ = ["add_fit_arguments", "build_parser", "fit_main", "order_from_labels"]
+
+
+# dlojax.learn's HOLD_GROUPS and EM_HOLD, named here so that --help needs no JAX (a test
+# checks they agree)
+HOLD_NAMES = ("sigma", "penalties", "bend", "tail")
+EM_HOLD_NAMES = ("tail", "penalties")
+
+
+def _hold(text, default):
+    """The groups ``--hold`` names (``default`` where it is not given)."""
+    if text is None:
+        return tuple(default)
+    if text.strip().lower() == "none":
+        return ()
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [t for t in names if t not in HOLD_NAMES]
+    if bad or not names:
+        raise ValueError(f"--hold takes {', '.join(HOLD_NAMES)} or 'none', got {text!r}")
+    return names
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -65,6 +85,11 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--fixed-spacing", action="store_true",
                    help="keep the spacing given (default: read every gap's arc length "
                    "from the recording, starting from the spacing)")
+    p.add_argument("--hold", default=None, metavar="GROUPS",
+                   help="comma-separated parameter groups kept where they start "
+                   f"({', '.join(HOLD_NAMES)}), or 'none' to fit them all; default: "
+                   f"hard EM holds {','.join(EM_HOLD_NAMES)} (its own labels cannot show them), "
+                   "a supervised fit none")
     p.add_argument("--rtol", type=float, default=1e-3,
                    help="hard EM stops when the loss changes by less than this, relative")
     p.add_argument("--density-weight", type=float, default=0.0,
@@ -153,7 +178,10 @@ def fit_main(args) -> int:
                       learning_rate=args.lr, seed=args.seed,
                       density_weight=args.density_weight)
         nominal = spec
-        if order is not None and not args.unsupervised:
+        supervised = order is not None and not args.unsupervised
+        hold = _hold(args.hold, () if supervised else L.EM_HOLD)
+        common["hold"] = hold
+        if supervised:
             if not args.fixed_spacing:
                 spec = calibrated_spec(points, order, spec)
             res = L.fit_supervised(points, order, spec, start, **common)
@@ -184,6 +212,7 @@ def fit_main(args) -> int:
                       f"refitted {h['used']:.1%}")
             print(f"hard EM stopped: {res.stopped}")
         meta["nominal_spacing"] = np.asarray(nominal.gaps, float).tolist()
+        meta["hold"] = list(hold)
         L.save_params(args.out, params, spec, meta)
     except (ValueError, OSError) as e:
         print(f"dlojax fit: error: {e}", file=sys.stderr)

@@ -419,7 +419,7 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
                        "--out", str(out)])
     assert rc == 0
     p, spec, meta = L.load_fit(out)
-    assert meta["mode"] == "supervised" and spec.n_markers == N
+    assert meta["mode"] == "supervised" and spec.n_markers == N and meta["hold"] == []
     assert meta["stopped"] in ("converged", "no decrease", "max iterations")
     assert np.all(np.isfinite(np.asarray(p.sigma_chol)))
     # ``dlojax label --params`` reads the file and labels as the library does with it.
@@ -444,6 +444,11 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     assert rc == 0
     _, _, meta = L.load_fit(out)
     assert meta["mode"] == "unsupervised" and 1 <= meta["rounds"] <= 2
+    assert meta["hold"] == list(L.EM_HOLD)  # hard EM's default; the supervised fit's none
+    assert fit_cli.HOLD_NAMES == tuple(L.HOLD_GROUPS) and fit_cli.EM_HOLD_NAMES == L.EM_HOLD
+    assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
+                         "--hold", "tail,noise", "--out", str(out)]) == 2
+    assert "--hold takes" in capsys.readouterr().err
     assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", "0.1", "--supervised",
                          "--out", str(out)]) == 2
     assert "needs" in capsys.readouterr().err
