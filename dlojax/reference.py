@@ -171,11 +171,13 @@ def _top(opts, k):
     return opts[idx], idx
 
 
-def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True):
+def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, force=None):
     m, n = pts.shape[0], arcl.shape[0]
     rho0 = _norm(pts - pts[start])
     mask0 = valid.copy()
     mask0[start] = False
+    if force is not None:  # a given chain: the next step only to its next detection
+        mask0 &= np.arange(m) == (force[1] if len(force) > 1 else -1)
     g0, k0, th0 = _gain(rho0, None, mask0, 0, arcl, p, max_skip)
     opts = np.concatenate([g0, [-p["occ"] * (n - 1)]])
     k_step = k_beam
@@ -212,6 +214,9 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True):
                 u1 = _div(chord, cn)
                 cone = np.abs(_acos(_div(d @ u1, rho)) - a1)
                 mask = valid & ~e["visited"] & e["alive"]
+                if force is not None:
+                    nxt = force[e["npts"]] if e["npts"] < len(force) else -1
+                    mask &= np.arange(m) == nxt
                 # merges once the tangent is known (see dlojax.labeling)
                 merge = mask & (e["npts"] >= 3) & merges
                 if tangent == "chord" or e["npts"] < 3 or e["skipped"]:
@@ -420,7 +425,7 @@ def _end_scores(pts, valid, spacing):
 
 
 def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margin, spacing,
-           early_exit, merges):
+           early_exit, merges, force=None):
     m, n = points.shape[0], arcl.shape[0]
     empty = np.all(np.isnan(points), axis=1)
     valid = np.all(np.isfinite(points), axis=1)
@@ -433,7 +438,11 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     pts = np.where(valid[:, None], points, 0.0)
     k_beam = min(beam, m + 1)
     ranked = not (n_starts is None or n_starts >= m)
-    if not ranked:
+    routes = {}
+    if force is not None:  # walked from either end of the given chain
+        starts, ranked = [force[0], force[-1]], False
+        routes = {force[0]: list(force), force[-1]: list(force[::-1])}
+    elif not ranked:
         starts = range(m)
     else:
         es = _end_scores(pts, valid, spacing)
@@ -452,7 +461,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
             if key not in walked:  # each start walked once, its ranks shared out
                 walked[key] = [e if valid[s] else dict(e, score=-np.inf)
                                for e in _walk(pts, valid, int(s), arcl, p, k_beam, max_skip,
-                                              tangent, read_merges)]
+                                              tangent, read_merges, routes.get(int(s)))]
             entries.extend(walked[key] if r is None else walked[key][r:r + 1])
         scores = np.array([e["score"] for e in entries])
         fits = None
@@ -609,3 +618,35 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
         # the frames it calls in doubt) is tested against the truth, not mirrored here
         confidence=np.array([r.confidence for r in res], float),
     )
+
+
+def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, max_skip=None,
+                tangent=DEFAULT_TANGENT):
+    """The labeler's own score of a given chain, one frame: :func:`label_reference`'s
+    walk restricted at each step to the chain's next detection, from either end of it
+    (the likelier kept), without merges, its anchor fit, last skip and outliers scored as
+    the labeler scores its choice. For telling a search that missed a likelier chain
+    from a score that prefers a wrong one.
+
+    Args:
+        points: (M, 3) metres, NaN rows empty; order: (N,) row of each slot, -1 hidden.
+
+    Returns:
+        ``(score, placed)``: nats (``-inf`` where the walk cannot follow the chain), and
+        the (N,) order the walk puts the chain's rows in, which differs from ``order``
+        where the walk reads a step over other slot counts (a gap read as two).
+    """
+    from dlojax.field import default_params
+
+    pts = np.asarray(points, float)
+    rows = [int(r) for r in np.asarray(order) if r >= 0]
+    n = spec.n_markers
+    if pts.ndim != 2 or pts.shape[-1] != 3 or len(np.asarray(order)) != n or not rows:
+        raise ValueError("chain_score takes one frame (M, 3) and an order (N,) with a row")
+    p = _p(default_params(spec) if params is None else params)
+    arcl = np.asarray(spec.arclengths, float)
+    ms = n - 1 if max_skip is None else int(max_skip)
+    a = None if anchor is None else np.asarray(anchor, float)
+    lab = _frame(pts, arcl, p, a, 1, ms, tangent, None, 1.0, float(spec.mean_spacing),
+                 False, False, force=rows)
+    return float(lab.score), np.asarray(lab.order)

@@ -92,3 +92,27 @@ def test_walk_back_settles_as_the_full_walk(bent_frames):
     full = label(pts, SPEC, early_exit=False)
     np.testing.assert_array_equal(np.asarray(quick.labels), np.asarray(full.labels))
     S.assert_same_labeling(quick, label_reference(pts, SPEC), score_atol=1e-2)
+
+
+def test_chain_score_scores_the_chosen_chain_as_the_labeler_does(frames):
+    """Given the chain the reference labeler chose, :func:`chain_score` walks it back to
+    the same score and slots; the same chain with two neighbours' rows swapped scores
+    lower; a chain of no row is an error."""
+    from dlojax.reference import chain_score
+
+    pts, anchors = frames
+    ref = label_reference(pts, SPEC, anchor=anchors, merges=False, wide_beam=0)
+    checked = 0
+    for f in np.flatnonzero(ref.ok):
+        order = ref.order[f]
+        score, placed = chain_score(pts[f], order, SPEC, anchor=anchors[f])
+        np.testing.assert_array_equal(placed, order)
+        np.testing.assert_allclose(score, ref.score[f], rtol=1e-9, atol=1e-9)
+        seen = np.flatnonzero(order >= 0)
+        swapped = order.copy()
+        swapped[seen[2]], swapped[seen[3]] = order[seen[3]], order[seen[2]]
+        assert chain_score(pts[f], swapped, SPEC, anchor=anchors[f])[0] < score
+        checked += 1
+    assert checked >= 5
+    with pytest.raises(ValueError, match="chain_score"):
+        chain_score(pts[0], -np.ones(N, int), SPEC)
