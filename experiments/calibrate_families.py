@@ -31,7 +31,15 @@ from dlojax import learn
 from dlojax.labeling import label
 from dlojax.spec import DLOSpec
 from experiments._common import command_line
-from experiments.label_families import FAMILIES, Family, _pct, cell_frames, exact
+from experiments.label_families import (
+    FAMILIES,
+    Family,
+    _pct,
+    cell_frames,
+    cells,
+    chosen_cells,
+    exact,
+)
 
 
 def taped(key, batch, n, ranges):
@@ -71,11 +79,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "calibrate_families.md"))
     args = ap.parse_args(argv)
-    names = [s.strip() for s in args.families.split(",") if s.strip()]
-    bad = [s for s in names if s not in FAMILIES]
-    if bad:
-        ap.error(f"unknown families {bad}; choose from {list(FAMILIES)}")
-    ns = tuple(int(s) for s in args.n.split(","))
+    names, ns = chosen_cells(ap, args)
     command = command_line("calibrate_families", argv)
     lines = ["# Label accuracy after an unsupervised fit on the family's own frames", "",
              f"Made by `{command}`: {args.frames} frames fitted by `dlojax.learn.fit_em` "
@@ -89,18 +93,15 @@ def main(argv=None):
               "| family | N | defaults | after the fit | change | gaps fitted | EM rounds "
               "| fit time |", "|---|---|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
-    for fi, name in enumerate(FAMILIES):
-        if name not in names:
-            continue
+    for fi, name, n in cells(names, ns):
         fam = family(name)
-        for n in (m for m in fam.ns if m in ns):
-            key = jax.random.PRNGKey(100_000 * args.seed + 1000 * fi + n + 7)
-            before, after, gaps, rounds, took = run_cell(fam, n, args.frames, key)
-            (p, se), (q, sq) = _pct(before), _pct(after)
-            lines.append(f"| {fam.title} (`{name}`) | {n} | {p:.1f} ± {se:.1f} | "
-                         f"{q:.1f} ± {sq:.1f} | {q - p:+.1f} | {gaps.min() * 100:+.1f} to "
-                         f"{gaps.max() * 100:+.1f} % | {rounds} | {took:.0f} s |")
-            print(lines[-1], flush=True)
+        key = jax.random.PRNGKey(100_000 * args.seed + 1000 * fi + n + 7)
+        before, after, gaps, rounds, took = run_cell(fam, n, args.frames, key)
+        (p, se), (q, sq) = _pct(before), _pct(after)
+        lines.append(f"| {fam.title} (`{name}`) | {n} | {p:.1f} ± {se:.1f} | "
+                     f"{q:.1f} ± {sq:.1f} | {q - p:+.1f} | {gaps.min() * 100:+.1f} to "
+                     f"{gaps.max() * 100:+.1f} % | {rounds} | {took:.0f} s |")
+        print(lines[-1], flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
         f.write("\n".join(lines) + "\n")

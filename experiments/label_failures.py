@@ -37,7 +37,7 @@ from dlojax.labeling import label
 from dlojax.reference import chain_score
 from dlojax.spec import DLOSpec
 from experiments._common import command_line
-from experiments.label_families import FAMILIES, cell_frames, exact
+from experiments.label_families import FAMILIES, cell_frames, cells, chosen_cells, exact
 
 KINDS = ("search", "score", "read otherwise", "not followed")
 
@@ -89,11 +89,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "label_failures.md"))
     args = ap.parse_args(argv)
-    names = [s.strip() for s in args.families.split(",") if s.strip()]
-    bad = [s for s in names if s not in FAMILIES]
-    if bad:
-        ap.error(f"unknown families {bad}; choose from {list(FAMILIES)}")
-    ns = tuple(int(s) for s in args.n.split(","))
+    names, ns = chosen_cells(ap, args)
     command = command_line("label_failures", argv)
     lines = ["# Why frames are labelled wrong: search or score", "",
              f"Made by `{command}`: {args.frames} frames a cell of the develop ranges, "
@@ -108,19 +104,16 @@ def main(argv=None):
              "| family | N | exact | wrong | search | score | read otherwise | not followed "
              "| margin |", "|---|---|---|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
-    for fi, name in enumerate(FAMILIES):
-        if name not in names:
-            continue
+    for fi, name, n in cells(names, ns):
         fam = FAMILIES[name]
-        for n in (m for m in fam.ns if m in ns):
-            key = jax.random.PRNGKey(100_000 * args.seed + 1000 * fi + n + 13)
-            t = time.perf_counter()
-            right, counts, margins = run_cell(fam, n, args.frames, key)
-            med = f"{np.median(margins):+.1f}" if margins.size else "-"
-            lines.append(f"| {fam.title} (`{name}`) | {n} | {100 * right.mean():.1f} % | "
-                         f"{int((~right).sum())} | "
-                         + " | ".join(str(counts[k]) for k in KINDS) + f" | {med} |")
-            print(lines[-1], f"  ({time.perf_counter() - t:.0f} s)", flush=True)
+        key = jax.random.PRNGKey(100_000 * args.seed + 1000 * fi + n + 13)
+        t = time.perf_counter()
+        right, counts, margins = run_cell(fam, n, args.frames, key)
+        med = f"{np.median(margins):+.1f}" if margins.size else "-"
+        lines.append(f"| {fam.title} (`{name}`) | {n} | {100 * right.mean():.1f} % | "
+                     f"{int((~right).sum())} | "
+                     + " | ".join(str(counts[k]) for k in KINDS) + f" | {med} |")
+        print(lines[-1], f"  ({time.perf_counter() - t:.0f} s)", flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -122,6 +122,25 @@ def cell_frames(fam: Family, n, frames, wide, key, chunk=CHUNK):
     return [np.concatenate([np.asarray(o[j]) for o in out])[:frames] for j in range(4)]
 
 
+def chosen_cells(ap, args):
+    """The families (``--families``) and sizes (``--n``) a command was given; an unknown
+    family is a usage error."""
+    names = [s.strip() for s in args.families.split(",") if s.strip()]
+    bad = [s for s in names if s not in FAMILIES]
+    if bad:
+        ap.error(f"unknown families {bad}; choose from {list(FAMILIES)}")
+    return names, tuple(int(s) for s in args.n.split(","))
+
+
+def cells(names, ns):
+    """(index, family, N) of every cell of the families ``names`` at the sizes ``ns`` each
+    has, in the order of :data:`FAMILIES` (the index seeds a cell's key)."""
+    for fi, name in enumerate(FAMILIES):
+        if name in names:
+            for n in (m for m in FAMILIES[name].ns if m in ns):
+                yield fi, name, n
+
+
 def exact(labels, true):
     return np.asarray(label_accuracy(labels, true).frame_exact)
 
@@ -179,15 +198,12 @@ def table(names, ns, frames, wide, seed, label_kw, command):
               "| family | N | closest non-neighbours | PCLG, anchor | PCLG, no anchor | "
               "naive | bar |", "|---|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
-    for fi, name in enumerate(FAMILIES):
-        if name not in names:
-            continue
+    for fi, name, n in cells(names, ns):
         fam = FAMILIES[name]
-        for n in (m for m in fam.ns if m in ns):
-            key = jax.random.PRNGKey(100_000 * seed + 1000 * fi + n + (500 if wide else 0))
-            t = time.perf_counter()
-            lines.append(row(name, fam, n, run_cell(fam, n, frames, wide, key, label_kw)))
-            print(lines[-1], f"  ({time.perf_counter() - t:.0f} s)", flush=True)
+        key = jax.random.PRNGKey(100_000 * seed + 1000 * fi + n + (500 if wide else 0))
+        t = time.perf_counter()
+        lines.append(row(name, fam, n, run_cell(fam, n, frames, wide, key, label_kw)))
+        print(lines[-1], f"  ({time.perf_counter() - t:.0f} s)", flush=True)
     return lines
 
 
@@ -220,11 +236,7 @@ def main(argv=None):
     ap.add_argument("--kw", action="append", default=[], metavar="NAME=VALUE",
                     help="any other keyword of label (a Python literal), repeatable")
     args = ap.parse_args(argv)
-    names = [s.strip() for s in args.families.split(",") if s.strip()]
-    bad = [s for s in names if s not in FAMILIES]
-    if bad:
-        ap.error(f"unknown families {bad}; choose from {list(FAMILIES)}")
-    ns = tuple(int(s) for s in args.n.split(","))
+    names, ns = chosen_cells(ap, args)
     label_kw = {}
     for name in ("tangent", "beam", "max_skip"):
         if getattr(args, name) is not None:
