@@ -55,6 +55,8 @@ __all__ = [
     "bend_weight",
     "tail_std",
     "tail_weight",
+    "kink_penalty",
+    "kink_gain",
     "residual_log_density",
     "inv_sinc",
     "fast_inv_sinc",
@@ -99,6 +101,8 @@ class FieldParams(NamedTuple):
         log_tail: log of tau, the standard deviation the residual's tail adds, relative
             to the arc (per spanned arc: a step of k arcs adds ``k tau^2``).
         tail_logit: logit of the tail's weight in the residual's mixture.
+        log_kink: log of the penalty (nats) for reading a one-slot step as a kink at the
+            current marker (:func:`kink_gain`, tangent rule ``"either"``).
     """
 
     sigma_chol: jax.Array
@@ -108,6 +112,7 @@ class FieldParams(NamedTuple):
     log_bend: jax.Array
     log_tail: jax.Array
     tail_logit: jax.Array
+    log_kink: jax.Array
 
 
 def default_params(
@@ -120,6 +125,7 @@ def default_params(
     bend: float = 0.5,
     tail: float = 0.15,
     tail_weight: float = 0.3,
+    kink: float = 1.5,
 ) -> FieldParams:
     """Parameters derived from geometry and the tracker noise.
 
@@ -139,6 +145,11 @@ def default_params(
     outlier costs 5 nats, so a candidate is accepted up to about 4 sigma off the locus;
     the bending prior is a Gaussian on theta of 1 rad standard deviation, so it breaks
     ties in favour of the straighter continuation without vetoing sharp bends.
+    A kink (:func:`kink_gain`: a one-slot step read with the tangent at its marker free)
+    costs ``kink`` nats on top of the bending prior of its angle: a priori about 4.5
+    times less likely than a smooth step of the same residual, so it is read where both
+    smooth readings miss by a tail's standard deviation or more (a hairpin, a taped
+    joint), not to gain a few tenths of a nat.
 
     Args:
         spec: a :class:`dlojax.spec.DLOSpec` for the noise term relative to its mean
@@ -162,6 +173,7 @@ def default_params(
         log_bend=jnp.array(math.log(bend), f),
         log_tail=jnp.array(math.log(tail), f),
         tail_logit=jnp.array(math.log(tail_weight / (1.0 - tail_weight)), f),
+        log_kink=jnp.array(math.log(kink), f),
     )
 
 
@@ -206,6 +218,11 @@ def bend_weight(params: FieldParams) -> jax.Array:
 def tail_std(params: FieldParams) -> jax.Array:
     """tau, the standard deviation the residual's tail adds per arc (relative)."""
     return jnp.exp(params.log_tail)
+
+
+def kink_penalty(params: FieldParams) -> jax.Array:
+    """Nats a step read as a kink at its marker pays (:func:`kink_gain`)."""
+    return jnp.exp(params.log_kink)
 
 
 def tail_weight(params: FieldParams) -> jax.Array:
@@ -275,7 +292,8 @@ def fast_inv_sinc(x):
     p = jnp.zeros_like(x) + _INV_SINC[-1]
     for a in _INV_SINC[-2::-1]:
         p = p * t + a
-    return jnp.sqrt(1.0 - x) * p
+    # the floor keeps the gradient finite at x = 1 (a chord as long as its arc, or longer)
+    return jnp.sqrt(jnp.maximum(1.0 - x, 1e-14)) * p
 
 
 def locus_variance(dsinc_theta, params: FieldParams):
@@ -428,7 +446,8 @@ def step_logits(
         slot: slot of the current point (int; sets the arc lengths of each skip).
         prev_arcs: (H-1,) arc lengths between consecutive ``prev_points`` (metres);
             default: one spacing each.
-        tangent: ``"circle"`` or ``"chord"``.
+        tangent: ``"circle"``, ``"chord"`` or ``"either"`` (each candidate the better of
+            the circle, the cone of the last chord and a kink, :func:`kink_gain`).
         max_skip: largest step in slots (skips over up to ``max_skip - 1`` hidden markers);
             None: any step along the cable (N - 1 slots).
 
@@ -450,7 +469,7 @@ def step_logits(
         cn = safe_norm(chord)
         a1 = inv_sinc(safe_div(cn, prev_arcs[-1]))
         cone = cone_theta(safe_div(chord, cn), a1, d, rho)
-    if h >= 3 and tangent == "circle":
+    if h >= 3 and tangent in ("circle", "either"):
         tan = circle_tangent(prev_points[-3], prev_points[-2], p0)
     if h == 1:
         theta = None
@@ -464,7 +483,21 @@ def step_logits(
         theta = jnp.where(stepped_over_hidden(prev_arcs[-1], gap1), cone, circ)
     else:
         theta = cone
-    return candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
+    gain, k = candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
+    if tangent == "either" and h >= 2:
+        # the better of the readings the walk's default rule takes: the circle (or the
+        # cone after a skip), the cone of the last chord, and a kink at the current marker
+        gc, kc = candidate_gain(rho, cone, mask, slot, arcl, params, max_skip)
+        better = gc > gain
+        gain, k = jnp.where(better, gc, gain), jnp.where(better, kc, k)
+        n = arcl.shape[0]
+        s = jnp.asarray(slot)
+        gap = jnp.where(s < n - 1, jnp.take(arcl, jnp.clip(s + 1, 0, n - 1))
+                        - jnp.take(arcl, jnp.clip(s, 0, n - 1)), 0.0)
+        gk, _ = kink_gain(rho, gap, mask, params)
+        better = gk > gain
+        gain, k = jnp.where(better, gk, gain), jnp.where(better, 1, k)
+    return gain, k
 
 
 def max_steps(n_markers: int, max_skip: int | None) -> int:
@@ -546,6 +579,37 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams,
     reach = rho <= arc * (1.0 + sl)
     gain = jnp.where(mask & arc_ok & reach, gain, -jnp.inf)
     return (gain, k, theta) if with_theta else (gain, k)
+
+
+def kink_gain(rho, gap, mask, params: FieldParams):
+    """Gains of candidates read as a one-slot step with the tangent at the current marker
+    free: a kink there (a hairpin tighter than the spacing resolves, a taped or stiff
+    joint), where the curvature of neither neighbouring span says where the chain goes.
+
+    The candidate is judged as a chain's first step is (:func:`free_angle_log_likelihood`
+    at one slot), at the angle that puts it on the locus, with the bending prior of that
+    angle and :func:`kink_penalty`. A kink never skips a marker: a step over hidden
+    markers with an unknown tangent is too loose a reading (it would explain a
+    line-of-sight merge at a bend as a marker).
+
+    Args:
+        rho: chord lengths to the candidates, metres (any shape).
+        gap: arc length of the next gap from the current slot, metres (broadcasting with
+            ``rho``; 0 past the last slot).
+        mask: which candidates may be chosen (the shape of ``rho``).
+
+    Returns:
+        (gain, theta), the shape of ``rho``: ``-inf`` where masked, past the last slot or
+        out of reach.
+    """
+    ok = gap > 0
+    g = jnp.where(ok, gap, 1.0)
+    r = rho / g
+    theta = fast_inv_sinc(r)
+    gain = (free_angle_log_likelihood(r, params, 1) - bend_weight(params) * theta * theta
+            + outlier_penalty(params) - kink_penalty(params))
+    ok = mask & ok & (r <= 1.0 + slack(params))
+    return jnp.where(ok, gain, -jnp.inf), theta
 
 
 def log_likelihood_matrix(points, tangents, arc, params: FieldParams):

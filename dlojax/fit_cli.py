@@ -33,8 +33,8 @@ __all__ = ["add_fit_arguments", "build_parser", "fit_main", "order_from_labels"]
 
 # dlojax.learn's HOLD_GROUPS and EM_HOLD, named here so that --help needs no JAX (a test
 # checks they agree)
-HOLD_NAMES = ("sigma", "penalties", "bend", "tail")
-EM_HOLD_NAMES = ("tail", "penalties")
+HOLD_NAMES = ("sigma", "penalties", "bend", "tail", "kink")
+EM_HOLD_NAMES = ("tail", "penalties", "kink")
 
 
 def _hold(text, default):

@@ -91,7 +91,7 @@ TANGENTS = ("circle", "chord", "reflect", "either")
 DEFAULT_TANGENT = "either"
 """The tangent rule by default: each candidate judged by the better of the curvature
 continuing through the current marker and the curvature changing at it (``"either"``),
-which holds on smooth cables and on cables whose curvature changes at the markers (loops
+or a kink there (the tangent free, one slot on: :func:`dlojax.field.kink_gain`), which holds on smooth cables and on cables whose curvature changes at the markers (loops
 on a table, stiff cables, tape), where ``"circle"`` alone loses loops (measured in
 experiments/label_families.py and experiments/label_accuracy.py)."""
 
@@ -398,6 +398,15 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             g, k = (jnp.where(better, x[1], x[0]) for x in out2[:2])
             mg = jnp.where(better, out2[2][1], out2[2][0]) if merges else None
             theta = jnp.where(better, th2, theta)
+            # A third: a kink at the current marker (the tangent free, one slot on), where
+            # a loop's apex or a hairpin turns the chain further within one gap than
+            # either smooth reading allows. Not from a merged detection, which lies off
+            # its slot.
+            gk, thk = F.kink_gain(rho, gap, mask & (w.npts >= 2) & (w.back <= 0), params)
+            better = gk > g
+            g, k, theta = (jnp.where(better, gk, g), jnp.where(better, 1, k),
+                           jnp.where(better, thk, theta))
+            mg = None if mg is None else mg & ~better
         else:
             out = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params,
                               back=w.back, merge=merge)
@@ -556,6 +565,9 @@ def _rescore_first(pts, b: _Beam, arcl, params, tangent):
         theta = jnp.where(b.npts >= 4, th_c, theta)
     g = (F.log_likelihood(rho / arc, theta, params, k0) - F.bend_weight(params) * theta**2
          - F.occlusion_penalty(params) * (k0 - 1) + F.outlier_penalty(params))
+    if tangent == "either":  # or a kink at the second point, as the walk reads steps
+        gk, _ = F.kink_gain(rho, jnp.where(k0 == 1, arc, 0.0), True, params)
+        g = jnp.maximum(g, gk)
     return jnp.where(b.npts >= 3, g - b.gain0, 0.0)
 
 
@@ -1439,8 +1451,9 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             the frames at N = 32 of experiments/label_accuracy.py, where a hand-sized
             occlusion hides 8 or more markers in a row).
         tangent: ``"either"`` (the default, :data:`DEFAULT_TANGENT`: each candidate
-            judged by the better of the two that follow: the curvature continues, or it
-            changes at the current marker), ``"circle"`` (circle through the last three
+            judged by the best of the two that follow and a kink at the current marker,
+            :func:`dlojax.field.kink_gain`: the curvature continues, or it changes
+            there), ``"circle"`` (circle through the last three
             points: about half the time, and loses loops whose curvature changes at the
             markers), ``"chord"`` (cone of the last chord) or ``"reflect"`` (the paper's
             reflection rule).

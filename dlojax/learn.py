@@ -50,7 +50,7 @@ from starts 5x off in either direction ended at very different points of these f
 valleys; full-batch Newton without a prior converges but still ends at start-dependent
 outlier penalties and correlations. The prior, centred on the derived parameters and
 counted once against the sum over all steps, decides only those directions. With it the
-optimum is unique and :func:`fit_supervised` reaches it by damped Newton on the six free
+optimum is unique and :func:`fit_supervised` reaches it by damped Newton on the free
 coordinates in tens of iterations (``experiments/learn_noise.py``).
 
 Reading the noise off Sigma: a chord between two points with noise ``sigma`` per
@@ -101,8 +101,9 @@ __all__ = [
 ]
 
 _FORMAT = "dlojax.FieldParams"
-_VERSION = 2
+_VERSION = 3
 _SINCE_V2 = ("log_tail", "tail_logit")  # leaves a version-1 file lacks
+_SINCE_V3 = ("log_kink",)  # leaves a version-2 file lacks
 
 
 class FitResult(NamedTuple):
@@ -140,8 +141,8 @@ class EMResult(NamedTuple):
             refitted), ``losses`` (the objective per iteration of the round's fit),
             ``stopped`` (why the round's fit stopped), ``params`` (the parameters after
             the round's fit; absent from a skipped last round).
-        stopped: why it stopped: ``"labels unchanged"``, ``"relative loss change"`` or
-            ``"max rounds"``.
+        stopped: why it stopped: ``"labels unchanged"``, ``"labels cycle"``,
+            ``"relative loss change"`` or ``"max rounds"``.
         spec: the :class:`DLOSpec` the parameters were fitted with: with ``gaps``, one
             arc length per gap read from the recording (:mod:`dlojax.calibrate`); label
             with it.
@@ -160,6 +161,15 @@ class EMResult(NamedTuple):
 def _locus_variance(theta, params: F.FieldParams):
     """``n^T Sigma n`` of the field's Sampson distance, as the walk uses it."""
     return F.locus_variance(F.dsinc(theta), params)
+
+
+def _log_add(a, b):
+    """``log(e^a + e^b)`` with a zero gradient where both are ``-inf`` (no candidate)."""
+    m = jnp.maximum(a, b)
+    fin = jnp.isfinite(m)
+    m0 = jnp.where(fin, m, 0.0)
+    s = jnp.exp(jnp.where(fin, a - m0, -jnp.inf)) + jnp.exp(jnp.where(fin, b - m0, -jnp.inf))
+    return jnp.where(fin, m0 + jnp.log(jnp.where(fin, s, 1.0)), -jnp.inf)
 
 
 def _chain(order):
@@ -225,6 +235,14 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams,
         theta = jnp.where((t >= 2) & ~F.stepped_over_hidden(prev_arc, gap1), circ, cone)
         mask = valid & (rank > t)
         g1, k1 = F.candidate_gain(rho, theta, mask, rel[t], arcl, params, max_skip)
+        # or as a kink at the current marker (the walk's default rule, either, reads it
+        # too): the two readings as a mixture, smooth in the parameters where the walk
+        # takes the better one, so that the kink penalty can be fitted by Newton
+        gap = jnp.where(rel[t] < n - 1, arcl[jnp.minimum(rel[t] + 1, n - 1)] - arcl[rel[t]],
+                        0.0)
+        gk, _ = F.kink_gain(rho, gap, mask, params)
+        k1 = jnp.where(gk > g1, 1, k1)
+        g1 = _log_add(g1, gk)
         g0, k0 = F.candidate_gain(rho, None, mask, 0, arcl, params, max_skip)
         g = jnp.where(t == 0, g0, g1)
         kc = jnp.where(t == 0, k0, k1)
@@ -314,6 +332,7 @@ def scale_params(params: F.FieldParams, factor: float) -> F.FieldParams:
         log_bend=params.log_bend + lf,
         log_tail=params.log_tail + lf,
         tail_logit=params.tail_logit,
+        log_kink=params.log_kink + lf,
     )
 
 
@@ -442,6 +461,7 @@ HOLD_GROUPS = {
     "penalties": ((3, 4), ("log_occlusion", "log_outlier")),
     "bend": ((5,), ("log_bend",)),
     "tail": ((6, 7), ("log_tail", "tail_logit")),
+    "kink": ((8,), ("log_kink",)),
 }
 """Parameters a fit can hold at their start (``hold=``): each group's coordinates of the
 fitted vector (:func:`_to_vec`) and its leaves of :class:`dlojax.field.FieldParams`."""
@@ -455,24 +475,26 @@ def _check_hold(hold):
     return tuple(sorted(set(hold)))
 
 
-# The fit moves these eight coordinates; the slack is a hard gate (zero gradient), held.
+# The fit moves these nine coordinates; the slack is a hard gate (zero gradient), held.
 def _to_vec(p: F.FieldParams):
     return jnp.concatenate([p.sigma_chol, p.log_occlusion[None], p.log_outlier[None],
-                            p.log_bend[None], p.log_tail[None], p.tail_logit[None]])
+                            p.log_bend[None], p.log_tail[None], p.tail_logit[None],
+                            p.log_kink[None]])
 
 
 def _from_vec(v, log_slack) -> F.FieldParams:
     return F.FieldParams(sigma_chol=v[:3], log_slack=log_slack, log_occlusion=v[3],
-                         log_outlier=v[4], log_bend=v[5], log_tail=v[6], tail_logit=v[7])
+                         log_outlier=v[4], log_bend=v[5], log_tail=v[6], tail_logit=v[7],
+                         log_kink=v[8])
 
 
 class Prior(NamedTuple):
     """A Gaussian prior on the free coordinates of the parameters (see :func:`default_prior`).
 
     Attributes:
-        center: (8,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend,
-            log tau, tail logit]``.
-        scale: (8,) standard deviation of each coordinate.
+        center: (9,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend,
+            log tau, tail logit, log kink]``.
+        scale: (9,) standard deviation of each coordinate.
     """
 
     center: jax.Array
@@ -657,7 +679,7 @@ def fit_supervised(points, order, spec: DLOSpec, params: F.FieldParams | None = 
         if not (np.isfinite(val) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
             stopped = "non-finite"
             break
-        step = _newton_step(g, h, max_step=2.0)
+        step = np.where(held, 0.0, _newton_step(g, h, max_step=2.0))  # eigh may mix them
         slope = float(g @ step)
         if -0.5 * slope < tol:
             stopped = "converged"
@@ -736,14 +758,16 @@ def consistent_frames(points, order):
     return (n_lab == order.shape[-1]) | (n_lab == n_valid)
 
 
-EM_HOLD = ("tail", "penalties")
+EM_HOLD = ("tail", "penalties", "kink")
 """What hard EM keeps at its start by default: the residual's tail (its weight and
-width) and the occlusion and outlier penalties. Hard EM refits the chains the current
+width), the occlusion and outlier penalties and the kink penalty. Hard EM refits the chains the current
 field labelled, and cannot see what that selection leaves out. The tail stands for what
 the field does not model (a spacing off the nominal, curvature that changes at a
 marker); the refitted chains' residuals are short-tailed by selection, so each round
 would thin the tail and the next label less robustly. The penalties are pulled down by
-the stops of chains the walk broke off (see :func:`fit_em`). Sigma, the bending weight
+the stops of chains the walk broke off (see :func:`fit_em`). The kink penalty, like
+the tail, stands for steps the smooth readings miss: a chain the walk did not find
+because it read no kink is not among the refitted ones. Sigma, the bending weight
 and the gaps are fitted (tests/test_learn.py checks the fitted field against the
 nominal start)."""
 
@@ -762,7 +786,9 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     :func:`fit_supervised` from the current parameters, run to convergence (the
     full-batch Newton fit with the weak prior, so that each M-step reaches the maximum of
     the round's objective instead of stopping after a fixed number of steps). Stops when
-    no frame's order changed (a fixed point), when the round's objective (chain NLL plus
+    no frame's order changed (a fixed point), when every frame's order is that of two
+    rounds before (a cycle: the next fit would repeat the one before; the last fit's
+    parameters are kept), when the round's objective (chain NLL plus
     prior, nats per step) changed by less than ``rtol`` relative to the previous round's,
     or after ``rounds`` rounds.
 
@@ -834,6 +860,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     kw.setdefault("max_skip", max_skip)
     history = []
     prev_order = None
+    older_order = None  # the orders two rounds back
     prev_loss = None
     moved = False  # whether the last round's gaps changed the spec
     stopped = "max rounds"
@@ -853,6 +880,12 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
                                 ok=float(jnp.mean(lab.labelled)), used=float(jnp.mean(keep)),
                                 losses=np.zeros(0), stopped="skipped"))
             stopped = "labels unchanged"
+            break
+        if older_order is not None and not moved and not bool(jnp.any(order != older_order)):
+            history.append(dict(round=r, loss=prev_loss, changed=changed,
+                                ok=float(jnp.mean(lab.labelled)), used=float(jnp.mean(keep)),
+                                losses=np.zeros(0), stopped="skipped"))
+            stopped = "labels cycle"
             break
         if gaps:
             new_spec = calibrated_spec(np.asarray(pts), np.asarray(fit_order), spec)
@@ -877,7 +910,7 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
             stopped = "relative loss change"
             break
         prev_loss = loss
-        prev_order = order
+        older_order, prev_order = prev_order, order
     return EMResult(params, history, stopped, spec)
 
 
@@ -928,6 +961,9 @@ def load_fit(path):
                 leaves[name] = jnp.asarray(z[k], jnp.float32)
             elif name in _SINCE_V2 and int(z["version"]) < 2:
                 # a fit from before the residual's tail: it had none, so the default one
+                leaves[name] = getattr(ref, name)
+            elif name in _SINCE_V3 and int(z["version"]) < 3:
+                # a fit from before the kink reading: its walk read none, so the default
                 leaves[name] = getattr(ref, name)
             else:
                 raise ValueError(f"{path}: missing parameter {name!r}")

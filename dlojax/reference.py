@@ -38,6 +38,7 @@ def _p(params):
         bend=math.exp(float(params.log_bend)),
         tau2=math.exp(2.0 * float(params.log_tail)),
         w=1.0 / (1.0 + math.exp(-float(params.tail_logit))),
+        kink=math.exp(float(params.log_kink)),
     )
 
 
@@ -166,6 +167,17 @@ def _gain(rho, theta, mask, slot, arcl, p, max_skip, back=0.0, merge=None):
     return g, k, theta, merged
 
 
+def _kink(rho, gap, mask, p):
+    """Gains and angles of candidates read as a one-slot kink at the current marker, the
+    tangent free (dlojax.field.kink_gain)."""
+    if gap <= 0:
+        return np.full(rho.shape, -np.inf), np.zeros(rho.shape)
+    r = rho / gap
+    theta = _inv_sinc(r)
+    g = _ll_free(r, 1.0, p) - p["bend"] * theta * theta + p["out"] - p["kink"]
+    return np.where(mask & (r <= 1.0 + p["slack"]), g, -np.inf), theta
+
+
 def _top(opts, k):
     idx = np.argsort(-opts, kind="stable")[:k]
     return opts[idx], idx
@@ -232,6 +244,14 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, fo
                     g, k = np.where(better, gc, g), np.where(better, kc, k)
                     mg = np.where(better, mc, mg)
                     theta = np.where(better, cone, theta)
+                    # or a kink at the current marker, not from a merged detection
+                    s = e["slot"]
+                    gap = arcl[s + 1] - arcl[s] if s < n - 1 else 0.0
+                    gk, thk = _kink(rho, gap, mask & (e["npts"] >= 2) & (e["back"] <= 0), p)
+                    better = gk > g
+                    g, k = np.where(better, gk, g), np.where(better, 1, k)
+                    mg = mg & ~better
+                    theta = np.where(better, thk, theta)
                 stop = e["score"] + (-p["occ"] * (n - 1 - e["slot"]) if e["alive"] else 0.0)
                 cands.append((np.concatenate([e["score"] + g, [stop]]), g, k, theta, a1, u1,
                               mg))
@@ -306,6 +326,8 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, fo
             theta = float(_acos(_div(np.dot(d, tb), rho)))
         g = (_ll(rho / arc, theta, k0_, p) - p["bend"] * theta**2 - p["occ"] * (k0_ - 1)
              + p["out"])
+        if tangent == "either" and k0_ == 1:  # or a kink at the second point
+            g = max(float(g), float(_kink(np.array([rho]), arc, np.array([True]), p)[0][0]))
         e["score"] = e["score"] + float(g) - e["gain0"]
     return beam
 

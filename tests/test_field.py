@@ -104,7 +104,7 @@ def test_fast_inv_sinc_against_bisection():
     np.testing.assert_allclose(F.fast_inv_sinc(jnp.array([-0.2, 1.3])), [math.pi, 0.0],
                                atol=1e-6)  # clipped
     assert np.all(np.isfinite(np.asarray(jax.vmap(jax.grad(F.fast_inv_sinc))(
-        jnp.array([0.0, 0.4, 0.99])))))
+        jnp.array([0.0, 0.4, 0.99, 1.0, 1.3])))))  # finite at and beyond reach too
 
 
 def test_free_angle_likelihood_is_the_field_at_the_locus_angle(params, core_params):
@@ -270,3 +270,33 @@ def test_skip_of_nearest_and_reaching_step():
     np.testing.assert_array_equal(
         F.skip_of(jnp.array([0.05, 0.1, 0.11, 0.45, 2.0]), uneven, 4, reach=True),
         [1, 1, 2, 3, 4])
+
+
+def test_a_kink_reads_a_hairpin_the_smooth_rules_miss(params):
+    """A candidate a short chord behind the current point (a hairpin within one gap):
+    circle and cone put it two gaps or more away at a large residual; the kink reading
+    puts it one slot on at the angle where it lies on the locus, for the kink penalty."""
+    spec = DLOSpec(8, 0.1)
+    prev = jnp.asarray([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], jnp.float32)
+    cands = jnp.asarray([[0.16, 0.02, 0.0], [0.3, 0.0, 0.0], [0.2, 0.3, 0.0]], jnp.float32)
+    mask = jnp.array([True, True, True])
+    smooth, _ = F.step_logits(prev, cands, mask, spec, params, slot=2, tangent="circle")
+    either, k = F.step_logits(prev, cands, mask, spec, params, slot=2)
+    rho = jnp.linalg.norm(cands - prev[-1], axis=-1)
+    gk, theta = F.kink_gain(rho, jnp.float32(0.1), mask, params)
+    r = float(rho[0]) / 0.1
+    assert float(sinc_arc(theta[0])) == pytest.approx(r, abs=1e-5)  # on the locus
+    expect = (float(F.free_angle_log_likelihood(r, params, 1))
+              - math.exp(float(params.log_bend)) * float(theta[0]) ** 2
+              + math.exp(float(params.log_outlier)) - math.exp(float(params.log_kink)))
+    assert float(gk[0]) == pytest.approx(expect, abs=1e-4)
+    assert float(either[0]) == pytest.approx(float(gk[0]), abs=1e-5) and int(k[0]) == 1
+    assert float(smooth[0]) < float(gk[0]) - 1.0
+    # the straight continuation keeps its smooth reading, beyond reach there is no kink
+    assert float(either[1]) == pytest.approx(float(smooth[1]), abs=1e-5)
+    assert not np.isfinite(float(gk[2]))
+    # the penalty is paid in full, and past the last slot (gap 0) nothing is a kink
+    dear = params._replace(log_kink=params.log_kink + math.log(2.0))
+    g2, _ = F.kink_gain(rho, jnp.float32(0.1), mask, dear)
+    assert float(gk[0] - g2[0]) == pytest.approx(math.exp(float(params.log_kink)), abs=1e-4)
+    assert not np.isfinite(float(F.kink_gain(rho, jnp.float32(0.0), mask, params)[0][0]))

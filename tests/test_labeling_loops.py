@@ -19,8 +19,10 @@ import jax
 import numpy as np
 import pytest
 
+from dlojax import field as F
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
+from dlojax.families import loops
 from dlojax.labeling import label
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
@@ -73,6 +75,27 @@ def test_serpentines_either_tangent(serpentines):
     assert np.all(np.asarray(res.labels) == labels)
     sel = [7, 17]
     ref = label_reference(pts[sel], SPEC, anchor=anchors[sel], tangent="either")
+    np.testing.assert_array_equal(np.asarray(res.order)[sel], ref.order)
+
+
+def test_a_kink_reads_the_apex_of_a_loop():
+    """Overlapping loops on a table (prolate trochoids): at a loop's apex the chord turns
+    by nearly pi within one gap, which neither smooth tangent reading allows (they read
+    the step as two gaps, and the chain shifts by a slot). The kink reading labels these
+    frames; with its penalty out of reach (1e4 nats) the same walk loses them, and the
+    numpy reference reads them as the walk does."""
+    sc = loops(jax.random.PRNGKey(3), 24, N)
+    ob = sensor.observe(jax.random.PRNGKey(4), sc.markers, sensor.TrackerModel(),
+                        curve=sc.curve)
+    pts, labels, anchors = np.asarray(ob.points), np.asarray(ob.labels), np.asarray(
+        sc.markers[:, 0])
+    res = label(pts, SPEC, anchor=anchors)
+    exact = np.all(np.asarray(res.labels) == labels, axis=1)
+    smooth = label(pts, SPEC, F.default_params(SPEC, kink=1e4), anchor=anchors)
+    exact_smooth = np.all(np.asarray(smooth.labels) == labels, axis=1)
+    assert exact.sum() >= 22 and exact_smooth.sum() <= exact.sum() - 4, (exact, exact_smooth)
+    sel = np.flatnonzero(exact & ~exact_smooth)[:3]
+    ref = label_reference(pts[sel], SPEC, anchor=anchors[sel])
     np.testing.assert_array_equal(np.asarray(res.order)[sel], ref.order)
 
 

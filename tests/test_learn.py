@@ -150,9 +150,22 @@ def test_adam_variant_still_runs(data):
 _step_logits = jax.jit(F.step_logits)
 
 
+def _with_kink(g, pts, rows, mask, p, slot):
+    """Walk logits ``g`` with each candidate also read as a kink at the current marker
+    (the loss's mixture of the two readings), from the field's public kink_gain."""
+    if len(rows) < 2:
+        return np.asarray(g)
+    arcl = np.asarray(SPEC.arclengths)
+    gap = arcl[slot + 1] - arcl[slot] if slot < N - 1 else 0.0
+    rho = jnp.linalg.norm(jnp.nan_to_num(pts) - pts[rows[-1]], axis=-1)
+    gk, _ = F.kink_gain(rho, jnp.float32(gap), mask, p)
+    return np.logaddexp(np.asarray(g, np.float64), np.asarray(gk, np.float64))
+
+
 def test_selection_term_is_a_softmax_over_walk_logits(data):
     """Step t's selection NLL equals -log softmax([step_logits..., null_logit]) at the
-    target, computed independently through the field's public step_logits."""
+    target, computed independently through the field's public step_logits (each
+    candidate's smooth reading and its kink reading as a mixture)."""
     p = F.default_params(SPEC)
     b = int(np.argmax(np.sum(np.asarray(data.order) >= 0, 1) == N))  # a frame, no hidden
     pts, order = data.points[b], data.order[b]
@@ -164,9 +177,10 @@ def test_selection_term_is_a_softmax_over_walk_logits(data):
         h = min(t + 1, 3)
         mask = jnp.asarray(valid & ~np.isin(np.arange(pts.shape[0]), rows))
         g, _ = _step_logits(pts[rows[-h:]], cand, mask, SPEC, p, t)
+        g = _with_kink(g, pts, rows, mask, p, t)
         target = int(order[t + 1]) if t + 1 < N else pts.shape[0]
         null = F.null_logit(p, N - 1 - t)
-        logp = jax.nn.log_softmax(jnp.concatenate([g, null[None]]))[target]
+        logp = jax.nn.log_softmax(jnp.concatenate([jnp.asarray(g), null[None]]))[target]
         assert float(sw[t]) == 1.0
         np.testing.assert_allclose(float(sel[t]), -float(logp), rtol=1e-4, atol=1e-5)
 
@@ -194,8 +208,10 @@ def test_selection_after_a_skip_uses_the_walks_cone_rule(data):
                                  arcl[rel[t]] - arcl[rel[t - 1]]])
         g, _ = _step_logits(pts[rows[t - 2:t + 1]], jnp.nan_to_num(pts), mask, SPEC, p,
                             int(rel[t]), prev_arcs)
+        g = _with_kink(g, pts, rows[: t + 1], mask, p, int(rel[t]))
         null = F.null_logit(p, N - 1 - int(rel[t]))
-        logp = jax.nn.log_softmax(jnp.concatenate([g, null[None]]))[int(rows[t + 1])]
+        logp = jax.nn.log_softmax(jnp.concatenate([jnp.asarray(g), null[None]]))[
+            int(rows[t + 1])]
         assert float(sw[t]) == 1.0
         np.testing.assert_allclose(float(sel[t]), -float(logp), rtol=1e-4, atol=1e-5)
         found += 1
@@ -211,13 +227,17 @@ def test_check_grads_small_case(data):
                                    F.default_params(SPEC, noise_std=NOISE))
         pts = jnp.asarray(np.asarray(data.points[:3]), jnp.float64)
 
-        def f(sigma_chol, log_occ, log_out, log_bend):
+        def f(sigma_chol, log_occ, log_out, log_bend, log_kink):
             q = p._replace(sigma_chol=sigma_chol, log_occlusion=log_occ,
-                           log_outlier=log_out, log_bend=log_bend)
+                           log_outlier=log_out, log_bend=log_bend, log_kink=log_kink)
             return L.chain_loss(q, pts, order, SPEC)
 
-        check_grads(jax.jit(f), (p.sigma_chol, p.log_occlusion, p.log_outlier, p.log_bend),
-                    order=1, modes=("rev",), atol=1e-4, rtol=1e-4)
+        # a kink penalty low enough that some candidates take the kink reading, so that
+        # its gradient is not zero
+        args = (p.sigma_chol, p.log_occlusion, p.log_outlier, p.log_bend,
+                jnp.asarray(np.log(0.05), jnp.float64))
+        assert float(jax.grad(f, argnums=4)(*args)) != 0.0
+        check_grads(jax.jit(f), args, order=1, modes=("rev",), atol=1e-4, rtol=1e-4)
 
 
 def test_degenerate_inputs_have_finite_gradients():
@@ -261,16 +281,30 @@ def test_save_load_round_trip(tmp_path):
     np.savez(bad, points=np.zeros((1, 3, 3)))
     with pytest.raises(ValueError):
         L.load_params(bad)
+    # a version-2 file (before the kink reading) reads with the default kink penalty; a
+    # version-3 file without it is broken
+    with np.load(path) as z:
+        old = {k: z[k] for k in z.files if k != "param_log_kink"}
+    np.savez(tmp_path / "v2.npz", **{**old, "version": np.array(2)})
+    q = L.load_params(tmp_path / "v2.npz")
+    assert float(q.log_kink) == float(F.default_params().log_kink)
+    assert float(q.log_bend) == pytest.approx(float(p.log_bend))
+    np.savez(tmp_path / "v3.npz", **old)
+    with pytest.raises(ValueError, match="log_kink"):
+        L.load_params(tmp_path / "v3.npz")
 
 
 def test_em_stops_by_its_rule(data):
     start = F.default_params(SPEC, noise_std=NOISE)
     res = L.fit_em(data.points, SPEC, start, rounds=6, rtol=0.05)
-    assert res.stopped in ("labels unchanged", "relative loss change")
+    assert res.stopped in ("labels unchanged", "labels cycle", "relative loss change")
     assert 2 <= len(res.history) < 6
     last = res.history[-1]
     if res.stopped == "labels unchanged":
         assert last["changed"] == 0.0
+    elif res.stopped == "labels cycle":  # the orders of two rounds back, found again
+        assert len(res.history) >= 3 and last["stopped"] == "skipped"
+        assert last["changed"] == res.history[-2]["changed"] > 0.0
     else:
         prev = res.history[-2]["loss"]
         assert abs(last["loss"] - prev) <= 0.05 * abs(prev)
