@@ -125,7 +125,7 @@ def default_params(
     bend: float = 0.5,
     tail: float = 0.15,
     tail_weight: float = 0.3,
-    kink: float = 1.5,
+    kink: float = 2.5,
 ) -> FieldParams:
     """Parameters derived from geometry and the tracker noise.
 
@@ -146,10 +146,10 @@ def default_params(
     the bending prior is a Gaussian on theta of 1 rad standard deviation, so it breaks
     ties in favour of the straighter continuation without vetoing sharp bends.
     A kink (:func:`kink_gain`: a one-slot step read with the tangent at its marker free)
-    costs ``kink`` nats on top of the bending prior of its angle: a priori about 4.5
+    costs ``kink`` nats on top of the bending prior of its angle: a priori about 12
     times less likely than a smooth step of the same residual, so it is read where both
-    smooth readings miss by a tail's standard deviation or more (a hairpin, a taped
-    joint), not to gain a few tenths of a nat.
+    smooth readings miss by well over a tail's standard deviation (a hairpin, a taped
+    joint), not to gain a nat or two.
 
     Args:
         spec: a :class:`dlojax.spec.DLOSpec` for the noise term relative to its mean
@@ -600,7 +600,7 @@ def kink_gain(rho, gap, mask, params: FieldParams):
 
     Returns:
         (gain, theta), the shape of ``rho``: ``-inf`` where masked, past the last slot or
-        out of reach.
+        where the chord is longer than the gap.
     """
     ok = gap > 0
     g = jnp.where(ok, gap, 1.0)
@@ -608,7 +608,9 @@ def kink_gain(rho, gap, mask, params: FieldParams):
     theta = fast_inv_sinc(r)
     gain = (free_angle_log_likelihood(r, params, 1) - bend_weight(params) * theta * theta
             + outlier_penalty(params) - kink_penalty(params))
-    ok = mask & ok & (r <= 1.0 + slack(params))
+    # A kink bends the cable, so its chord is no longer than its arc: a longer chord off
+    # the tangent is a step over a hidden marker, or noise the smooth readings judge.
+    ok = mask & ok & (r <= 1.0)
     return jnp.where(ok, gain, -jnp.inf), theta
 
 

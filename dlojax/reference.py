@@ -175,7 +175,7 @@ def _kink(rho, gap, mask, p):
     r = rho / gap
     theta = _inv_sinc(r)
     g = _ll_free(r, 1.0, p) - p["bend"] * theta * theta + p["out"] - p["kink"]
-    return np.where(mask & (r <= 1.0 + p["slack"]), g, -np.inf), theta
+    return np.where(mask & (r <= 1.0), g, -np.inf), theta
 
 
 def _top(opts, k):

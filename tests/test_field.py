@@ -281,7 +281,7 @@ def test_a_kink_reads_a_hairpin_the_smooth_rules_miss(params):
     cands = jnp.asarray([[0.16, 0.02, 0.0], [0.3, 0.0, 0.0], [0.2, 0.3, 0.0]], jnp.float32)
     mask = jnp.array([True, True, True])
     smooth, _ = F.step_logits(prev, cands, mask, spec, params, slot=2, tangent="circle")
-    either, k = F.step_logits(prev, cands, mask, spec, params, slot=2)
+    either, k = F.step_logits(prev, cands, mask, spec, params, slot=2, tangent="either")
     rho = jnp.linalg.norm(cands - prev[-1], axis=-1)
     gk, theta = F.kink_gain(rho, jnp.float32(0.1), mask, params)
     r = float(rho[0]) / 0.1

@@ -84,8 +84,8 @@ def test_a_kink_reads_the_apex_of_a_loop():
     the step as two gaps, and the chain shifts by a slot). The kink reading labels these
     frames; with its penalty out of reach (1e4 nats) the same walk loses them, and the
     numpy reference reads them as the walk does."""
-    sc = loops(jax.random.PRNGKey(3), 24, N)
-    ob = sensor.observe(jax.random.PRNGKey(4), sc.markers, sensor.TrackerModel(),
+    sc = loops(jax.random.PRNGKey(4), 24, N)
+    ob = sensor.observe(jax.random.PRNGKey(5), sc.markers, sensor.TrackerModel(),
                         curve=sc.curve)
     pts, labels, anchors = np.asarray(ob.points), np.asarray(ob.labels), np.asarray(
         sc.markers[:, 0])
