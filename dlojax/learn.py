@@ -11,9 +11,11 @@ point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
 
 - selection: ``-log softmax([gains of the unvisited detections, null])[true]``, the walk's
   own logits (:func:`dlojax.field.candidate_gain`: field log-likelihood, bending prior,
-  the occlusion penalty of the markers a step skips, the outlier penalty it saves)
-  against "stop here" (:func:`dlojax.field.null_logit`, the occlusion penalty of the
-  slots left); the last step's target is "stop". Hidden markers enter through the skips,
+  the occlusion penalty of the markers a step skips, the outlier penalty it saves; from
+  the second step on, each candidate's smooth reading and its kink reading,
+  :func:`dlojax.field.kink_gain`, as a mixture) against "stop here"
+  (:func:`dlojax.field.null_logit`, the occlusion penalty of the slots left); the last
+  step's target is "stop". Hidden markers enter through the skips,
   ghosts, merged detections and the non-neighbours of looped cables as competitors of the
   true candidate (and of "stop" at the end of the chain). With ``same_skip`` only the
   detections the walk would reach with the true step's skip compete (the labels fix
@@ -49,9 +51,12 @@ entries only through ``n^T Sigma n`` over the small angles of real steps. Miniba
 from starts 5x off in either direction ended at very different points of these flat
 valleys; full-batch Newton without a prior converges but still ends at start-dependent
 outlier penalties and correlations. The prior, centred on the derived parameters and
-counted once against the sum over all steps, decides only those directions. With it the
-optimum is unique and :func:`fit_supervised` reaches it by damped Newton on the free
-coordinates in tens of iterations (``experiments/learn_noise.py``).
+counted once against the sum over all steps, decides only those directions, and
+:func:`fit_supervised` reaches a minimum by damped Newton on the free coordinates in tens
+of iterations (``experiments/learn_noise.py``). Since the kink reading entered the
+selection term the minimum need not be unique: the kink and the residual's tail both
+explain steps off the locus, and on frames with few such steps a start with a narrow
+tail can end at a second minimum with a thinner one (tests/test_learn.py).
 
 Reading the noise off Sigma: a chord between two points with noise ``sigma`` per
 coordinate has length variance ``2 sigma^2``, so ``sigma = delta sqrt(v / 2)`` with ``v``
@@ -760,10 +765,10 @@ def consistent_frames(points, order):
 
 EM_HOLD = ("tail", "penalties", "kink")
 """What hard EM keeps at its start by default: the residual's tail (its weight and
-width), the occlusion and outlier penalties and the kink penalty. Hard EM refits the chains the current
-field labelled, and cannot see what that selection leaves out. The tail stands for what
-the field does not model (a spacing off the nominal, curvature that changes at a
-marker); the refitted chains' residuals are short-tailed by selection, so each round
+width), the occlusion and outlier penalties and the kink penalty. Hard EM refits the
+chains the current field labelled, and cannot see what that selection leaves out. The
+tail stands for what the field does not model (a spacing off the nominal, curvature that
+changes at a marker); the refitted chains' residuals are short-tailed by selection, so each round
 would thin the tail and the next label less robustly. The penalties are pulled down by
 the stops of chains the walk broke off (see :func:`fit_em`). The kink penalty, like
 the tail, stands for steps the smooth readings miss: a chain the walk did not find

@@ -71,14 +71,16 @@ def test_fit_moves_noise_towards_truth(data, fit_from_off):
     assert float(F.slack(res.params)) > 0
 
 
-def test_fit_is_a_stationary_point_independent_of_the_start(data, selection_fits):
-    """Both starts end at one minimum: the same parameters, and there the gradient of
-    the objective (chain NLL + prior / steps, recomputed through the public functions)
-    vanishes against its size at the start."""
+def test_fit_ends_at_a_stationary_point_from_either_start(data, selection_fits):
+    """Both starts end at a minimum: there the gradient of the objective (chain NLL +
+    prior / steps, recomputed through the public functions) vanishes against its size at
+    the start. They agree on Sigma's radial entry; since the kink reading entered the
+    loss they need not agree on the rest (the narrow start ends with a far thinner tail,
+    a second minimum of the objective, which the kink reading and the tail share)."""
     a, b = selection_fits[5.0], selection_fits[0.2]
     assert a.stopped == b.stopped == "converged"
     va, vb = np.asarray(L._to_vec(a.params)), np.asarray(L._to_vec(b.params))
-    np.testing.assert_allclose(va, vb, atol=0.05)
+    assert abs(va[0] - vb[0]) < 0.05, (va, vb)
     prior = L.default_prior(SPEC)
     n_steps = float(np.sum(np.asarray(data.order) >= 0))
 
@@ -87,11 +89,12 @@ def test_fit_is_a_stationary_point_independent_of_the_start(data, selection_fits
                              same_skip=True) + L.log_prior(p, prior) / n_steps)
 
     grad = jax.jit(jax.grad(objective))
-    start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 5.0)._replace(
-        log_slack=a.params.log_slack)
-    g0 = np.asarray(L._to_vec(grad(start)))
-    g1 = np.asarray(L._to_vec(grad(a.params)))
-    assert np.linalg.norm(g1) < 1e-2 * np.linalg.norm(g0), (g0, g1)
+    for f, res in ((5.0, a), (0.2, b)):
+        start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), f)._replace(
+            log_slack=res.params.log_slack)
+        g0 = np.asarray(L._to_vec(grad(start)))
+        g1 = np.asarray(L._to_vec(grad(res.params)))
+        assert np.linalg.norm(g1) < 1e-2 * np.linalg.norm(g0), (f, g0, g1)
 
 
 def test_prior_decides_where_the_data_do_not(data):

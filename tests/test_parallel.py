@@ -123,4 +123,8 @@ def test_long_batch_in_pieces_equals_one_call(monkeypatch):
     monkeypatch.setattr(labeling, "BATCH_FRAMES", 8)  # pieces of 8, 8 and 5 (+3 copies)
     cut = label(pts, spec)
     for a, c in zip(whole, cut, strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+        a, c = np.asarray(a), np.asarray(c)
+        if np.issubdtype(a.dtype, np.floating):  # programs of other batch shapes round
+            np.testing.assert_allclose(a, c, rtol=1e-6)  # in their own order
+        else:
+            np.testing.assert_array_equal(a, c)
