@@ -3,7 +3,7 @@
     dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
                [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate] [--fixed-spacing]
-               [--hold tail,penalties|none]
+               [--hold tail,penalties,kink|none]
                [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
 
 ``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
