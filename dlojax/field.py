@@ -57,6 +57,7 @@ __all__ = [
     "tail_weight",
     "kink_penalty",
     "kink_gain",
+    "next_gap",
     "residual_log_density",
     "inv_sinc",
     "fast_inv_sinc",
@@ -490,11 +491,7 @@ def step_logits(
         gc, kc = candidate_gain(rho, cone, mask, slot, arcl, params, max_skip)
         better = gc > gain
         gain, k = jnp.where(better, gc, gain), jnp.where(better, kc, k)
-        n = arcl.shape[0]
-        s = jnp.asarray(slot)
-        gap = jnp.where(s < n - 1, jnp.take(arcl, jnp.clip(s + 1, 0, n - 1))
-                        - jnp.take(arcl, jnp.clip(s, 0, n - 1)), 0.0)
-        gk, _ = kink_gain(rho, gap, mask, params)
+        gk, _ = kink_gain(rho, next_gap(arcl, slot), mask, params)
         better = gk > gain
         gain, k = jnp.where(better, gk, gain), jnp.where(better, 1, k)
     return gain, k
@@ -579,6 +576,14 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams,
     reach = rho <= arc * (1.0 + sl)
     gain = jnp.where(mask & arc_ok & reach, gain, -jnp.inf)
     return (gain, k, theta) if with_theta else (gain, k)
+
+
+def next_gap(arclengths, slot):
+    """Arc length (metres) of the gap from ``slot`` to the next slot; 0 at the last."""
+    n = arclengths.shape[0]
+    s = jnp.asarray(slot)
+    return jnp.where(s < n - 1, jnp.take(arclengths, jnp.clip(s + 1, 0, n - 1))
+                     - jnp.take(arclengths, jnp.clip(s, 0, n - 1)), 0.0)
 
 
 def kink_gain(rho, gap, mask, params: FieldParams):

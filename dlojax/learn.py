@@ -243,9 +243,7 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams,
         # or as a kink at the current marker (the walk's default rule, either, reads it
         # too): the two readings as a mixture, smooth in the parameters where the walk
         # takes the better one, so that the kink penalty can be fitted by Newton
-        gap = jnp.where(rel[t] < n - 1, arcl[jnp.minimum(rel[t] + 1, n - 1)] - arcl[rel[t]],
-                        0.0)
-        gk, _ = F.kink_gain(rho, gap, mask, params)
+        gk, _ = F.kink_gain(rho, F.next_gap(arcl, rel[t]), mask, params)
         k1 = jnp.where(gk > g1, 1, k1)
         g1 = _log_add(g1, gk)
         g0, k0 = F.candidate_gain(rho, None, mask, 0, arcl, params, max_skip)
