@@ -611,7 +611,10 @@ def kink_gain(rho, gap, mask, params: FieldParams):
     g = jnp.where(ok, gap, 1.0)
     r = rho / g
     theta = fast_inv_sinc(r)
-    gain = (free_angle_log_likelihood(r, params, 1) - bend_weight(params) * theta * theta
+    # Within reach the point lies on the locus at that angle: the likelihood is the
+    # residual density at zero, one number for every candidate (not a density each).
+    on_locus = free_angle_log_likelihood(jnp.zeros((), r.dtype), params, 1)
+    gain = (on_locus - bend_weight(params) * theta * theta
             + outlier_penalty(params) - kink_penalty(params))
     # A kink bends the cable, so its chord is no longer than its arc: a longer chord off
     # the tangent is a step over a hidden marker, or noise the smooth readings judge.
