@@ -1029,8 +1029,32 @@ def _early_exit_next(c: _Chains, first, back):
 
 
 WIDE_BEAM = 4
-"""K of the wide search: the beam a frame in doubt is labelled again with (see
-:func:`chain_doubt`); 0 turns the wide search off."""
+"""K of the wide search without an anchor: the beam a frame in doubt is labelled again
+with from each of its ``n_starts`` starts (see :func:`chain_doubt`)."""
+
+WIDE_BEAM_ANCHORED = 32
+"""K of the wide search where an anchor is given: slot 0 lies at the anchor, so the beam
+starts from the :data:`WIDE_STARTS_ANCHORED` most end-like detections only (the one
+nearest the anchor among them) and keeps this many chains (a loop's crossing or a tight
+turn leaves the true chain behind partial chains that look likelier for some steps; on
+the loop families of experiments/label_families.py a wider beam from two starts found it
+more often than a narrow one from every start, for as many walks)."""
+
+WIDE_STARTS_ANCHORED = 2
+"""Starts of the wide search where an anchor is given (see :data:`WIDE_BEAM_ANCHORED`)."""
+
+
+def wide_search(wide_beam, n_starts, has_anchor):
+    """``(K, starts)`` of the wide search: ``wide_beam`` None is the default
+    (:data:`WIDE_BEAM_ANCHORED` chains from :data:`WIDE_STARTS_ANCHORED` starts with an
+    anchor, :data:`WIDE_BEAM` from each of ``n_starts`` without); an int K walks K from
+    each of ``n_starts``; K = 0: no wide search."""
+    if wide_beam is not None:
+        return int(wide_beam), n_starts
+    if not has_anchor:
+        return WIDE_BEAM, n_starts
+    starts = WIDE_STARTS_ANCHORED if n_starts is None else min(WIDE_STARTS_ANCHORED, n_starts)
+    return WIDE_BEAM_ANCHORED, starts
 
 TURN_DOUBT = 1.0
 """Radians: a chain that turns by more than this between two consecutive one-gap chords is
@@ -1163,7 +1187,7 @@ def _likelier(a: Labeling, b: Labeling) -> Labeling:
 
 def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                 max_skip=None, tangent=DEFAULT_TANGENT, n_starts=DEFAULT_STARTS,
-                tie_margin=1.0, early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM):
+                tie_margin=1.0, early_exit=True, merges=True, compact=False, wide_beam=None):
     """Label one frame, its chain :func:`judged`: the row :func:`label` gives the frame.
 
     ``points`` (M, 3) metres, NaN rows empty; ``anchor`` (3,) or None; the keywords as
@@ -1174,19 +1198,21 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis.
     """
+    wide, wide_starts = wide_search(wide_beam, n_starts, anchor is not None)
     lab = _label_frame(points, spec, params, anchor, beam=beam, max_skip=max_skip,
                        tangent=tangent, n_starts=n_starts, tie_margin=tie_margin,
                        early_exit=early_exit, merges=merges, compact=compact,
-                       wide_beam=wide_beam)
+                       wide_beam=wide, wide_starts=wide_starts)
     return judged(points, lab, spec, params)
 
 
 def _label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
                  max_skip=None, tangent=DEFAULT_TANGENT, n_starts=DEFAULT_STARTS,
-                 tie_margin=1.0, early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM):
+                 tie_margin=1.0, early_exit=True, merges=True, compact=False, wide_beam=WIDE_BEAM,
+                 wide_starts=DEFAULT_STARTS):
     """:func:`label_frame` without the judgement: the chain chosen, ``ok`` where one was
     found. ``wide_beam``: K of the wide search of a chain in doubt (:func:`chain_doubt`),
-    where the walk is greedy (``beam=1``); 0 for none.
+    where the walk is greedy (``beam=1``), from ``wide_starts`` starts; 0 for none.
 
     Returns a :class:`dlojax.spec.Labeling` without the batch axis:
     order (N,), labels (M,), score (), ok (), status ().
@@ -1194,14 +1220,15 @@ def _label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, b
     n = spec.n_markers
     max_skip = F.max_steps(n, max_skip)
     if int(beam) == 1 and wide_beam:
-        kw = dict(max_skip=max_skip, tangent=tangent, n_starts=n_starts,
-                  tie_margin=tie_margin, merges=merges, compact=compact)
+        kw = dict(max_skip=max_skip, tangent=tangent, tie_margin=tie_margin, merges=merges,
+                  compact=compact)
         lab = _label_frame(points, spec, params, anchor, early_exit=early_exit, wide_beam=0,
-                          **kw)
+                           n_starts=n_starts, **kw)
         return jax.lax.cond(
             frame_in_doubt(points, lab, spec, params),
             lambda: _likelier(lab, _label_frame(points, spec, params, anchor, beam=wide_beam,
-                                                early_exit=False, wide_beam=0, **kw)),
+                                                early_exit=False, wide_beam=0,
+                                                n_starts=wide_starts, **kw)),
             lambda: lab)
     plan = _plan(points.shape[0], beam, n_starts, early_exit, merges)
     pts, valid, bad = _sanitize(points)
@@ -1245,7 +1272,8 @@ def _label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, b
 
 
 def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
-                 has_anchor, tie_margin, early_exit=True, merges=True, wide_beam=WIDE_BEAM):
+                 has_anchor, tie_margin, early_exit=True, merges=True, wide_beam=WIDE_BEAM,
+                 wide_starts=DEFAULT_STARTS):
     _TRACES["n"] += 1
     if params is None:
         # Built here rather than eagerly per call: a dozen small ops cost more than a
@@ -1257,7 +1285,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         one = _label_frame(points[0], spec, params, anchor[0] if has_anchor else None,
                           beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
                           tie_margin=tie_margin, early_exit=early_exit, merges=merges,
-                          compact=True, wide_beam=wide_beam)
+                          compact=True, wide_beam=wide_beam, wide_starts=wide_starts)
         return jax.tree_util.tree_map(lambda x: x[None], one)
 
     plan = _plan(m, beam, n_starts, early_exit, merges)
@@ -1332,7 +1360,7 @@ def _label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_sta
         return greedy
     return _search_wide(points, anchor, greedy, spec, params, has_anchor=has_anchor,
                         beam=wide_beam, max_skip=max_skip, tangent=tangent,
-                        n_starts=n_starts, tie_margin=tie_margin, merges=merges)
+                        n_starts=wide_starts, tie_margin=tie_margin, merges=merges)
 
 
 def _search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, beam,
@@ -1368,7 +1396,7 @@ def _search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, 
 
 
 _STATIC = ("beam", "max_skip", "tangent", "n_starts", "has_anchor", "tie_margin",
-           "early_exit", "merges", "wide_beam")
+           "early_exit", "merges", "wide_beam", "wide_starts")
 _batched_core = xla.jit(_label_batch, static_argnames=_STATIC)
 
 
@@ -1435,7 +1463,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
           beam: int = 1, max_skip: int | None = None, tangent: str = DEFAULT_TANGENT,
           n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
           early_exit: bool = True, merges: bool = True,
-          wide_beam: int = WIDE_BEAM) -> Labeling:
+          wide_beam: int | None = None) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 
     Args:
@@ -1477,7 +1505,10 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             doubt (:func:`chain_doubt`: a detection left out that could fill a hidden
             slot, a span longer than its arc, a sharp turn, no chain) is labelled again
             by a beam of this many chains a start over whole chains, and the likelier
-            chain is kept; 0 turns it off.
+            chain is kept; 0 turns it off. None (default): with an anchor,
+            :data:`WIDE_BEAM_ANCHORED` chains from the :data:`WIDE_STARTS_ANCHORED` most
+            end-like detections, without one :data:`WIDE_BEAM` from each of the
+            ``n_starts`` (see :func:`wide_search`).
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
@@ -1501,8 +1532,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
     if int(beam) < 1:
         raise ValueError(f"beam must be >= 1, got {beam}")
-    if int(wide_beam) < 0:
-        raise ValueError(f"wide_beam must be >= 0, got {wide_beam}")
+    if wide_beam is not None and int(wide_beam) < 0:
+        raise ValueError(f"wide_beam must be >= 0 or None, got {wide_beam}")
     if max_skip is not None and int(max_skip) < 1:
         raise ValueError(f"max_skip must be >= 1 or None, got {max_skip}")
     if n_starts is not None and int(n_starts) < 1:
@@ -1510,12 +1541,13 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     kw = dict(spec=spec, params=params, max_skip=F.max_steps(spec.n_markers, max_skip),
               tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
               has_anchor=has_anchor, tie_margin=float(tie_margin), merges=bool(merges))
-    wide = int(wide_beam) if int(beam) == 1 else 0
+    wide, wide_starts = wide_search(wide_beam, kw["n_starts"], has_anchor)
+    wide = wide if int(beam) == 1 else 0
     if not (concrete(pts) and concrete(a) and all(map(concrete, jax.tree_util.tree_leaves(
             (spec, params))))):
         # under the caller's jit or vmap: one program, the wide search inside it
         lab = _batched_core(pts, a, beam=int(beam), early_exit=bool(early_exit),
-                            wide_beam=wide, **kw)
+                            wide_beam=wide, wide_starts=wide_starts, **kw)
         return _judge_batch(pts, lab, spec, params)
     core = functools.partial(_batched_core, beam=int(beam), early_exit=bool(early_exit),
                              wide_beam=0, **kw)
@@ -1536,10 +1568,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         # the wide search inside the trace
         rest = {k: v for k, v in kw.items() if k not in ("spec", "params", "has_anchor")}
         p = F.default_params(spec) if params is None else params
+        rest["n_starts"] = wide_starts
         greedy = _search_wide(jnp.asarray(pts), jnp.asarray(a), greedy, spec, p,
                               has_anchor=has_anchor, beam=wide, **rest)
     elif wide:
-        greedy = _widen(pts, a, greedy, wide, kw)
+        greedy = _widen(pts, a, greedy, wide, dict(kw, n_starts=wide_starts))
     return _judge_core(pts, greedy, spec, params)
 
 

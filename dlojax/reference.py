@@ -22,6 +22,7 @@ EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
 END_NEIGHBOURS = 10  # see dlojax.labeling.END_NEIGHBOURS
 MERGE_OCCLUSIONS = 1.5  # see dlojax.field.MERGE_OCCLUSIONS
 WIDE_BEAM = 4  # see dlojax.labeling.WIDE_BEAM
+WIDE_BEAM_ANCHORED, WIDE_STARTS_ANCHORED = 32, 2  # see dlojax.labeling.wide_search
 DEFAULT_TANGENT = "either"  # see dlojax.labeling.DEFAULT_TANGENT
 TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
 
@@ -600,7 +601,7 @@ def _in_doubt(points, lab, arcl, p):
 
 def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=None,
                     tangent=DEFAULT_TANGENT, n_starts=8, tie_margin=1.0,
-                    early_exit=True, merges=True, wide_beam=WIDE_BEAM) -> Labeling:
+                    early_exit=True, merges=True, wide_beam=None) -> Labeling:
     """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
@@ -620,13 +621,21 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     spacing = float(spec.mean_spacing)
     max_skip = spec.n_markers - 1 if max_skip is None else int(max_skip)
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
+    if wide_beam is not None:
+        wide_starts = n_starts
+    elif anchors is None:
+        wide_beam, wide_starts = WIDE_BEAM, n_starts
+    else:
+        wide_beam = WIDE_BEAM_ANCHORED
+        wide_starts = WIDE_STARTS_ANCHORED if n_starts is None else min(WIDE_STARTS_ANCHORED,
+                                                                        n_starts)
     res = []
     for i in range(b):
         a = None if anchors is None else anchors[i]
         lab = _frame(pts[i], arcl, p, a, beam, max_skip, tangent, n_starts, tie_margin,
                      spacing, early_exit, merges)
         if beam == 1 and wide_beam and _in_doubt(pts[i], lab, arcl, p):
-            wide = _frame(pts[i], arcl, p, a, wide_beam, max_skip, tangent, n_starts,
+            wide = _frame(pts[i], arcl, p, a, wide_beam, max_skip, tangent, wide_starts,
                           tie_margin, spacing, False, merges)
             lab = wide if wide.score > lab.score else lab
         res.append(lab)

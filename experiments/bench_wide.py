@@ -66,14 +66,16 @@ def main(argv=None):
              f"Made by `python3 -m experiments.bench_wide --n {n} --frames {b} --repeats "
              f"{args.repeats}`. Frames/s best of {args.repeats}, the two settings timed "
              "alternately in one process.", "",
-             "| scenario | in doubt (%) | exact, wide_beam=4 (%) | exact, wide_beam=0 (%) | "
-             "frames/s, wide_beam=4 | frames/s, wide_beam=0 | ratio |",
+             f"The default wide search with the anchor: {labeling.WIDE_BEAM_ANCHORED} chains "
+             f"from {labeling.WIDE_STARTS_ANCHORED} starts.", "",
+             "| scenario | in doubt (%) | exact, wide (%) | exact, wide_beam=0 (%) | "
+             "frames/s, wide | frames/s, wide_beam=0 | ratio |",
              "|---|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
     for si, name in enumerate([*SCENARIOS, HAND]):
         spec, pts, true, anchor = scene(jax.random.PRNGKey(500 + 10 * si + n), n, name, b)
         runs = {}
-        for wb in (labeling.WIDE_BEAM, 0):
+        for wb in (None, 0):
             runs[wb] = labeling.label(pts, spec, anchor=anchor, wide_beam=wb)
         t = {wb: np.inf for wb in runs}
         for _ in range(args.repeats):
@@ -83,7 +85,7 @@ def main(argv=None):
         ex = {wb: 100 * float(np.mean(np.asarray(label_accuracy(r.labels, true).frame_exact)))
               for wb, r in runs.items()}
         doubt = 100 * float(np.mean(in_doubt(pts, runs[0], spec)))
-        wb = labeling.WIDE_BEAM
+        wb = None
         row = (f"| {name} | {doubt:.1f} | {ex[wb]:.2f} | {ex[0]:.2f} | {b / t[wb]:,.0f} | "
                f"{b / t[0]:,.0f} | {t[0] / t[wb]:.2f} |")
         lines.append(row)
