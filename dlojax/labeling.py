@@ -91,8 +91,9 @@ TANGENTS = ("circle", "chord", "reflect", "either")
 DEFAULT_TANGENT = "either"
 """The tangent rule by default: each candidate judged by the better of the curvature
 continuing through the current marker and the curvature changing at it (``"either"``),
-or a kink there (the tangent free, one slot on: :func:`dlojax.field.kink_gain`), which holds on smooth cables and on cables whose curvature changes at the markers (loops
-on a table, stiff cables, tape), where ``"circle"`` alone loses loops (measured in
+or a kink there (the tangent free, one slot on: :func:`dlojax.field.kink_gain`), which
+holds on smooth cables and on cables whose curvature changes at the markers (loops on a
+table, stiff cables, tape), where ``"circle"`` alone loses loops (measured in
 experiments/label_families.py and experiments/label_accuracy.py)."""
 
 # First steps kept per start by the greedy walk (K = 1): the first step has no tangent,

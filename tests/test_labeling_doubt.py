@@ -5,6 +5,7 @@ import _synth as S
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dlojax import field as F
 from dlojax.labeling import (
@@ -128,3 +129,19 @@ def test_label_reports_confidence_and_doubt():
     assert FrameStatus.NAMES[FrameStatus.IN_DOUBT] == "in doubt"
     assert bool(Labeling(*[jnp.asarray(x) for x in (0, 0, 0.0, False, FrameStatus.IN_DOUBT,
                                                     0.2)]).labelled)
+
+
+def test_the_wide_search_is_wider_from_the_anchor():
+    from dlojax.labeling import WIDE_BEAM, WIDE_BEAM_ANCHORED, WIDE_STARTS_ANCHORED, wide_search
+
+    # with an anchor slot 0 is known: a wide beam from its end and the other most end-like
+    # detection; without one, a narrow beam from every start
+    assert wide_search(None, 8, True) == (WIDE_BEAM_ANCHORED, WIDE_STARTS_ANCHORED)
+    assert wide_search(None, 8, False) == (WIDE_BEAM, 8)
+    assert wide_search(None, None, True) == (WIDE_BEAM_ANCHORED, WIDE_STARTS_ANCHORED)
+    assert wide_search(None, 1, True) == (WIDE_BEAM_ANCHORED, 1)  # never more starts
+    assert wide_search(16, 8, True) == (16, 8)  # a K asked for: from each start
+    assert wide_search(0, 8, True) == (0, 8)
+    assert WIDE_BEAM_ANCHORED * WIDE_STARTS_ANCHORED > WIDE_BEAM
+    with pytest.raises(ValueError, match="wide_beam"):
+        label(np.zeros((3, 3)), DLOSpec(3, 0.1), wide_beam=-1)
