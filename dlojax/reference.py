@@ -21,8 +21,6 @@ FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
 EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
 END_NEIGHBOURS = 10  # see dlojax.labeling.END_NEIGHBOURS
 MERGE_OCCLUSIONS = 1.5  # see dlojax.field.MERGE_OCCLUSIONS
-WIDE_BEAM = 4  # see dlojax.labeling.WIDE_BEAM
-WIDE_BEAM_ANCHORED, WIDE_STARTS_ANCHORED = 32, 2  # see dlojax.labeling.wide_search
 DEFAULT_TANGENT = "either"  # see dlojax.labeling.DEFAULT_TANGENT
 TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
 
@@ -607,6 +605,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
     """
     from dlojax.field import default_params
+    from dlojax.labeling import wide_search
 
     pts = np.asarray(points, float)
     if pts.ndim == 2:
@@ -621,14 +620,8 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     spacing = float(spec.mean_spacing)
     max_skip = spec.n_markers - 1 if max_skip is None else int(max_skip)
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
-    if wide_beam is not None:
-        wide_starts = n_starts
-    elif anchors is None:
-        wide_beam, wide_starts = WIDE_BEAM, n_starts
-    else:
-        wide_beam = WIDE_BEAM_ANCHORED
-        wide_starts = WIDE_STARTS_ANCHORED if n_starts is None else min(WIDE_STARTS_ANCHORED,
-                                                                        n_starts)
+    # which beam and starts the wide search walks is the labeler's rule, not its algorithm
+    wide_beam, wide_starts = wide_search(wide_beam, n_starts, anchors is not None)
     res = []
     for i in range(b):
         a = None if anchors is None else anchors[i]
