@@ -784,10 +784,13 @@ def end_scores(pts, valid, spacing):
     # element by element on CPU, each pair normalising its two directions again
     # (a fifth of a batch's kernel time at N = 8, by experiments/profile_label.py).
     ux, uy, uz, near = jax.lax.optimization_barrier((u[..., 0], u[..., 1], u[..., 2], near))
+    # (a direction with itself is no pair: a lone neighbour scores exactly 1, so that
+    # ends tie exactly and the lower row starts first, whatever the rounding of u.u)
     worst = jnp.ones(ux.shape, ux.dtype)
+    partner = jnp.arange(ux.shape[1])
     for j in range(ux.shape[1]):
         c = ux[:, j:j + 1] * ux + uy[:, j:j + 1] * uy + uz[:, j:j + 1] * uz
-        worst = jnp.minimum(worst, jnp.where(near[:, j:j + 1] & near, c, 1.0))
+        worst = jnp.minimum(worst, jnp.where(near[:, j:j + 1] & near & (partner != j), c, 1.0))
     return jnp.where(valid, jnp.min(worst, -1), -jnp.inf)
 
 

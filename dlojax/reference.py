@@ -441,7 +441,8 @@ def _end_scores(pts, valid, spacing):
             keep = np.argsort(np.where(near, rho, np.inf), kind="stable")[:END_NEIGHBOURS]
             near = near & np.isin(np.arange(m), keep)
         c = u[near] @ u[near].T
-        out[i] = c.min() if c.size else 1.0
+        np.fill_diagonal(c, 1.0)  # a direction with itself is no pair
+        out[i] = min(c.min(), 1.0) if c.size else 1.0
     return out
 
 
