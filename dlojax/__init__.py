@@ -23,6 +23,7 @@ from dlojax.refine import RefineParams, RefineResult
 from dlojax.sensor import Observation, TrackerModel, observe
 from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling, status_summary
 from dlojax.spline import Spline
+from dlojax.tracking import Track, TrackOptions, TrackState, track
 
 __version__ = "0.1.0"
 
@@ -38,6 +39,9 @@ __all__ = [
     "RefineParams",
     "RefineResult",
     "Spline",
+    "Track",
+    "TrackOptions",
+    "TrackState",
     "TrackerModel",
     "consistent_frames",
     "default_params",
@@ -65,6 +69,7 @@ __all__ = [
     "span_consistent",
     "status_summary",
     "step_logits",
+    "track",
     "write_estimate",
     "write_points",
 ]

@@ -13,7 +13,7 @@ import numpy as np
 
 from dlojax.parallel import map_slices
 
-__all__ = ["estimate_chunks", "DEFAULT_CHUNK"]
+__all__ = ["estimate_chunks", "track_chunks", "DEFAULT_CHUNK"]
 
 DEFAULT_CHUNK = 4096
 """Frames per chunk by default: large enough to amortise dispatch, small enough that the
@@ -133,3 +133,42 @@ def estimate_chunks(
         pending = job
     if pending is not None:
         yield finish(pending)
+
+
+def track_chunks(
+    get_points: Callable[[int, int], np.ndarray],
+    n_frames: int,
+    spec,
+    chunk: int = DEFAULT_CHUNK,
+    anchor=None,
+    params=None,
+    samples: int = 128,
+    refine: bool = True,
+) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
+    """As :func:`estimate_chunks`, the frames labelled by tracking
+    (:func:`dlojax.tracking.track`), the tracker's state carried from chunk to chunk,
+    so that the labels are those of one call over the whole recording; each chunk is then
+    reconstructed from its tracked labels by :func:`dlojax.estimate`."""
+    from dlojax.estimate import estimate
+    from dlojax.tracking import track
+
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1 frame, got {chunk}")
+    k = min(int(chunk), int(n_frames))
+    state = None
+    for a in range(0, n_frames, k):
+        b = min(a + k, n_frames)
+        # the last chunk padded with empty frames (after the real ones: a tracker looks
+        # back only), so that every chunk has one shape
+        pts = _pad(np.asarray(get_points(a, b)), k, np.nan)
+        if callable(anchor):
+            anc = _pad(np.asarray(anchor(a, b)), k, None)
+        else:
+            anc = None if anchor is None else np.asarray(anchor)
+        tr = track(pts, spec, params, anc, state=state)
+        state = tr.state
+        est = estimate(pts, spec, params=params, anchor=anc, samples=samples, refine=refine,
+                       labeling=tr.labeling)
+        fields = est._asdict()
+        fields["fresh"] = tr.fresh
+        yield a, b, {name: np.asarray(v)[: b - a] for name, v in fields.items()}

@@ -197,7 +197,7 @@ def _format_summary(counts: dict[str, int], total: int) -> str:
 
 
 def cmd_label(args) -> int:
-    from dlojax.chunked import estimate_chunks
+    from dlojax.chunked import estimate_chunks, track_chunks
     from dlojax.spec import DLOSpec, FrameStatus, status_summary
 
     _positive("--markers", args.markers, minimum=2)
@@ -248,10 +248,15 @@ def cmd_label(args) -> int:
     check = SpacingCheck(spec.n_markers, gaps)
     try:
         with Progress(t, "label", enabled=args.progress) as bar:
-            chunks = estimate_chunks(
-                estimate, rec.chunk, t, spec, chunk=args.chunk, anchor=anchor, params=params,
-                samples=args.samples, refine=not args.no_refine,
-            )
+            if args.track:
+                chunks = track_chunks(rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
+                                      params=params, samples=args.samples,
+                                      refine=not args.no_refine)
+            else:
+                chunks = estimate_chunks(
+                    estimate, rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
+                    params=params, samples=args.samples, refine=not args.no_refine,
+                )
             for a, b, est in chunks:
                 writer.write(est)
                 # frames in doubt keep their chains: the gaps are judged on them too
@@ -411,6 +416,10 @@ def build_parser() -> argparse.ArgumentParser:
                      "curvature continues or changes at each marker, whichever fits; "
                      "'circle' only the first, at about half the labeling time, for smooth "
                      "cables)")
+    lab.add_argument("--track", action="store_true",
+                     help="label by tracking the markers from frame to frame (frames "
+                     "labelled afresh where tracking doubts), the state carried from chunk "
+                     "to chunk")
     lab.add_argument("--chunk", type=int, default=4096, metavar="K",
                      help="frames processed at a time; bounds the memory (4096)")
     lab.add_argument("--units", choices=sorted(io.UNITS), default="m",

@@ -12,14 +12,14 @@ import jax.numpy as jnp
 from dlojax.parallel import map_slices
 from dlojax.reconstruct import reconstruct
 from dlojax.refine import RefineParams
-from dlojax.spec import DLOSpec, Estimate, FrameStatus
+from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling
 
 __all__ = ["estimate"]
 
 
 def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128,
              refine: bool = True, refine_params: RefineParams | None = None,
-             **label_kw) -> Estimate:
+             labeling: Labeling | None = None, **label_kw) -> Estimate:
     """Shape of the cable in every frame from its unordered detections.
 
     Args:
@@ -31,6 +31,8 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
         samples: S, points on each returned centerline (static).
         refine: refine under known length and least bending (static).
         refine_params: :class:`~dlojax.refine.RefineParams` (defaults if ``None``).
+        labeling: a :class:`~dlojax.spec.Labeling` of these frames (e.g. from
+            :func:`dlojax.tracking.track`) to reconstruct instead of labeling them.
         **label_kw: passed on to :func:`dlojax.labeling.label` (``beam``, ...).
 
     Returns:
@@ -46,8 +48,16 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
     points, a, has_anchor, single = _check_inputs(points, spec, anchor)
     anchor = a if has_anchor else None
 
-    def run(pts, anc):
-        lab = label(pts, spec, params, anc, **label_kw)
+    if labeling is not None:
+        labeling = jax.tree_util.tree_map(jnp.asarray, labeling)
+        if single:
+            labeling = jax.tree_util.tree_map(lambda x: x[None], labeling)
+        if labeling.order.shape != (points.shape[0], spec.n_markers):
+            raise ValueError(f"labeling.order must have shape ({points.shape[0]}, "
+                             f"{spec.n_markers}), got {labeling.order.shape}")
+
+    def run(pts, anc, given=None):
+        lab = label(pts, spec, params, anc, **label_kw) if given is None else given
         markers, curve, recon = reconstruct(pts, lab.order, spec, samples=samples,
                                             refine=refine, refine_params=refine_params)
         ok = lab.ok & recon.ok
@@ -58,7 +68,10 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
 
     # label and reconstruct both run a batch as one loop on one core: the batch is cut
     # over the cores here, once for the two stages.
-    est = map_slices(run, points, anchor)
+    if labeling is None:
+        est = map_slices(run, points, anchor)
+    else:
+        est = map_slices(lambda p, a, *f: run(p, a, Labeling(*f)), points, anchor, *labeling)
     if single:
         est = jax.tree_util.tree_map(lambda a: a[0], est)
     return est

@@ -382,3 +382,19 @@ def test_summary_names_the_gaps_off_the_spacing(runs, capsys):
     assert len(err_lines) == 3, err_lines  # the two gaps and the remedy
     assert main(["label", str(d / "even.npz"), *args, "--out", str(d / "even_est.npz")]) == 0
     assert "does not fit" not in capsys.readouterr().err
+
+
+def test_tracked_labels_are_the_same_in_chunks(runs, chunked):
+    d = runs[0]
+    common = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
+              "--anchor", "0", "0", "0", "--track"]
+    assert main(common + ["--chunk", "5", "--out", str(d / "t5.npz")]) == 0
+    assert main(common + ["--chunk", "1000", "--out", str(d / "t.npz")]) == 0
+    a, b = io.read_estimate(d / "t5.npz"), io.read_estimate(d / "t.npz")
+    for k in ("order", "labels", "ok", "status"):
+        np.testing.assert_array_equal(a[k], b[k])
+    # the bad frames are flagged as the per-frame labeling flags them, and the good ones
+    # get the same labels on this easy recording
+    np.testing.assert_array_equal(b["status"][[3, 5, 7]], chunked["status"][[3, 5, 7]])
+    good = chunked["ok"]
+    np.testing.assert_array_equal(b["labels"][good], chunked["labels"][good])
