@@ -9,67 +9,71 @@ and least bending)::
 named for its idea (``field``, ``labeling``, ``spline``, ``refine``, ``sim``, ...).
 """
 
-from dlojax import metrics, sensor, shapes, sim
-from dlojax.baselines import label_naive, label_none
-from dlojax.estimate import estimate
-from dlojax.field import FieldParams, default_params, null_logit, step_logits
-from dlojax.io import read_estimate, read_points, write_estimate, write_points
-from dlojax.labeling import label
-from dlojax.learn import (Prior, consistent_frames, default_prior, fit_em, fit_supervised,
-                          load_fit, load_params, log_prior, save_params, span_consistent)
-from dlojax.reconstruct import Reconstruction, reconstruct
-from dlojax.reference import label_reference
-from dlojax.refine import RefineParams, RefineResult
-from dlojax.sensor import Observation, TrackerModel, observe
-from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling, status_summary
-from dlojax.spline import Spline
-from dlojax.tracking import Track, TrackOptions, TrackState, track
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "DLOSpec",
-    "Estimate",
-    "FieldParams",
-    "FrameStatus",
-    "Labeling",
-    "Observation",
-    "Prior",
-    "Reconstruction",
-    "RefineParams",
-    "RefineResult",
-    "Spline",
-    "Track",
-    "TrackOptions",
-    "TrackState",
-    "TrackerModel",
-    "consistent_frames",
-    "default_params",
-    "default_prior",
-    "estimate",
-    "fit_em",
-    "fit_supervised",
-    "label",
-    "label_naive",
-    "label_none",
-    "label_reference",
-    "load_fit",
-    "load_params",
-    "log_prior",
-    "metrics",
-    "null_logit",
-    "observe",
-    "read_estimate",
-    "read_points",
-    "reconstruct",
-    "save_params",
-    "sensor",
-    "shapes",
-    "sim",
-    "span_consistent",
-    "status_summary",
-    "step_logits",
-    "track",
-    "write_estimate",
-    "write_points",
-]
+# Each public name and the module it lives in (None: the name is a module). They are
+# imported on first use (PEP 562), so that `import dlojax` and `dlojax --help` do not
+# import JAX.
+_SOURCES = {
+    "metrics": None, "sensor": None, "shapes": None, "sim": None,
+    "label_naive": "baselines", "label_none": "baselines",
+    "estimate": "estimator",
+    "FieldParams": "field", "default_params": "field", "null_logit": "field",
+    "step_logits": "field",
+    "read_estimate": "io", "read_points": "io", "write_estimate": "io",
+    "write_points": "io",
+    "label": "labeling",
+    "Prior": "learn", "consistent_frames": "learn", "default_prior": "learn",
+    "fit_em": "learn", "fit_supervised": "learn", "load_fit": "learn",
+    "load_params": "learn", "log_prior": "learn", "save_params": "learn",
+    "span_consistent": "learn",
+    "Reconstruction": "reconstruction", "reconstruct": "reconstruction",
+    "label_reference": "reference",
+    "RefineParams": "refine", "RefineResult": "refine",
+    "Observation": "sensor", "TrackerModel": "sensor", "observe": "sensor",
+    "DLOSpec": "spec", "Estimate": "spec", "FrameStatus": "spec", "Labeling": "spec",
+    "status_summary": "spec",
+    "Spline": "spline",
+    "Track": "tracking", "TrackOptions": "tracking", "TrackState": "tracking",
+    "track": "tracking",
+}
+
+__all__ = sorted(_SOURCES, key=lambda name: (name[0].islower(), name))
+
+
+def __getattr__(name: str):
+    if name not in _SOURCES:
+        raise AttributeError(f"module 'dlojax' has no attribute {name!r}")
+    module = _SOURCES[name]
+    value = (importlib.import_module(f"dlojax.{name}") if module is None
+             else getattr(importlib.import_module(f"dlojax.{module}"), name))
+    globals()[name] = value  # from now on a plain attribute
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_SOURCES))
+
+
+if TYPE_CHECKING:  # what a type checker and an editor see
+    from dlojax import metrics, sensor, shapes, sim
+    from dlojax.baselines import label_naive, label_none
+    from dlojax.estimator import estimate
+    from dlojax.field import FieldParams, default_params, null_logit, step_logits
+    from dlojax.io import read_estimate, read_points, write_estimate, write_points
+    from dlojax.labeling import label
+    from dlojax.learn import (Prior, consistent_frames, default_prior, fit_em,
+                              fit_supervised, load_fit, load_params, log_prior,
+                              save_params, span_consistent)
+    from dlojax.reconstruction import Reconstruction, reconstruct
+    from dlojax.reference import label_reference
+    from dlojax.refine import RefineParams, RefineResult
+    from dlojax.sensor import Observation, TrackerModel, observe
+    from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling, status_summary
+    from dlojax.spline import Spline
+    from dlojax.tracking import Track, TrackOptions, TrackState, track

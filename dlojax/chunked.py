@@ -149,7 +149,7 @@ def track_chunks(
     (:func:`dlojax.tracking.track`), the tracker's state carried from chunk to chunk,
     so that the labels are those of one call over the whole recording; each chunk is then
     reconstructed from its tracked labels by :func:`dlojax.estimate`."""
-    from dlojax.estimate import estimate
+    from dlojax.estimator import estimate
     from dlojax.tracking import track
 
     if chunk < 1:

@@ -104,7 +104,7 @@ DEFAULT_TANGENT = "either"
 def _estimator():
     """The package's ``estimate``, imported only when a command needs it (JAX is slow to
     import, and ``--help`` or a bad argument should answer at once)."""
-    from dlojax.estimate import estimate
+    from dlojax.estimator import estimate
 
     return estimate
 

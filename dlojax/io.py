@@ -35,7 +35,7 @@ import numpy as np
 
 from dlojax import _c3d
 from dlojax._ondisk import NpzStreamWriter, OnDiskArray, npz_member, open_npy
-from dlojax.spec import FrameStatus
+from dlojax.status import FrameStatus
 
 __all__ = [
     "UNITS",

@@ -742,7 +742,7 @@ def span_consistent(points, order, spec: DLOSpec):
         points: (B, M, 3) metres, NaN rows empty; order: (B, N) int, -1 where hidden.
         spec: :class:`DLOSpec`.
     """
-    from dlojax.reconstruct import reconstruct
+    from dlojax.reconstruction import reconstruct
 
     _, _, rec = reconstruct(points, order, spec, samples=2, refine=False)
     n = spec.n_markers

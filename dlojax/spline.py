@@ -15,7 +15,7 @@ extrapolated piece has arc length equal to its parameter length: ``"line"`` (the
 here), straight along the end tangent, the least-bending guess; ``"arc"``, the circle
 through the three outermost observed knots, the piecewise-constant-curvature guess of the
 paper's model. On smooth random and hanging cables the arc was measured closer (see
-``experiments/reconstruction_accuracy.py``), so :func:`dlojax.reconstruct.reconstruct`
+``experiments/reconstruction_accuracy.py``), so :func:`dlojax.reconstruction.reconstruct`
 uses it.
 
 Boundary conditions: ``"natural"`` (zero second derivative at both end knots, the default:

@@ -3,7 +3,7 @@ and writing results.
 
 Everything here runs on the dynamic simulator (:mod:`dlojax.sim`) and the tracker model
 (:mod:`dlojax.sensor`); PCLG is :func:`dlojax.labeling.label` followed by
-:func:`dlojax.reconstruct.reconstruct`.
+:func:`dlojax.reconstruction.reconstruct`.
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def naive_labeling(points, spec, anchor):
 def pclg(points, spec, anchor, samples=128, **label_kw):
     """PCLG labeling and reconstruction. Returns (order, markers, curve, ok)."""
     from dlojax.labeling import label
-    from dlojax.reconstruct import reconstruct
+    from dlojax.reconstruction import reconstruct
 
     lab = label(points, spec, anchor=anchor, **label_kw)
     markers, curve, diag = reconstruct(points, lab.order, spec, samples=samples)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlojax import shapes
-from dlojax.reconstruct import reconstruct
+from dlojax.reconstruction import reconstruct
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec
 from experiments._common import plain_spline

@@ -4,7 +4,7 @@ The markers were put on the cable at an unknown spacing; the user believes it is
 shorter than it is. Frames are labelled once by PCLG with the believed spacing, the
 labels are then held fixed (discrete), and the spacing is fitted by Adam on the mean
 squared distance between the observed detections and the refined markers of
-:func:`dlojax.reconstruct.reconstruct` (spline in arc length, then refinement under
+:func:`dlojax.reconstruction.reconstruct` (spline in arc length, then refinement under
 known span lengths and least bending): a wrong spacing forces the length term to pull
 the markers off their detections. The gradient flows through the spline and through the
 unrolled optax refinement.
@@ -27,7 +27,7 @@ import optax
 
 from dlojax import metrics, sensor, shapes
 from dlojax.labeling import label
-from dlojax.reconstruct import reconstruct
+from dlojax.reconstruction import reconstruct
 from dlojax.spec import DLOSpec
 
 N = 16
@@ -97,7 +97,7 @@ def main():
         "labels fixed and runs Adam (cosine-decayed step on log spacing) on the mean "
         "squared distance between each detection and its refined marker (mm^2), the "
         "gradient flowing through the spline and the unrolled refinement of "
-        f"`dlojax.reconstruct.reconstruct`. {len(hist)} steps in all, {t_fit:.1f} s.", "",
+        f"`dlojax.reconstruction.reconstruct`. {len(hist)} steps in all, {t_fit:.1f} s.", "",
         "| round | labelled with spacing (mm) | frames exactly labelled | markers labelled "
         "right | spacing after the round (mm) | error vs truth |",
         "|---|---|---|---|---|---|"]

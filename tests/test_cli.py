@@ -398,3 +398,13 @@ def test_tracked_labels_are_the_same_in_chunks(runs, chunked):
     np.testing.assert_array_equal(b["status"][[3, 5, 7]], chunked["status"][[3, 5, 7]])
     good = chunked["ok"]
     np.testing.assert_array_equal(b["labels"][good], chunked["labels"][good])
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["label", "--help"], ["fit", "--help"]])
+def test_help_does_not_import_jax(argv):
+    # JAX takes seconds to import: asking the command how to call it should not wait on it
+    code = ("import sys\nfrom dlojax.cli import main\ntry:\n    main(sys.argv[1:])\n"
+            "except SystemExit:\n    pass\nassert 'jax' not in sys.modules, 'jax imported'\n")
+    done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "usage: dlojax" in done.stdout

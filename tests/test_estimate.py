@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from dlojax import shapes
-from dlojax.estimate import estimate
+from dlojax.estimator import estimate
 from dlojax.metrics import cross_section_error
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec, Estimate, FrameStatus

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 
 from dlojax import shapes
-from dlojax.reconstruct import reconstruct
+from dlojax.reconstruction import reconstruct
 from dlojax.refine import RefineParams, energy_terms, spline_basis
 from dlojax.sensor import TrackerModel, observe
 from dlojax.spec import DLOSpec, FrameStatus

@@ -1,6 +1,6 @@
 """The whole estimator: label the detections, then reconstruct and refine the cable.
 
-``estimate`` = :func:`dlojax.labeling.label` + :func:`dlojax.reconstruct.reconstruct`,
+``estimate`` = :func:`dlojax.labeling.label` + :func:`dlojax.reconstruction.reconstruct`,
 returning the :class:`dlojax.spec.Estimate` pytree that the CLI writes.
 """
 
@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from dlojax.parallel import map_slices
-from dlojax.reconstruct import reconstruct
+from dlojax.reconstruction import reconstruct
 from dlojax.refine import RefineParams
 from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling
 
