@@ -1595,13 +1595,19 @@ def _widen(pts, a, greedy: Labeling, wide, kw) -> Labeling:
     # (never more than the batch's own power of two: a single frame walks alone)
     size = min(max(pow2(idx.size), WIDE_MIN_BATCH), pow2(pts.shape[0]), BATCH_FRAMES)
     core = functools.partial(_wide_core, beam=wide, **kw)
+    pts, a = np.asarray(pts), np.asarray(a)
     got = []
     for lo in range(0, idx.size, size):
         part = idx[np.minimum(np.arange(lo, lo + size), idx.size - 1)]
-        got.append(map_slices(core, pts[part], a[part]))
-    got = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:idx.size], *got)
-    best = _likelier(jax.tree_util.tree_map(lambda x: x[idx], greedy), got)
-    return jax.tree_util.tree_map(lambda acc, x: acc.at[idx].set(x), greedy, best)
+        got.append(jax.tree_util.tree_map(np.asarray, map_slices(core, pts[part], a[part])))
+    # the frames in doubt put back in numpy: eager JAX indexing would compile a gather
+    # and a scatter for every count of frames in doubt
+    got = jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:idx.size], *got)
+    out = jax.tree_util.tree_map(lambda x: np.array(x), greedy)
+    take = got.score > out.score[idx]
+    for acc, x in zip(out, got, strict=True):
+        acc[idx[take]] = x[take]
+    return jax.tree_util.tree_map(jnp.asarray, out)
 
 
 WIDE_MIN_BATCH = 16
