@@ -144,17 +144,22 @@ def track_chunks(
     params=None,
     samples: int = 128,
     refine: bool = True,
+    options=None,
 ) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
     """As :func:`estimate_chunks`, the frames labelled by tracking
     (:func:`dlojax.tracking.track`), the tracker's state carried from chunk to chunk,
     so that the labels are those of one call over the whole recording; each chunk is then
-    reconstructed from its tracked labels by :func:`dlojax.estimate`."""
+    reconstructed from its tracked labels by :func:`dlojax.estimate`. Chunks are rounded
+    up to whole tracking windows (:attr:`dlojax.tracking.TrackOptions.window`), which is
+    what makes their labels those of one call."""
     from dlojax.estimator import estimate
-    from dlojax.tracking import track
+    from dlojax.tracking import TrackOptions, track
 
     if chunk < 1:
         raise ValueError(f"chunk must be at least 1 frame, got {chunk}")
-    k = min(int(chunk), int(n_frames))
+    options = TrackOptions() if options is None else options
+    window = options.window
+    k = min(-(-int(chunk) // window) * window, int(n_frames))
     state = None
     for a in range(0, n_frames, k):
         b = min(a + k, n_frames)
@@ -165,7 +170,7 @@ def track_chunks(
             anc = _pad(np.asarray(anchor(a, b)), k, None)
         else:
             anc = None if anchor is None else np.asarray(anchor)
-        tr = track(pts, spec, params, anc, state=state)
+        tr = track(pts, spec, params, anc, options=options, state=state)
         state = tr.state
         est = estimate(pts, spec, params=params, anchor=anc, samples=samples, refine=refine,
                        labeling=tr.labeling)

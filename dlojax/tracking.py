@@ -18,8 +18,8 @@ each slot's last position, velocity and how long it has been hidden; each step
 
 Labels are not locked in: frames are labelled afresh by :func:`dlojax.label` where the
 check fails, where a slot is seen again or newly hidden, where the motion between frames
-is fast against the spacing (:data:`REVIEW_CORE`), and at every ``refresh``-th frame (a
-keyframe). A fresh labeling replaces the tracked one where the tracked failed
+is fast against the spacing (:data:`REVIEW_CORE`) and the association not near certain,
+and at every ``refresh``-th frame (a keyframe). A fresh labeling replaces the tracked one where the tracked failed
 its check and the fresh chain is the likelier under the field, or where the tracked
 passed and the fresh chain is ``ok`` and the likelier
 (:func:`chain_log_likelihood`) by ``margin`` nats; the scan then continues from it.
@@ -30,7 +30,9 @@ of a recording only up to a window past its first failed check not yet decided
 (:data:`FRONTIER` frames, doubled every pass): what follows an undecided failure is
 tracked from a state that may be wrong, and labelling it afresh would be wasted work.
 A wrong first frame is so corrected at the first keyframe whose fresh chain is
-clearly better.
+clearly better. The passes run over windows of ``window`` frames, one after the other,
+the state carried: a long recording costs a few scans a window, and its labels do not
+depend on how it is cut into calls.
 
 Shapes: ``R`` recordings, ``T`` frames, ``M`` rows, ``N`` slots. Metres; velocities in
 metres per frame.
@@ -67,7 +69,11 @@ class TrackOptions(NamedTuple):
         refresh: every this many frames (counted from the recording's first) is a
             keyframe, labelled afresh and compared; 0 never (only failed frames).
         margin: nats by which a fresh chain must beat the tracked one at a keyframe.
-        max_passes: most scans over the recording.
+        max_passes: most scans over a window.
+        window: frames tracked at a time (the state carried from window to window): the
+            passes that undo a wrong decision run within a window, so a recording's labels
+            do not depend on how it is cut into calls (:func:`track` with ``state``) as
+            long as the cuts fall at multiples of ``window`` from its first frame.
         velocity_gain: weight of the newest frame in the velocity's running estimate.
         wide_beam: passed to :func:`dlojax.label` for the fresh labelings.
     """
@@ -77,6 +83,7 @@ class TrackOptions(NamedTuple):
     refresh: int = 16
     margin: float = 1.0
     max_passes: int = 12
+    window: int = 1024
     velocity_gain: float = 0.8
     wide_beam: int | None = None
 
@@ -234,8 +241,13 @@ def _lost(pts, left, order, arcl, slack):
 
 
 REVIEW_CORE = 0.1
-"""A motion core (relative to the spacing) beyond which every frame is compared with a
-fresh labeling: 5 cores then reach half-way to the neighbours."""
+"""A motion core (relative to the spacing) beyond which a frame whose association is
+not near certain (:data:`REVIEW_CONFIDENT`) is compared with a fresh labeling: 5 cores
+then reach half-way to the neighbours."""
+
+REVIEW_CONFIDENT = 0.99
+"""The association's posterior above which fast motion alone sends no frame to a fresh
+labeling (a swung cable at 60 Hz moves fast and unambiguously in most frames)."""
 
 
 class _StepOut(NamedTuple):
@@ -274,9 +286,11 @@ def _step(state: TrackState, frame, spec, params, tparams, opts: TrackOptions):
     new = _update(state, pts, chosen, arcl, opts.velocity_gain, spacing, core, use_given)
     # a slot seen again or newly hidden, or motion so fast between frames that a seen
     # slot's gate reaches half-way to its neighbours (a low frame rate, a whip; a hidden
-    # slot's gate widens with its age, which is no motion seen)
+    # slot's gate widens with its age, which is no motion seen) where the association is
+    # not near certain all the same
     review = (jnp.any((order >= 0) != (state.hidden_for == 0))
-              | jnp.any((state.hidden_for == 0) & (core > REVIEW_CORE)))
+              | (jnp.any((state.hidden_for == 0) & (core > REVIEW_CORE))
+                 & (conf < REVIEW_CONFIDENT)))
     return new, _StepOut(chosen, order, best, conf, passed, review, state.valid, new.position)
 
 
@@ -407,20 +421,29 @@ def _fresh(pts, anc, idx, spec, params, opts, cache):
             cache[int(i)] = jax.tree_util.tree_map(lambda x: x[j], lab)
 
 
-def _scores(pts, anc, idx, orders, spec, params):
-    """chain_log_likelihood of ``orders`` (k, N) at flat frames ``idx`` (k,)."""
+def _scores(pts, anc, idx, orders, spec, params, known=None):
+    """chain_log_likelihood of ``orders`` (k, N) at flat frames ``idx`` (k,). ``known``: a
+    dict by (frame, order) of scores computed before, read and filled (a window's passes
+    ask again for the chains they asked for)."""
+    known = {} if known is None else known
+    keys = [(int(i), o.tobytes()) for i, o in zip(idx, np.asarray(orders, np.int32))]
+    todo = sorted({j for j, k in enumerate(keys) if k not in known},
+                  key=lambda j: keys[j][0])
     flat = pts.reshape((-1,) + pts.shape[2:])
-    pos = {int(i): j for j, i in enumerate(idx)}
-    got = [np.zeros(0)]
-    for part, sel in _pieces(np.asarray(idx)):
-        o = jnp.asarray(orders[[pos[int(i)] for i in sel]])
+    for lo in range(0, len(todo), FRESH_BATCH):
+        part = todo[lo:lo + FRESH_BATCH]
+        size = max(FRESH_MIN, 1 << int(len(part) - 1).bit_length())
+        sel = np.concatenate([part, np.full(size - len(part), part[-1])])
+        frames = np.asarray(idx)[sel]
+        o = jnp.asarray(np.asarray(orders)[sel])
         if anc is None:
-            s = _chain_scores_free(jnp.asarray(flat[sel]), o, spec, params)
+            got = _chain_scores_free(jnp.asarray(flat[frames]), o, spec, params)
         else:
-            s = _chain_scores(jnp.asarray(flat[sel]), o, spec, params,
-                              jnp.asarray(anc.reshape(-1, 3)[sel]))
-        got.append(np.asarray(s)[:part.size])
-    return np.concatenate(got)
+            got = _chain_scores(jnp.asarray(flat[frames]), o, spec, params,
+                                jnp.asarray(anc.reshape(-1, 3)[frames]))
+        for j, v in zip(part, np.asarray(got)[:len(part)]):
+            known[keys[j]] = float(v)
+    return np.array([known[k] for k in keys])
 
 
 def _aligned(points, orders, reference):
@@ -456,12 +479,17 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
 
     Returns:
         :class:`Track`; its labeling has leading axes (T,) or (R, T) like ``points``.
+
+    The recording is tracked :attr:`TrackOptions.window` frames at a time, the state
+    carried from window to window: a call on a recording, and calls on its pieces cut at
+    multiples of the window with the state passed on, give the same labels.
     """
     if not isinstance(spec, DLOSpec):
         raise ValueError(f"spec must be a DLOSpec, got {type(spec).__name__}")
     if not isinstance(options, TrackOptions):
         raise ValueError(f"options must be a TrackOptions, got {type(options).__name__}")
-    if options.n_candidates < 1 or options.refresh < 0 or options.max_passes < 1:
+    if (options.n_candidates < 1 or options.refresh < 0 or options.max_passes < 1
+            or options.window < 1):
         raise ValueError(f"bad options {options}")
     pts, anc, single = _as_recordings(points, anchor)
     params = F.default_params(spec) if params is None else params
@@ -472,6 +500,36 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         state = jax.vmap(lambda _: initial_state(n, pts.dtype))(jnp.arange(r))
     elif single:
         state = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], state)
+    parts = []
+    for w0 in range(0, t, options.window):
+        w1 = min(w0 + options.window, t)
+        part = _track_window(pts[:, w0:w1], None if anc is None else anc[:, w0:w1], state,
+                             spec, params, tparams, options)
+        state = part.state
+        parts.append(part)
+    res = _joined(parts)
+    if single:
+        res = res._replace(labeling=jax.tree_util.tree_map(lambda x: x[0], res.labeling),
+                           fresh=res.fresh[0], positions=res.positions[0],
+                           state=jax.tree_util.tree_map(lambda x: x[0], res.state))
+    return res
+
+
+def _joined(parts):
+    """One :class:`Track` of windows tracked one after the other (leading axes R, T)."""
+    if len(parts) == 1:
+        return parts[0]
+    cat = lambda *xs: jnp.concatenate(xs, axis=1)  # noqa: E731
+    return Track(jax.tree_util.tree_map(cat, *[p.labeling for p in parts]),
+                 cat(*[p.fresh for p in parts]), cat(*[p.positions for p in parts]),
+                 parts[-1].state, sum(p.passes for p in parts))
+
+
+def _track_window(pts, anc, state, spec, params, tparams, options) -> Track:
+    """:func:`track` of one window: points (R, W, M, 3), anchor (R, W, 3) or None, state
+    with a leading R axis."""
+    r, t, m = pts.shape[:3]
+    n = spec.n_markers
     has_anchor = anc is not None
     start = np.asarray(state.frame).reshape(r)
     valid0 = np.asarray(state.valid).reshape(r)
@@ -480,6 +538,7 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     given = np.full((r, t, n), -1, np.int32)
     use = np.zeros((r, t), bool)
     cache: dict[int, Labeling] = {}
+    known: dict = {}  # chain scores by (frame, order)
     # a recording without a state starts from a fresh labeling of its first frame
     first = np.flatnonzero(~valid0) * t
     _fresh(pts, anc, first, spec, params, options, cache)
@@ -521,7 +580,7 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         new_given = np.full_like(given, -1)
         if idx.size:
             take, fresh_order = _decide(pts, anc, idx, own, passed, had, out, cache, spec,
-                                        params, options, has_anchor)
+                                        params, options, has_anchor, known)
             new_use.flat[idx[take]] = True
             new_given.reshape(-1, n)[idx[take]] = fresh_order[take]
         if (np.all(frontier >= t) and np.array_equal(new_use, use)
@@ -529,7 +588,7 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
             break
         use, given = new_use, new_given
     order = np.asarray(out.order)
-    return _assemble(pts, order, out, use, cache, end, passes, single, m, has_anchor)
+    return _assemble(pts, order, out, use, cache, end, passes, m, has_anchor)
 
 
 FRONTIER = 16
@@ -537,7 +596,8 @@ FRONTIER = 16
 (doubled every pass)."""
 
 
-def _decide(pts, anc, idx, own, passed, had, out, cache, spec, params, opts, has_anchor):
+def _decide(pts, anc, idx, own, passed, had, out, cache, spec, params, opts, has_anchor,
+            known):
     """Which of the flat frames ``idx`` take their fresh chain instead of the tracked one:
     with no state to track from, a labelled fresh chain; where the tracked chain failed
     its check, a likelier one; elsewhere a fresh chain ``ok`` and likelier by ``margin``.
@@ -551,15 +611,15 @@ def _decide(pts, anc, idx, own, passed, had, out, cache, spec, params, opts, has
         flat = np.where(np.isfinite(pts), pts, np.nan).reshape(-1, m, 3)[idx]
         fresh_order = _aligned(flat, fresh_order, np.asarray(out.position).reshape(-1, n, 3)[idx])
     differs = np.any(fresh_order != tr_order, -1)
-    s_f = _scores(pts, anc, idx, fresh_order, spec, params)
-    s_t = _scores(pts, anc, idx, tr_order, spec, params)
+    s_f = _scores(pts, anc, idx, fresh_order, spec, params, known)
+    s_t = _scores(pts, anc, idx, tr_order, spec, params, known)
     had_i, passed_i = had.flat[idx], passed.flat[idx]
     take = differs & np.where(~had_i, f_lab, np.where(
         ~passed_i, f_lab & (s_f > s_t), f_ok & (s_f > s_t + opts.margin)))
     return take, fresh_order
 
 
-def _assemble(pts, order, out, use, cache, end, passes, single, m, has_anchor):
+def _assemble(pts, order, out, use, cache, end, passes, m, has_anchor):
     score = np.asarray(out.score).copy()
     conf = np.asarray(out.confidence).copy()
     passed = np.asarray(out.passed)
@@ -585,12 +645,7 @@ def _assemble(pts, order, out, use, cache, end, passes, single, m, has_anchor):
     labels = np.asarray(labels_from_order(order, m))
     lab = Labeling(jnp.asarray(order), jnp.asarray(labels), jnp.asarray(score),
                    jnp.asarray(ok), jnp.asarray(status), jnp.asarray(conf))
-    res = Track(lab, jnp.asarray(use), out.position, end, passes)
-    if single:
-        res = res._replace(labeling=jax.tree_util.tree_map(lambda x: x[0], lab),
-                           fresh=res.fresh[0], positions=res.positions[0],
-                           state=jax.tree_util.tree_map(lambda x: x[0], end))
-    return res
+    return Track(lab, jnp.asarray(use), out.position, end, passes)
 
 
 def track_log_likelihood(points, order, spec: DLOSpec, params: F.FieldParams,

@@ -226,3 +226,40 @@ def test_the_exclusive_path_gives_no_detection_twice():
 def test_an_empty_state_starts_fresh():
     st = initial_state(N)
     assert not bool(st.valid) and st.position.shape == (N, 3)
+
+
+def test_labels_do_not_depend_on_where_a_recording_is_cut():
+    # hidden markers and a wrong start, so that the passes within a window decide
+    # something; with windows of 8 frames, calls cut at multiples of 8 carry the state
+    pts, lab, anchor = _moving(3, hide={(5, 2), (6, 2), (11, 4), (17, 0), (18, 5)})
+    opts = TrackOptions(window=8)
+    wrong = start_state(pts[0], np.roll(np.argmax(lab[0][None, :] == np.arange(N)[:, None],
+                                                  -1), 1), SPEC)
+    whole = track(pts, SPEC, anchor=anchor, options=opts, state=wrong)
+    for cuts in ((8, 16), (16,)):
+        state, labels, fresh = wrong, [], []
+        for a, b in zip((0, *cuts), (*cuts, T)):
+            part = track(pts[a:b], SPEC, anchor=anchor[a:b], options=opts, state=state)
+            state = part.state
+            labels.append(np.asarray(part.labeling.labels))
+            fresh.append(np.asarray(part.fresh))
+        np.testing.assert_array_equal(np.concatenate(labels), whole.labeling.labels)
+        np.testing.assert_array_equal(np.concatenate(fresh), whole.fresh)
+    # the wrong start is undone within the recording
+    assert np.array_equal(np.asarray(whole.labeling.labels)[-1], lab[-1])
+    with pytest.raises(ValueError, match="options"):
+        track(pts, SPEC, options=TrackOptions(window=0))
+
+
+def test_chunks_are_whole_windows_and_give_the_labels_of_one_call():
+    from dlojax.chunked import track_chunks
+
+    pts, _, anchor = _moving(4, hide={(3, 1), (9, 3), (10, 3), (20, 2)})
+    opts = TrackOptions(window=8)
+    whole = track(pts, SPEC, anchor=anchor, options=opts)
+    got = list(track_chunks(lambda a, b: pts[a:b], T, SPEC, chunk=5,
+                            anchor=lambda a, b: anchor[a:b], samples=16, refine=False,
+                            options=opts))
+    assert [(a, b) for a, b, _ in got] == [(0, 8), (8, 16), (16, 24)]  # 5 rounded up to 8
+    np.testing.assert_array_equal(np.concatenate([e["labels"] for *_, e in got]),
+                                  whole.labeling.labels)
