@@ -26,5 +26,13 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
         exec(compile("\n".join(lines), f"{path.name}[cell {i}]", "exec"), namespace)
 
 
-def test_there_is_a_tutorial():
-    assert NOTEBOOKS, "notebooks/ must hold the tutorial"
+def test_the_tutorial_walks_through_the_api():
+    # the README sends readers to the tutorial for these calls; a notebook that no longer
+    # makes them (or no notebook, where the test above would run no case) fails here
+    tutorial = pathlib.Path(__file__).parents[1] / "notebooks" / "tutorial.ipynb"
+    assert tutorial in NOTEBOOKS, "notebooks/ must hold tutorial.ipynb"
+    code = "".join("".join(c["source"]) for c in json.loads(tutorial.read_text())["cells"]
+                   if c["cell_type"] == "code")
+    missing = [call for call in ("dlojax.estimate(", "dlojax.label(", "dlojax.reconstruct(",
+                                 "fit_") if call not in code]
+    assert not missing, f"the tutorial no longer calls {missing}"

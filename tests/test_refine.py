@@ -36,8 +36,9 @@ def scene():
 
 
 def test_refinement_lowers_its_loss(scene):
+    # (refine keeps the better of its start and its end, so loss_end <= loss_start holds
+    # by construction and says nothing: how far the loss falls is the test)
     d = scene["on"][2]
-    assert np.all(d.loss_end <= d.loss_start)
     h = scene["hidden"].any(-1)
     # Hidden gaps start far from the known span lengths: the energy drops there (the
     # bending energy of these curved cables, which stays, bounds how far).
