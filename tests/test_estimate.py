@@ -35,7 +35,9 @@ def test_estimate_follows_easy_cables(scene):
     assert ok.mean() > 0.8
     right = np.all(np.asarray(est.order) == np.asarray(obs.order), axis=-1)
     cs = np.asarray(cross_section_error(est.curve, curve).mean)
-    # Where the labels are right, the curve is the reconstruction's: about a millimetre.
+    # Easy cables are labelled right (else the curve check below would judge no frame),
+    # and where the labels are right the curve is the reconstruction's: about a millimetre.
+    assert (ok & right).mean() > 0.8
     assert np.all(cs[ok & right] < 3e-3)
 
 
