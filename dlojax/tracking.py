@@ -427,13 +427,9 @@ def _scores(pts, anc, idx, orders, spec, params, known=None):
     ask again for the chains they asked for)."""
     known = {} if known is None else known
     keys = [(int(i), o.tobytes()) for i, o in zip(idx, np.asarray(orders, np.int32))]
-    todo = sorted({j for j, k in enumerate(keys) if k not in known},
-                  key=lambda j: keys[j][0])
+    todo = np.array([j for j, k in enumerate(keys) if k not in known], np.int64)
     flat = pts.reshape((-1,) + pts.shape[2:])
-    for lo in range(0, len(todo), FRESH_BATCH):
-        part = todo[lo:lo + FRESH_BATCH]
-        size = max(FRESH_MIN, 1 << int(len(part) - 1).bit_length())
-        sel = np.concatenate([part, np.full(size - len(part), part[-1])])
+    for part, sel in _pieces(todo):  # positions in ``idx``, padded as fresh batches are
         frames = np.asarray(idx)[sel]
         o = jnp.asarray(np.asarray(orders)[sel])
         if anc is None:
@@ -494,10 +490,9 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     pts, anc, single = _as_recordings(points, anchor)
     params = F.default_params(spec) if params is None else params
     tparams = A.default_track_params() if track_params is None else track_params
-    r, t, m = pts.shape[:3]
-    n = spec.n_markers
+    r, t = pts.shape[:2]
     if state is None:
-        state = jax.vmap(lambda _: initial_state(n, pts.dtype))(jnp.arange(r))
+        state = jax.vmap(lambda _: initial_state(spec.n_markers, pts.dtype))(jnp.arange(r))
     elif single:
         state = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], state)
     parts = []
