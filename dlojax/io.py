@@ -4,9 +4,14 @@ Formats (the data contract of the project's design notes):
 
 - Recording in: ``.npz`` with ``points`` float (T, M, 3), NaN rows where nothing was seen
   (optionally ``frame`` (T,) int frame numbers and ``rate`` in Hz); ``.npy`` of the same
-  (T, M, 3) array; CSV in long form, one detection a row, a header naming at least the
-  columns ``frame,x,y,z`` (any order, other columns ignored), any number of rows a frame;
-  C3D (the unlabelled points of a motion-capture file; needs the optional ``ezc3d``).
+  (T, M, 3) array; CSV (delimiter ``,`` ``;`` tab or ``|``, ``#`` lines before the
+  header skipped) in long form, one detection a row under a header naming a frame column
+  and ``x,y,z`` (any order, other columns ignored, any number of rows a frame), or in wide
+  form, one row a frame with a triplet of columns a marker (``Frame,X1,Y1,Z1,X2,...`` or
+  ``Marker1:X,...``; an empty field or (0, 0, 0) is a marker not seen); other column names
+  are mapped with ``columns=(frame, x, y, z)``, and a unit suffix such as ``x_mm`` or
+  ``x [mm]`` is reported as the file's declared unit; C3D (the unlabelled points of a
+  motion-capture file; needs the optional ``ezc3d``).
 - Estimate out: ``.npz`` with ``order`` (T, N), ``labels`` (T, M), ``markers`` (T, N, 3),
   ``curve`` (T, S, 3), ``score`` (T,), ``ok`` (T,), ``status`` (T,), ``frame`` (T,) and
   ``units``; CSV with one row per frame and slot, ``frame,slot,x,y,z,observed``; C3D with
@@ -25,15 +30,13 @@ input and C3D in/out are held in memory (their readers need the whole file).
 
 from __future__ import annotations
 
-import csv
-import warnings
 import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from dlojax import _c3d
+from dlojax import _c3d, _csvfile
 from dlojax._ondisk import NpzStreamWriter, OnDiskArray, npz_member, open_npy
 from dlojax.status import FrameStatus
 
@@ -94,12 +97,18 @@ class Recording(NamedTuple):
         frames: int64 (T,) frame numbers (consecutive; the file's own numbering).
         to_metres: metres per unit of ``points``.
         rate: frames per second where the file says, else None.
+        lines: int64 (T, M) 1-based line of the input file each detection was read from,
+            -1 where there is none (CSV only, else None).
+        declared_units: the unit the file itself declares (CSV: a header suffix such as
+            ``x_mm``), else None.
     """
 
     points: Any
     frames: np.ndarray
     to_metres: float
     rate: float | None = None
+    lines: Any = None
+    declared_units: str | None = None
 
     @property
     def n_frames(self) -> int:
@@ -126,13 +135,15 @@ def _check_points(points, path) -> None:
         raise ValueError(f"'{path}': empty recording (points of shape {shape})")
 
 
-def read_points(path, units: str = "m") -> Recording:
+def read_points(path, units: str = "m", *, columns=None) -> Recording:
     """Reads a recording of unlabelled detections.
 
     Args:
         path: ``.npz``, ``.npy``, ``.csv`` or ``.c3d`` file.
         units: unit of the numbers in npz/npy/CSV files, ``"m"`` or ``"mm"``; C3D files
             declare their own.
+        columns: CSV only: None, or the header names of the (frame, x, y, z) columns, four
+            names or one string ``"time,px,py,pz"``.
 
     Returns:
         A :class:`Recording`; ``recording.chunk(a, b)`` gives frames a..b-1 in metres.
@@ -144,7 +155,7 @@ def read_points(path, units: str = "m") -> Recording:
     to_m = _metres_per(units)
     if not Path(path).is_file():
         raise FileNotFoundError(f"input file '{path}' does not exist")
-    rate = None
+    rate = lines = declared = None
     if ext == ".npz":
         try:
             points, names = npz_member(path, "points")
@@ -163,7 +174,7 @@ def read_points(path, units: str = "m") -> Recording:
             raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
         frames = None
     elif ext == ".csv":
-        points, frames = _read_points_csv(path)
+        points, frames, lines, declared = _read_points_csv(path, columns)
     else:
         points, frames, to_m, rate = _c3d.read_points(path)
     _check_points(points, path)
@@ -173,50 +184,12 @@ def read_points(path, units: str = "m") -> Recording:
     frames = np.asarray(frames).astype(np.int64).reshape(-1)
     if frames.shape != (t,):
         raise ValueError(f"'{path}': 'frame' must have shape ({t},), got {frames.shape}")
-    return Recording(points, frames, to_m, rate)
+    return Recording(points, frames, to_m, rate, lines, declared)
 
 
-def _read_points_csv(path):
-    with open(path, newline="") as f:
-        header = next(csv.reader([f.readline()]), [])
-        cols = [c.strip().lower() for c in header]
-        missing = [c for c in ("frame", "x", "y", "z") if c not in cols]
-        if missing:
-            found = ",".join(cols) if any(cols) else "nothing"
-            raise ValueError(
-                f"'{path}': CSV header lacks column(s) {','.join(missing)} "
-                f"(needs frame,x,y,z; found {found})"
-            )
-        use = [cols.index(c) for c in ("frame", "x", "y", "z")]
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-                data = np.loadtxt(f, delimiter=",", usecols=use, dtype=np.float64, ndmin=2)
-        except ValueError as e:
-            # numpy numbers rows from the start of what it read: line 2 of the file is its 1.
-            raise ValueError(f"'{path}': CSV has a value that is not a number ({e})") from None
-    if data.shape[0] == 0:
-        raise ValueError(f"'{path}': empty recording (a header and no detections)")
-    frame = data[:, 0]
-    if not np.all(np.isfinite(frame)) or np.any(frame != np.round(frame)):
-        raise ValueError(f"'{path}': CSV column 'frame' must hold whole numbers")
-    frame = frame.astype(np.int64)
-    first, last = int(frame.min()), int(frame.max())
-    t = last - first + 1
-    m = int(np.unique(frame, return_counts=True)[1].max())
-    if t * m * 3 * 8 > _CSV_MAX_BYTES:
-        raise ValueError(
-            f"'{path}': frames {first}..{last} with up to {m} detections each would take "
-            f"{t * m * 24 / 2**30:.0f} GiB; check the frame column, or convert to .npz"
-        )
-    order = np.argsort(frame, kind="stable")  # keeps the file's row order within a frame
-    f_sorted = frame[order] - first
-    counts = np.bincount(f_sorted, minlength=t)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    row = np.arange(f_sorted.size) - starts[f_sorted]
-    points = np.full((t, int(counts.max()), 3), np.nan, dtype=np.float64)
-    points[f_sorted, row] = data[order, 1:4]
-    return points, np.arange(first, last + 1, dtype=np.int64)
+def _read_points_csv(path, columns=None) -> _csvfile.CsvPoints:
+    """A CSV recording through :func:`dlojax._csvfile.read_points` (long or wide layout)."""
+    return _csvfile.read_points(path, columns, max_bytes=_CSV_MAX_BYTES)
 
 
 def write_points(path, points, frames=None, units: str = "m", rate: float | None = None):
