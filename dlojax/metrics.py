@@ -33,23 +33,54 @@ __all__ = [
 
 
 class Accuracy(NamedTuple):
-    """Label accuracy per frame.
+    """Label accuracy, one value per frame (a pytree).
 
     Attributes:
-        frame_exact: bool (B,): every counted entry is right.
-        per_marker: float (B,): fraction of the true markers' entries that are right
-            (1 where a frame has none).
+        frame_exact: bool (B,): in each frame, every counted entry is right.
+        frame_marker_fraction: float (B,): in each frame, the fraction of the true
+            markers' entries that are right (1 where a frame has none).
+
+    The recording's figures (outside ``jit``) are :attr:`exact_fraction` and
+    :attr:`marker_fraction`; :func:`summarize` gives more (std, over chosen frames).
     """
 
     frame_exact: jax.Array
-    per_marker: jax.Array
+    frame_marker_fraction: jax.Array
+
+    @property
+    def exact_fraction(self) -> float:
+        """Fraction of the frames that are exact: one number for the recording."""
+        return summarize(self.frame_exact)["mean"]
+
+    @property
+    def marker_fraction(self) -> float:
+        """``frame_marker_fraction`` averaged over the frames: one number."""
+        return summarize(self.frame_marker_fraction)["mean"]
 
 
 class CrossSection(NamedTuple):
-    """Cross-section error per frame, metres: ``mean`` (B,) and ``max`` (B,)."""
+    """Cross-section error, one value per frame, metres (a pytree).
 
-    mean: jax.Array
-    max: jax.Array
+    Attributes:
+        per_frame: float (B,): in each frame, the mean distance between the curves.
+        per_frame_max: float (B,): in each frame, the largest distance.
+
+    The recording's figures (outside ``jit``, frames with a NaN left out) are
+    :attr:`overall` and :attr:`overall_max`; :func:`summarize` gives more.
+    """
+
+    per_frame: jax.Array
+    per_frame_max: jax.Array
+
+    @property
+    def overall(self) -> float:
+        """``per_frame`` averaged over the frames, metres: one number."""
+        return summarize(self.per_frame)["mean"]
+
+    @property
+    def overall_max(self) -> float:
+        """The largest distance in any frame, metres: one number."""
+        return summarize(self.per_frame_max)["max"]
 
 
 def _ratio(num, den):
@@ -67,8 +98,8 @@ def label_accuracy(pred_labels, true_labels, valid=None) -> Accuracy:
             ghost given a slot makes the frame inexact).
 
     Returns:
-        :class:`Accuracy`: ``frame_exact`` over the valid rows; ``per_marker`` over the
-        valid rows whose true label is a slot (>= 0).
+        :class:`Accuracy`: ``frame_exact`` over the valid rows; ``frame_marker_fraction``
+        over the valid rows whose true label is a slot (>= 0).
     """
     pred, true = jnp.asarray(pred_labels), jnp.asarray(true_labels)
     if pred.shape != true.shape or pred.ndim != 2:
@@ -90,7 +121,7 @@ def order_accuracy(pred_order, true_order) -> Accuracy:
 
     Returns:
         :class:`Accuracy`: ``frame_exact`` over all slots (a hidden slot must be -1);
-        ``per_marker`` over the visible slots (true row >= 0).
+        ``frame_marker_fraction`` over the visible slots (true row >= 0).
     """
     pred, true = jnp.asarray(pred_order), jnp.asarray(true_order)
     if pred.shape != true.shape or pred.ndim != 2:
@@ -175,7 +206,8 @@ def cross_section_error(curve, true_curve, n_samples=None) -> CrossSection:
         true_curve: float (B, P, 3) true centerline, same direction (slot 0 first).
 
     Returns:
-        :class:`CrossSection` with the per-frame mean and max distance, metres.
+        :class:`CrossSection`: ``per_frame`` (B,) the mean distance in each frame and
+        ``per_frame_max`` (B,) the largest, metres; ``.overall`` is the recording's mean.
     """
     curve, true_curve = jnp.asarray(curve), jnp.asarray(true_curve)
     if curve.ndim != 3 or true_curve.ndim != 3 or curve.shape[0] != true_curve.shape[0]:

@@ -60,7 +60,7 @@ def measures(truth: dict, labels=None, markers=None, curve=None, ok=None) -> dic
     if labels is not None and np.shape(labels) == np.shape(truth["labels"]):
         acc = metrics.label_accuracy(labels, truth["labels"])
         out["frames exact %"] = f"{100 * np.mean(_field(acc, 'frame_exact')):.1f}"
-        out["markers right %"] = f"{100 * np.mean(_field(acc, 'per_marker')):.1f}"
+        out["markers right %"] = f"{100 * np.mean(_field(acc, 'frame_marker_fraction')):.1f}"
     if markers is not None:
         m = metrics.match_score(markers, truth["markers"], truth["visible"], tol=2e-3)
         out["match M"] = f"{float(np.mean(_first(m))):.3f}"

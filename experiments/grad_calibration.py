@@ -82,8 +82,8 @@ def main():
             hist.append((len(hist), float(jnp.exp(x)), float(v), float(g)))
             upd, state = opt.update(g, state, x)
             x = optax.apply_updates(x, upd)
-        rounds.append((spacing, float(jnp.mean(acc.frame_exact)), float(jnp.mean(acc.per_marker)),
-                       float(jnp.exp(x))))
+        rounds.append((spacing, float(jnp.mean(acc.frame_exact)),
+                       float(jnp.mean(acc.frame_marker_fraction)), float(jnp.exp(x))))
     t_fit = time.perf_counter() - t0
     final = float(jnp.exp(x))
     grid = np.linspace(0.85, 1.1, 11) * TRUE_SPACING

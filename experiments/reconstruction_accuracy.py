@@ -66,7 +66,7 @@ def make_scene(key, scenario, n, frames):
 
 def score(curve_est, curve_true, ok, subset=None):
     le = np.asarray(metrics.length_error(curve_est, 1.0))
-    cs = np.asarray(metrics.cross_section_error(curve_est, curve_true).mean) * 1e3
+    cs = np.asarray(metrics.cross_section_error(curve_est, curve_true).per_frame) * 1e3
     ok = np.asarray(ok) & np.isfinite(le) & np.isfinite(cs)
     if subset is not None:
         ok = ok & subset

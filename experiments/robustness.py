@@ -43,9 +43,9 @@ def evaluate(res, spec, tracker, key):
         acc = metrics.label_accuracy(C.labels_of(o, points.shape[1]), true_labels)
         m = metrics.match_score(C.gather(points, o), truth, vis)
         out[name] = dict(exact=float(np.mean(acc.frame_exact)),
-                         marker=float(np.mean(acc.per_marker)), M=float(np.mean(m)))
+                         marker=float(np.mean(acc.frame_marker_fraction)), M=float(np.mean(m)))
     cs = metrics.cross_section_error(curve, nodes)
-    out["PCLG"]["cs_mm"] = metrics.summarize(cs.mean, ok)["mean"] * 1e3
+    out["PCLG"]["cs_mm"] = metrics.summarize(cs.per_frame, ok)["mean"] * 1e3
     out["PCLG"]["ok"] = float(np.mean(ok))
     return out
 

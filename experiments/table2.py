@@ -52,8 +52,8 @@ def main():
         exact = np.asarray(metrics.order_accuracy(order, C.flat(obs.order)).frame_exact)
         le = metrics.summarize(metrics.length_error(curve, true_len), ok)
         cs = metrics.cross_section_error(curve, truth)
-        cm = metrics.summarize(cs.mean, ok)
-        cx = metrics.summarize(cs.max, ok)
+        cm = metrics.summarize(cs.per_frame, ok)
+        cx = metrics.summarize(cs.per_frame_max, ok)
         rows.append((n, le, cm, cx, exact.mean(), ok.mean(), dt_est, len(ok)))
         examples[n] = np.asarray(curve)
     p = PAPER

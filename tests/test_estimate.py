@@ -34,7 +34,7 @@ def test_estimate_follows_easy_cables(scene):
     ok = np.asarray(est.ok)
     assert ok.mean() > 0.8
     right = np.all(np.asarray(est.order) == np.asarray(obs.order), axis=-1)
-    cs = np.asarray(cross_section_error(est.curve, curve).mean)
+    cs = np.asarray(cross_section_error(est.curve, curve).per_frame)
     # Easy cables are labelled right (else the curve check below would judge no frame),
     # and where the labels are right the curve is the reconstruction's: about a millimetre.
     assert (ok & right).mean() > 0.8

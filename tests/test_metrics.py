@@ -16,21 +16,21 @@ def curves():
 def test_perfect_estimates_have_zero_error(curves):
     np.testing.assert_allclose(metrics.length_error(curves, 1.0), 0.0, atol=1e-3)
     cs = metrics.cross_section_error(curves, curves)
-    np.testing.assert_allclose(cs.mean, 0.0, atol=1e-7)
-    np.testing.assert_allclose(cs.max, 0.0, atol=1e-7)
+    np.testing.assert_allclose(cs.per_frame, 0.0, atol=1e-7)
+    np.testing.assert_allclose(cs.per_frame_max, 0.0, atol=1e-7)
     x = shapes.markers_on(curves, jnp.linspace(0, 1, 8))
     np.testing.assert_array_equal(metrics.match_score(x, x), 1.0)
     lab = jnp.array([[2, -1, 0, 1, -1]])
     acc = metrics.label_accuracy(lab, lab)
-    assert bool(acc.frame_exact[0]) and float(acc.per_marker[0]) == 1.0
+    assert bool(acc.frame_exact[0]) and float(acc.frame_marker_fraction[0]) == 1.0
     np.testing.assert_allclose(metrics.curve_coverage(curves, curves, tol=1e-6), 1.0)
 
 
 def test_constant_offset_of_1mm_is_1mm_cross_section_error(curves):
     off = curves + jnp.array([0.0, 0.6e-3, 0.8e-3])
     cs = metrics.cross_section_error(off, curves)
-    np.testing.assert_allclose(cs.mean, 1e-3, rtol=1e-3)
-    np.testing.assert_allclose(cs.max, 1e-3, rtol=1e-3)
+    np.testing.assert_allclose(cs.per_frame, 1e-3, rtol=1e-3)
+    np.testing.assert_allclose(cs.per_frame_max, 1e-3, rtol=1e-3)
     np.testing.assert_allclose(metrics.length_error(off, 1.0), 0.0, atol=1e-3)
 
 
@@ -47,14 +47,14 @@ def test_cross_section_compares_equal_fractions_of_arc_length():
     est = shapes.line(1, length=1.02, n_points=50)
     true = shapes.line(1, length=1.0, n_points=257)
     cs = metrics.cross_section_error(est, true)
-    np.testing.assert_allclose(cs.mean, 0.01, rtol=1e-3)
-    np.testing.assert_allclose(cs.max, 0.02, rtol=1e-3)
+    np.testing.assert_allclose(cs.per_frame, 0.01, rtol=1e-3)
+    np.testing.assert_allclose(cs.per_frame_max, 0.02, rtol=1e-3)
     # a coarse polyline of the same arc: only the chord sag k ds^2 / 8 remains
     k = 5.0
     coarse, fine = shapes.arc(k, n_points=64), shapes.arc(k, n_points=257)
-    assert float(metrics.cross_section_error(coarse, fine).max[0]) < 2 * k / 63**2 / 8
+    assert float(metrics.cross_section_error(coarse, fine).per_frame_max[0]) < 2 * k / 63**2 / 8
     # the direction matters: a reversed estimate is far off
-    assert float(metrics.cross_section_error(fine[:, ::-1], fine).mean[0]) > 0.1
+    assert float(metrics.cross_section_error(fine[:, ::-1], fine).per_frame[0]) > 0.1
 
 
 def test_match_score_counts_slots_within_2mm():
@@ -76,7 +76,10 @@ def test_label_and_order_accuracy_on_constructed_cases():
                       [0, 1, 2, -1, -1]])  # right
     acc = metrics.label_accuracy(pred, true)
     np.testing.assert_array_equal(acc.frame_exact, [False, False, True])
-    np.testing.assert_allclose(acc.per_marker, [1 / 3, 1.0, 1.0])
+    np.testing.assert_allclose(acc.frame_marker_fraction, [1 / 3, 1.0, 1.0])
+    # the recording's figures are plain numbers, named apart from the per-frame arrays
+    assert isinstance(acc.exact_fraction, float)
+    np.testing.assert_allclose([acc.exact_fraction, acc.marker_fraction], [1 / 3, 7 / 9])
     valid = jnp.array([[True] * 5, [True, True, True, False, True], [True] * 5])
     np.testing.assert_array_equal(metrics.label_accuracy(pred, true, valid).frame_exact,
                                   [False, True, True])
@@ -84,7 +87,7 @@ def test_label_and_order_accuracy_on_constructed_cases():
     p_order = jnp.array([[3, 0, 2, 1], [0, 3, -1, 1]])
     oacc = metrics.order_accuracy(p_order, t_order)
     np.testing.assert_array_equal(oacc.frame_exact, [False, False])
-    np.testing.assert_allclose(oacc.per_marker, [1.0, 1 / 3])
+    np.testing.assert_allclose(oacc.frame_marker_fraction, [1.0, 1 / 3])
     with pytest.raises(ValueError, match="labels"):
         metrics.label_accuracy(pred, true[:, :3])
 
@@ -103,10 +106,21 @@ def test_coverage_and_summarize():
     assert metrics.summarize(x, mask=np.array([1, 0, 1, 0], bool))["max"] == 1.0
 
 
+def test_cross_section_of_a_recording_is_one_number_over_its_frames(curves):
+    # per frame: (B,) arrays; overall: the mean over the frames that have one (a failed
+    # frame's NaN curve left out), overall_max the largest distance in any frame
+    off = curves + jnp.array([0.0, 0.6e-3, 0.8e-3]) * jnp.array([1.0, 2.0, 3.0])[:, None, None]
+    off = off.at[2].set(jnp.nan)
+    cs = metrics.cross_section_error(off, curves)
+    assert cs.per_frame.shape == cs.per_frame_max.shape == (3,)
+    assert isinstance(cs.overall, float) and isinstance(cs.overall_max, float)
+    np.testing.assert_allclose([cs.overall, cs.overall_max], [1.5e-3, 2e-3], rtol=1e-3)
+
+
 def test_metrics_jit_and_agree(curves):
     off = curves + 1e-3
     f = jax.jit(lambda a, b: (metrics.length_error(a, 1.0),
-                              metrics.cross_section_error(a, b).mean))
+                              metrics.cross_section_error(a, b).per_frame))
     le, cs = f(off, curves)
     np.testing.assert_allclose(le, metrics.length_error(off, 1.0), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(cs, metrics.cross_section_error(off, curves).mean, rtol=1e-5)
+    np.testing.assert_allclose(cs, metrics.cross_section_error(off, curves).per_frame, rtol=1e-5)

@@ -97,7 +97,7 @@ def test_hidden_ends_continue_the_refined_shape():
 def test_curve_is_close_to_truth(scene):
     from dlojax.metrics import cross_section_error
 
-    cs = cross_section_error(scene["on"][1], scene["curve"]).mean
+    cs = cross_section_error(scene["on"][1], scene["curve"]).per_frame
     assert np.mean(cs) < 1.5e-3
 
 
