@@ -1,14 +1,17 @@
 """``dlojax fit``: learn the field's parameters from a recording.
 
-    dlojax fit IN.npz --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
+    dlojax fit IN --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
                [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate] [--fixed-spacing]
                [--hold tail,penalties,kink|none]
-               [--anchor X Y Z | --anchor-track A.npy] --out PARAMS.npz
+               [--anchor X Y Z | --anchor-track A.npy] [--units m|mm] --out PARAMS.npz
 
-``IN.npz`` holds ``points`` (T, M, 3) metres (NaN rows for nothing there) and, for a
-supervised fit, the ground truth as ``order`` (T, N) (row of each slot, -1 hidden) or
-``labels`` (T, M) (slot of each row, -1 for none). Without ground truth (or with
+``IN`` is a recording as every command reads it (:func:`dlojax.io.read_points`: ``.npz``
+with ``points`` (T, M, 3), NaN rows for nothing there, ``.npy``, CSV or C3D), in
+``--units`` (as are ``--spacing``, ``--noise`` and the anchor; C3D declares its own). A
+supervised fit needs the ground truth as ``order`` (T, N) (row of each slot, -1 hidden)
+or ``labels`` (T, M) (slot of each row, -1 for none): in an input ``.npz`` itself or in
+``--truth`` (e.g. the truth file of ``dlojax simulate``). Without ground truth (or with
 ``--unsupervised``) the fit is hard EM. Either way the arc length of every gap is read
 from the recording (:mod:`dlojax.calibrate`; ``--fixed-spacing`` keeps the spacing given)
 and saved with the parameters, so that ``dlojax label --params`` labels a cable whose
@@ -18,15 +21,21 @@ for minibatch Adam on recordings too large for memory). ``PARAMS.npz`` is read b
 :func:`dlojax.learn.load_params` (``dlojax label --params PARAMS.npz``).
 
 The command line hooks in through :func:`add_fit_arguments` (fills a parser or
-subparser) and :func:`fit_main` (runs on the parsed arguments, returns an exit code).
+subparser) and :func:`fit_main` (runs on the parsed arguments, returns an exit code; bad
+input raises ``ValueError`` or ``OSError``, which ``dlojax``'s :func:`dlojax.cli.main`, as
+for every command, and :func:`main` here print as one line, exit status 1).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import zipfile
 
 import numpy as np
+
+from dlojax import io
 
 __all__ = ["add_fit_arguments", "build_parser", "fit_main", "order_from_labels"]
 
@@ -52,14 +61,14 @@ def _hold(text, default):
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the arguments of ``dlojax fit`` to ``p`` (a parser or a subparser)."""
-    p.add_argument("input", help="recording .npz with 'points' (T, M, 3) metres, "
-                   "optionally 'order' (T, N) or 'labels' (T, M) ground truth")
+    p.add_argument("input", help="recording: .npz, .npy, .csv or .c3d; an .npz may also "
+                   "hold 'order' (T, N) or 'labels' (T, M) ground truth")
     p.add_argument("--truth", default=None,
                    help="ground truth .npz with 'order' or 'labels' (e.g. from dlojax "
                    "simulate), if not in the input itself")
     p.add_argument("--markers", type=int, required=True, help="N, markers on the cable")
     p.add_argument("--spacing", type=float, required=True,
-                   help="arc length between neighbouring markers, metres")
+                   help="arc length between neighbouring markers (in --units)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--supervised", action="store_true",
                       help="require ground truth in the input (default: use it if present)")
@@ -96,12 +105,17 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="weight of the density term (1: the full likelihood, which fits "
                    "Sigma to the residuals' variance; 0: the labeling's selection term)")
     p.add_argument("--noise", type=float, default=None,
-                   help="tracker noise (m) for the starting parameters (default 0.25 mm)")
+                   help="tracker noise (in --units) for the starting parameters "
+                   "(default 0.25 mm)")
     p.add_argument("--init", default=None, help="start from this parameter file")
     anc = p.add_mutually_exclusive_group()
     anc.add_argument("--anchor", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                     help="where slot 0 sits (unsupervised labeling)")
-    anc.add_argument("--anchor-track", help=".npy (T, 3): the anchor in every frame")
+                     help="where slot 0 sits (unsupervised labeling; in --units)")
+    anc.add_argument("--anchor-track", help=".npy (T, 3): the anchor in every frame "
+                     "(in --units)")
+    p.add_argument("--units", choices=sorted(io.UNITS), default="m",
+                   help="unit of the spacing, the noise, the anchor and npz/npy/CSV input "
+                   "(m); C3D files declare their own unit")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="parameter file to write (.npz)")
     return p
@@ -124,99 +138,158 @@ def order_from_labels(labels, n_markers: int) -> np.ndarray:
     return order[:, :n_markers].astype(np.int32)
 
 
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return text or type(e).__name__
+
+
+def _header_dtype(f) -> np.dtype:
+    """The dtype in the header of the ``.npy`` stream ``f``, nothing of its data read."""
+    version = np.lib.format.read_magic(f)
+    read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+            else np.lib.format.read_array_header_2_0)
+    return read(f)[2]
+
+
+def _check_plain(path, what: str, keys=None) -> None:
+    """Raise a ValueError naming ``path`` where its arrays hold Python objects.
+
+    numpy refuses such arrays (pickles: dlojax never unpickles a file) with a message
+    about ``allow_pickle`` that names neither the file nor the array, so they are found
+    first from the headers. ``keys``: the ``.npz`` members to check (default all). A file
+    that is missing or unreadable passes: its reader says what is wrong.
+    """
+    ext = os.path.splitext(str(path))[1].lower()
+    found = []
+    try:
+        if ext == ".npy":
+            with open(path, "rb") as f:
+                if _header_dtype(f).hasobject:
+                    found.append("")
+        elif ext == ".npz":
+            with zipfile.ZipFile(path) as zf:
+                for name in zf.namelist():
+                    key = name[:-4]
+                    if name.endswith(".npy") and (keys is None or key in keys):
+                        with zf.open(name) as f:
+                            if _header_dtype(f).hasobject:
+                                found.append(f"'{key}'")
+    except (OSError, zipfile.BadZipFile, ValueError, EOFError):
+        return
+    if found:
+        where = f" (array {', '.join(found)})" if any(found) else ""
+        raise ValueError(f"{what} '{path}' holds Python objects, not numbers{where}: "
+                         "dlojax reads plain numeric arrays only")
+
+
+def _truth_order(path, kind: str, arr, n_markers: int, t: int, m: int) -> np.ndarray:
+    """(T, N) row of each slot from a truth's ``order`` (T, N) or ``labels`` (T, M)."""
+    arr = np.asarray(arr)
+    want = (t, n_markers) if kind == "order" else (t, m)
+    if arr.shape != want:
+        axes = "frames, markers" if kind == "order" else "frames, rows of the recording"
+        raise ValueError(f"'{path}': '{kind}' must have shape {want} ({axes}), "
+                         f"got {arr.shape}")
+    if kind == "order":
+        return arr.astype(np.int32)
+    return order_from_labels(arr, n_markers)
+
+
 def fit_main(args) -> int:
-    """Run ``dlojax fit`` on parsed arguments; prints a summary, returns 0 on success."""
+    """Run ``dlojax fit`` on parsed arguments; prints a summary, returns 0 on success.
+
+    Raises:
+        ValueError, OSError: bad input (the message names the file and what is wrong).
+    """
     from dlojax import field as F
     from dlojax import learn as L
     from dlojax.calibrate import calibrated_spec
     from dlojax.spec import DLOSpec
 
-    try:
-        spec = DLOSpec(int(args.markers), float(args.spacing))
+    to_m = io.UNITS[args.units]
+    spec = DLOSpec(int(args.markers), float(args.spacing) * to_m)
+    truth_keys = ("order", "labels")
+    _check_plain(args.input, "input", keys=("points", "frame", "rate") + truth_keys)
+    rec = io.read_points(args.input, units=args.units)
+    t, m = rec.n_frames, rec.n_rows
+    points = np.asarray(rec.chunk(0, t), np.float32)  # (T, M, 3) metres
+    order = None
+    if args.truth:
+        # read_estimate loads every array of the file, so every one must be plain
+        _check_plain(args.truth, "truth")
+        truth = io.read_estimate(args.truth, units=args.units)
+        kind = next((k for k in truth_keys if k in truth), None)
+        if kind is None:
+            raise ValueError(f"'{args.truth}' is no ground truth: it has no 'order' or "
+                             f"'labels' array (it has: {', '.join(sorted(truth)) or 'none'})")
+        order = _truth_order(args.truth, kind, truth[kind], spec.n_markers, t, m)
+    elif str(args.input).lower().endswith(".npz"):
+        # an input .npz may carry its own truth (order and labels hold no lengths: no units)
         with np.load(args.input, allow_pickle=False) as z:
-            if "points" not in z.files:
-                raise ValueError(f"{args.input}: no 'points' array")
-            points = np.asarray(z["points"], np.float32)
-            order = None
-            if "order" in z.files:
-                order = np.asarray(z["order"]).astype(np.int32)
-            elif "labels" in z.files:
-                order = order_from_labels(z["labels"], spec.n_markers)
-        if args.truth:
-            with np.load(args.truth, allow_pickle=False) as z:
-                if "order" in z.files:
-                    order = np.asarray(z["order"]).astype(np.int32)
-                elif "labels" in z.files:
-                    order = order_from_labels(z["labels"], spec.n_markers)
-                else:
-                    raise ValueError(f"{args.truth}: no 'order' or 'labels' array")
-            if order.shape[0] != points.shape[0]:
-                raise ValueError(f"{args.truth} has {order.shape[0]} frames, "
-                                 f"{args.input} has {points.shape[0]}")
-        if points.ndim == 2:
-            points = points[None]
-        if points.ndim != 3 or points.shape[-1] != 3:
-            raise ValueError(f"points must have shape (T, M, 3), got {points.shape}")
-        if args.supervised and order is None:
-            raise ValueError(f"{args.input}: --supervised needs 'order' or 'labels'")
-        noise = F.NOISE_STD if args.noise is None else float(args.noise)
-        if args.init:
-            start = L.load_params(args.init)
-        else:
-            start = F.default_params(spec, noise_std=noise)
-        anchor = None
-        if args.anchor is not None:
-            anchor = np.asarray(args.anchor, np.float32)
-        elif args.anchor_track:
-            anchor = np.asarray(np.load(args.anchor_track), np.float32)
-            if anchor.shape != (points.shape[0], 3):
-                raise ValueError(f"anchor track must have shape ({points.shape[0]}, 3), "
-                                 f"got {anchor.shape}")
-        prior = L.default_prior(spec, noise_std=noise)
-        common = dict(method=args.method, steps=args.steps, tol=args.tol, prior=prior,
-                      prior_weight=args.prior_weight, batch_size=args.batch,
-                      learning_rate=args.lr, seed=args.seed,
-                      density_weight=args.density_weight)
-        nominal = spec
-        supervised = order is not None and not args.unsupervised
-        hold = _hold(args.hold, () if supervised else L.EM_HOLD)
-        common["hold"] = hold
-        if supervised:
-            if not args.fixed_spacing:
-                spec = calibrated_spec(points, order, spec)
-            res = L.fit_supervised(points, order, spec, start, **common)
-            params = res.params
-            meta = dict(mode="supervised", frames=int(points.shape[0]),
-                        method=args.method, iterations=res.iterations, stopped=res.stopped,
-                        final_loss=res.final_loss, density_weight=args.density_weight,
-                        prior_weight=args.prior_weight)
-            print(f"supervised fit on {points.shape[0]} frames: loss {res.loss[0]:.4f} -> "
-                  f"{res.final_loss:.4f} nats/step, {res.iterations} iterations, "
-                  f"stopped: {res.stopped}")
-        else:
-            kw = {} if anchor is None else dict(anchor=anchor)
-            res = L.fit_em(points, spec, start, rounds=args.rounds, rtol=args.rtol,
-                           refit=args.refit, calibrate=not args.no_calibrate,
-                           gaps=not args.fixed_spacing, label_kwargs=kw, **common)
-            params, spec = res.params, res.spec
-            meta = dict(mode="unsupervised", frames=int(points.shape[0]),
-                        method=args.method, rounds=len(res.history), stopped=res.stopped,
-                        final_loss=res.history[-1]["loss"], refit=args.refit,
-                        density_weight=args.density_weight,
-                        prior_weight=args.prior_weight,
-                        history=[dict(loss=h["loss"], changed=h["changed"], ok=h["ok"],
-                                      used=h["used"]) for h in res.history])
-            for h in res.history:
-                print(f"round {h['round']}: loss {h['loss']:.4f}, "
-                      f"orders changed {h['changed']:.1%}, labelled {h['ok']:.1%}, "
-                      f"refitted {h['used']:.1%}")
-            print(f"hard EM stopped: {res.stopped}")
-        meta["nominal_spacing"] = np.asarray(nominal.gaps, float).tolist()
-        meta["hold"] = list(hold)
-        L.save_params(args.out, params, spec, meta)
-    except (ValueError, OSError) as e:
-        print(f"dlojax fit: error: {e}", file=sys.stderr)
-        return 2
+            kind = next((k for k in truth_keys if k in z.files), None)
+            if kind is not None:
+                order = _truth_order(args.input, kind, z[kind], spec.n_markers, t, m)
+    if args.supervised and order is None:
+        raise ValueError(f"'{args.input}': --supervised needs ground truth ('order' or "
+                         "'labels' in the input .npz, or --truth)")
+    noise = F.NOISE_STD if args.noise is None else float(args.noise) * to_m
+    if args.init:
+        _check_plain(args.init, "parameter file")
+        start = L.load_params(args.init)
+    else:
+        start = F.default_params(spec, noise_std=noise)
+    anchor = None
+    if args.anchor is not None:
+        anchor = np.asarray(args.anchor, np.float64) * to_m
+        if not np.all(np.isfinite(anchor)):
+            raise ValueError("--anchor must be three finite numbers")
+        anchor = anchor.astype(np.float32)
+    elif args.anchor_track:
+        _check_plain(args.anchor_track, "anchor track")
+        track = io.read_anchor_track(args.anchor_track, t)
+        anchor = (np.asarray(track, np.float64) * to_m).astype(np.float32)
+    prior = L.default_prior(spec, noise_std=noise)
+    common = dict(method=args.method, steps=args.steps, tol=args.tol, prior=prior,
+                  prior_weight=args.prior_weight, batch_size=args.batch,
+                  learning_rate=args.lr, seed=args.seed,
+                  density_weight=args.density_weight)
+    nominal = spec
+    supervised = order is not None and not args.unsupervised
+    hold = _hold(args.hold, () if supervised else L.EM_HOLD)
+    common["hold"] = hold
+    if supervised:
+        if not args.fixed_spacing:
+            spec = calibrated_spec(points, order, spec)
+        res = L.fit_supervised(points, order, spec, start, **common)
+        params = res.params
+        meta = dict(mode="supervised", frames=int(points.shape[0]),
+                    method=args.method, iterations=res.iterations, stopped=res.stopped,
+                    final_loss=res.final_loss, density_weight=args.density_weight,
+                    prior_weight=args.prior_weight)
+        print(f"supervised fit on {points.shape[0]} frames: loss {res.loss[0]:.4f} -> "
+              f"{res.final_loss:.4f} nats/step, {res.iterations} iterations, "
+              f"stopped: {res.stopped}")
+    else:
+        kw = {} if anchor is None else dict(anchor=anchor)
+        res = L.fit_em(points, spec, start, rounds=args.rounds, rtol=args.rtol,
+                       refit=args.refit, calibrate=not args.no_calibrate,
+                       gaps=not args.fixed_spacing, label_kwargs=kw, **common)
+        params, spec = res.params, res.spec
+        meta = dict(mode="unsupervised", frames=int(points.shape[0]),
+                    method=args.method, rounds=len(res.history), stopped=res.stopped,
+                    final_loss=res.history[-1]["loss"], refit=args.refit,
+                    density_weight=args.density_weight,
+                    prior_weight=args.prior_weight,
+                    history=[dict(loss=h["loss"], changed=h["changed"], ok=h["ok"],
+                                  used=h["used"]) for h in res.history])
+        for h in res.history:
+            print(f"round {h['round']}: loss {h['loss']:.4f}, "
+                  f"orders changed {h['changed']:.1%}, labelled {h['ok']:.1%}, "
+                  f"refitted {h['used']:.1%}")
+        print(f"hard EM stopped: {res.stopped}")
+    meta["nominal_spacing"] = np.asarray(nominal.gaps, float).tolist()
+    meta["hold"] = list(hold)
+    L.save_params(args.out, params, spec, meta)
     c = np.asarray(F.covariance(params))
     print(f"Sigma: sqrt(rr) {np.sqrt(c[0, 0]):.4f}, sqrt(tt) {np.sqrt(c[1, 1]):.4f} rad; "
           f"slack {float(F.slack(params)):.4f}; occlusion {float(F.occlusion_penalty(params)):.3f}"
@@ -241,7 +314,16 @@ def describe_gaps(nominal, spec) -> str:
 
 
 def main(argv=None) -> int:
-    return fit_main(build_parser().parse_args(argv))
+    """``dlojax fit`` on its own: bad input is one line on stderr and exit status 1, as
+    under ``dlojax`` (:func:`dlojax.cli.main`); ``DLOJAX_DEBUG=1`` shows the traceback."""
+    args = build_parser().parse_args(argv)
+    try:
+        return fit_main(args)
+    except (ValueError, OSError) as e:
+        if os.environ.get("DLOJAX_DEBUG"):
+            raise
+        print(f"dlojax fit: error: {_one_line(e)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,6 +1,7 @@
 """Tests of dlojax.learn: the teacher-forced chain loss, the fits, parameter files."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -335,7 +336,7 @@ def test_em_from_far_off_recovers_the_labels(data):
 
     def acc(p):
         lab = label(pts, SPEC, p, anchor=anchor)
-        return float(jnp.mean(metrics.label_accuracy(lab.labels, truth).per_marker))
+        return float(jnp.mean(metrics.label_accuracy(lab.labels, truth).frame_marker_fraction))
 
     a_sup = acc(sup.params)
     assert a_sup > 0.9, a_sup
@@ -486,11 +487,110 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     assert meta["hold"] == list(L.EM_HOLD)  # hard EM's default; the supervised fit's none
     assert fit_cli.HOLD_NAMES == tuple(L.HOLD_GROUPS) and fit_cli.EM_HOLD_NAMES == L.EM_HOLD
     assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
-                         "--hold", "tail,noise", "--out", str(out)]) == 2
+                         "--hold", "tail,noise", "--out", str(out)]) == 1
     assert "--hold takes" in capsys.readouterr().err
     assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", "0.1", "--supervised",
-                         "--out", str(out)]) == 2
+                         "--out", str(out)]) == 1
     assert "needs" in capsys.readouterr().err
+
+
+def _same_fit(a, b):
+    """Two parameter files hold the same fit (parameters and gaps) to rounding."""
+    pa, sa, _ = L.load_fit(a)
+    pb, sb, _ = L.load_fit(b)
+    for name in F.FieldParams._fields:
+        np.testing.assert_allclose(np.asarray(getattr(pa, name)), np.asarray(getattr(pb, name)),
+                                   rtol=1e-3, atol=1e-5, err_msg=name)
+    np.testing.assert_allclose(np.asarray(sa.gaps), np.asarray(sb.gaps), rtol=1e-5)
+
+
+def _csv_mm(data, tmp_path):
+    """The recording as a CSV in millimetres, as read back (T, M', 3) metres, and the
+    labels of its rows: a CSV holds the detections only, in their order, so empty rows go
+    and the rows after them move up. An .npz of the read-back points is the same
+    recording in metres, with the same rows (and shapes: one compilation for both)."""
+    from dlojax import io
+
+    pts, lab = np.asarray(data.points, np.float64), np.asarray(data.labels)
+    csv = tmp_path / "rec.csv"
+    io.write_points(csv, pts, units="mm")
+    back = io.read_points(csv, units="mm").chunk(0, pts.shape[0])
+    keep = ~np.all(np.isnan(pts), axis=-1)
+    csv_lab = np.full(back.shape[:2], -1, np.int32)
+    for t in range(pts.shape[0]):
+        k = int(keep[t].sum())
+        csv_lab[t, :k] = lab[t, keep[t]]
+        np.testing.assert_allclose(back[t, :k], pts[t, keep[t]], rtol=1e-12)
+    return csv, back, csv_lab
+
+
+def test_fit_reads_a_csv_in_mm_as_the_npz_in_metres(data, tmp_path):
+    # `dlojax fit` reads its input as every command does: a CSV in mm with --units mm
+    # (spacing and noise in mm too) and its truth from --truth fit what the .npz in
+    # metres, carrying its own labels, fits
+    from dlojax import cli
+
+    csv, back, csv_lab = _csv_mm(data, tmp_path)
+    npz, truth = tmp_path / "rec.npz", tmp_path / "truth.npz"
+    np.savez(npz, points=back, labels=csv_lab)
+    np.savez(truth, labels=csv_lab)
+    out_m, out_mm = tmp_path / "m.npz", tmp_path / "mm.npz"
+    common = ["--markers", str(N), "--steps", "20"]
+    assert cli.main(["fit", str(npz), *common, "--spacing", str(float(SPEC.spacing)),
+                     "--noise", str(NOISE), "--out", str(out_m)]) == 0
+    assert cli.main(["fit", str(csv), *common, "--truth", str(truth), "--units", "mm",
+                     "--spacing", str(float(SPEC.spacing) * 1e3), "--noise",
+                     str(NOISE * 1e3), "--out", str(out_mm)]) == 0
+    assert L.load_fit(out_m)[2]["mode"] == L.load_fit(out_mm)[2]["mode"] == "supervised"
+    _same_fit(out_m, out_mm)
+
+
+def test_fit_on_a_csv_without_truth_runs_hard_em(data, tmp_path):
+    # no truth: hard EM, with the anchor track in the recording's unit as for `label`
+    from dlojax import cli
+
+    csv, back, csv_lab = _csv_mm(data, tmp_path)
+    t = np.arange(back.shape[0])
+    anchor = back[t, np.argmin(np.where(csv_lab >= 0, csv_lab, N), axis=1)]  # lowest slot seen
+    npz, out_m, out_mm = tmp_path / "rec.npz", tmp_path / "m.npz", tmp_path / "mm.npz"
+    np.savez(npz, points=back)
+    np.save(tmp_path / "a_m.npy", anchor)
+    np.save(tmp_path / "a_mm.npy", anchor * 1e3)
+    common = ["--markers", str(N), "--steps", "20", "--rounds", "1"]
+    assert cli.main(["fit", str(npz), *common, "--spacing", str(float(SPEC.spacing)),
+                     "--noise", str(NOISE), "--anchor-track", str(tmp_path / "a_m.npy"),
+                     "--out", str(out_m)]) == 0
+    assert cli.main(["fit", str(csv), *common, "--units", "mm",
+                     "--spacing", str(float(SPEC.spacing) * 1e3), "--noise", str(NOISE * 1e3),
+                     "--anchor-track", str(tmp_path / "a_mm.npy"), "--out", str(out_mm)]) == 0
+    _, _, meta = L.load_fit(out_mm)
+    assert meta["mode"] == "unsupervised" and meta["rounds"] == 1
+    _same_fit(out_m, out_mm)
+
+
+def test_fit_reports_object_arrays_in_one_line(tmp_path, capsys):
+    # numpy's "allow_pickle" message names neither the file nor the array: fit says which
+    from dlojax import cli, fit_cli
+
+    good = np.zeros((3, 4, 3))
+    cases = {"points.npz": dict(points=np.array([[1.0, "a"]], dtype=object)),
+             "labels.npz": dict(points=good, labels=np.array([None] * 3, dtype=object))}
+    for name, arrays in cases.items():
+        np.savez(tmp_path / name, **arrays)
+    np.savez(tmp_path / "good.npz", points=good)
+    np.savez(tmp_path / "truth.npz", labels=np.zeros((3, 4), int),
+             meta=np.array({"by": "hand"}, dtype=object))
+    runs = [[str(tmp_path / "points.npz")], [str(tmp_path / "labels.npz")],
+            [str(tmp_path / "good.npz"), "--truth", str(tmp_path / "truth.npz")]]
+    for run in runs:
+        argv = [*run, "--markers", "4", "--spacing", "0.1", "--out", str(tmp_path / "p.npz")]
+        for run_fit in (lambda: cli.main(["fit", *argv]), lambda: fit_cli.main(argv)):
+            rc, err = run_fit(), capsys.readouterr().err
+            assert rc == 1, err
+            assert err.startswith("dlojax fit: error: ") and err.count("\n") == 1, err
+            assert "pickle" not in err and "Python objects" in err, err
+            assert os.path.basename(run[-1]) in err, err
+    assert not (tmp_path / "p.npz").exists()
 
 
 
