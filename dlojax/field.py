@@ -85,7 +85,7 @@ MERGE_OCCLUSIONS = 1.5
 """Occlusion penalties a line-of-sight merge is charged for its two hidden markers: one
 event (two markers on one camera ray), dearer than one hidden marker, cheaper than two
 independent ones. At two, the residual's tail made a merged detection read as a marker
-off the spacing cheaper than the merge (experiments/label_accuracy.py's merge cells)."""
+off the spacing cheaper than the merge (measured on simulated recordings with merges)."""
 
 
 class FieldParams(NamedTuple):

@@ -50,9 +50,9 @@ bend), one more walk, back from the far end of the chosen
 chain, settles the frame if it finds the same chain. Any doubt left (a hidden marker, a
 merge, ends that disagree) walks every start and rank and the merge groups, and the
 choice among the chains is then exactly the one without the shortcut (the walk back is
-not one of them). On the 30 000 frames of experiments/label_accuracy.py the labels are
-the same with and without it on all but 3 (where both ends agreed on a chain that a
-walk from elsewhere beats, or the other way round).
+not one of them). On simulated recordings the labels are the same with and without it
+in all but a few frames (where both ends agreed on a chain that a walk from elsewhere
+beats, or the other way round).
 A batch (:func:`label`) keeps a queue of (frame, group) walks: the first group of every
 frame, then the other groups of each frame the first leaves in doubt, taken a chunk at a
 time, so that no chunk waits for a doubtful frame. Under a user's ``vmap`` of
@@ -93,8 +93,8 @@ DEFAULT_TANGENT = "either"
 continuing through the current marker and the curvature changing at it (``"either"``),
 or a kink there (the tangent free, one slot on: :func:`dlojax.field.kink_gain`), which
 holds on smooth cables and on cables whose curvature changes at the markers (loops on a
-table, stiff cables, tape), where ``"circle"`` alone loses loops (measured in
-experiments/label_families.py and experiments/label_accuracy.py)."""
+table, stiff cables, tape), where ``"circle"`` alone loses loops (measured on simulated
+cables of each of these kinds)."""
 
 # First steps kept per start by the greedy walk (K = 1): the first step has no tangent,
 # so the nearest detection on the locus may be a neighbouring turn of a loop; the true
@@ -104,10 +104,9 @@ FIRST_STEPS = 2
 DEFAULT_STARTS = 8
 """Walks per frame by default. A chain has two ends; the rest of the starts are for what
 looks like an end without being one (a ghost beside the cable, a merged detection, the
-far side of a hidden burst). On the accuracy table (experiments/label_accuracy.py, 2 000
-frames a cell) 8 starts label as many frames exactly as walks from every detection at
-N = 8, 16, 32 to within 6 frames a cell (5 cells of 15 differ at all), and cost a
-quarter of them at N = 32 (experiments/bench_label.py)."""
+far side of a hidden burst). On simulated recordings of 8 to 32 markers, 8 starts label
+nearly as many frames exactly as walks from every detection, at a fraction of their
+cost on the longer chains."""
 
 EARLY_STARTS = 2
 """Starts walked first with ``early_exit``: the two most end-like detections (with an
@@ -141,8 +140,8 @@ class _Beam(NamedTuple):
 # gives every array a step writes a kernel of its own, and for one frame a walk step is
 # all small kernels whose launch costs more than their arithmetic: with a field each,
 # and each value of the chosen candidate picked on its own, a step at N = 32 ran 68
-# kernels; packed, and compact (see _walk_start), about 26 (counted by
-# experiments/bench_label.py).
+# kernels; packed, and compact (see _walk_start), about 26 (counted in a profile of the
+# labeling).
 _Carry = tuple  # (f (K, 15) float, i (K, 11 + M + N) int32)
 _FLOATS = {"score": 0, "bend": 1, "arc_last": 2, "back": 3, "gain0": 4, "chord_len": 5,
            "tan": slice(6, 9), "point": slice(9, 12), "chord_dir": slice(12, 15)}
@@ -782,7 +781,7 @@ def end_scores(pts, valid, spacing):
     # The directions' components apart and materialised, and the pairs of one partner
     # at a time (an elementwise minimum): a reduction over the pairs' two axes ran
     # element by element on CPU, each pair normalising its two directions again
-    # (a fifth of a batch's kernel time at N = 8, by experiments/profile_label.py).
+    # (a fifth of a batch's kernel time at N = 8, in a profile of the labeling).
     ux, uy, uz, near = jax.lax.optimization_barrier((u[..., 0], u[..., 1], u[..., 2], near))
     # (a direction with itself is no pair: a lone neighbour scores exactly 1, so that
     # ends tie exactly and the lower row starts first, whatever the rounding of u.u)
@@ -1041,8 +1040,8 @@ WIDE_BEAM_ANCHORED = 32
 starts from the :data:`WIDE_STARTS_ANCHORED` most end-like detections only (the one
 nearest the anchor among them) and keeps this many chains (a loop's crossing or a tight
 turn leaves the true chain behind partial chains that look likelier for some steps; on
-the loop families of experiments/label_families.py a wider beam from two starts found it
-more often than a narrow one from every start, for as many walks)."""
+simulated looped cables a wider beam from two starts found it more often than a narrow
+one from every start, for as many walks)."""
 
 WIDE_STARTS_ANCHORED = 2
 """Starts of the wide search where an anchor is given (see :data:`WIDE_BEAM_ANCHORED`)."""
@@ -1155,9 +1154,12 @@ def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
 
 def frame_in_doubt(points, lab: Labeling, spec, params):
     """:func:`chain_doubt` of one frame's detection rows ``points`` (M, 3), NaN rows empty,
-    and its labeling ``lab`` (no batch axis)."""
+    and its labeling ``lab`` (no batch axis). A frame with too few detections for any
+    chain is not in doubt: no wider search can find one (and an empty frame, such as the
+    padding of a batch, would otherwise cost a wide search)."""
     pts, valid, _ = _sanitize(points)
-    return chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
+    return (chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
+            & (lab.status != FrameStatus.TOO_FEW))
 
 
 CONFIDENT = 0.5
@@ -1416,8 +1418,7 @@ def chunk_frames(m, width, b):
 
     ``m`` rows a frame, ``width`` walks (or beam entries) stepped together a frame. XLA on
     CPU runs a step of the walk as some sixty small kernels, and their launch costs
-    more than their arithmetic: a chunk of frames shares the launches
-    (experiments/bench_label.py, "where the time goes", for what chunks bring). Capped at
+    more than their arithmetic: a chunk of frames shares the launches. Capped at
     :data:`CHUNK_ENTRIES` entries a step and :data:`CHUNK_FRAMES` frames, and at an
     eighth of the batch, so that the last chunk, part empty, wastes little.
     """
@@ -1479,9 +1480,9 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         beam: K, partial chains kept per start and step (1 = the paper's greedy walk).
         max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
             None (default): any step along the cable, so a burst of any length is
-            bridged (a limit of 8 slots broke the chain or shifted its far part in 1 % of
-            the frames at N = 32 of experiments/label_accuracy.py, where a hand-sized
-            occlusion hides 8 or more markers in a row).
+            bridged (a limit of 8 slots broke the chain or shifted its far part in some
+            frames of simulated 32-marker cables, where a hand-sized occlusion hides 8 or
+            more markers in a row).
         tangent: ``"either"`` (the default, :data:`DEFAULT_TANGENT`: each candidate
             judged by the best of the two that follow and a kink at the current marker,
             :func:`dlojax.field.kink_gain`: the curvature continues, or it changes
@@ -1495,8 +1496,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         tie_margin: nats within which the least-bending chain wins.
         merges: walk the two most end-like starts again reading each candidate also as a
             line-of-sight merge of two neighbouring markers (see the module docstring);
-            False for a tracker that never merges (faster, see
-            experiments/bench_label.py).
+            False for a tracker that never merges (faster: the merge walks are
+            skipped).
         early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
             (greedy walks, ``beam=1``, their best first steps); when each finds the same
             chain, one with no marker hidden, it was found from both of its ends and the

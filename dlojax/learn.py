@@ -23,7 +23,7 @@ point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
   leaves it unexplained, which the walk's chain score charges. The fits use it by
   default: with every skip competing, the fitted field must make the skipping candidates
   lose locally, which the walk does not need, and it labelled looped cables worse than
-  the hand-set defaults (measured in ``experiments/learn_noise.py`` while choosing).
+  the hand-set defaults (measured on simulated recordings while choosing).
   This term fits the
   penalties and the bending weight; it saturates once the true candidate wins clearly,
   so alone it does not fix the scale of Sigma.
@@ -36,7 +36,7 @@ point at slot ``s_t`` to the next visible one at ``s_{t+1}``:
   hidden gap carries model error that ``k Sigma`` does not describe). ``density_weight``
   defaults to 0 in the fits: on cables that are not piecewise circular the model's error
   is heavy-tailed, and the maximum-likelihood Sigma then makes the walk break chains at
-  long gaps (measured in ``experiments/learn_noise.py``); use 1 to fit the noise model.
+  long gaps (measured on simulated recordings); use 1 to fit the noise model.
 
 ``sigma_L`` (the connectivity slack) is a hard gate of the walk: its gradient is zero, so
 it is not optimised; the fit holds it at the value derived from geometry and the nominal
@@ -53,7 +53,7 @@ valleys; full-batch Newton without a prior converges but still ends at start-dep
 outlier penalties and correlations. The prior, centred on the derived parameters and
 counted once against the sum over all steps, decides only those directions, and
 :func:`fit_supervised` reaches a minimum by damped Newton on the free coordinates in tens
-of iterations (``experiments/learn_noise.py``). Since the kink reading entered the
+of iterations. Since the kink reading entered the
 selection term the minimum need not be unique: the kink and the residual's tail both
 explain steps off the locus, and on frames with few such steps a start with a narrow
 tail can end at a second minimum with a thinner one (tests/test_learn.py).
@@ -802,17 +802,17 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     field, so a labeling the current parameters got wrong is not refitted as if it were
     right: on looped cables a wrong labeling steps between side-by-side parts, those
     steps lie off the field's locus, and refitting them as true steps widened Sigma round
-    after round (measured on experiments/learn_noise.py's training frames from parameters
-    5x too wide: ``sqrt(Sigma_rr)`` 0.11 against 0.013 for the supervised fit, and looped
-    cables labelled worse than with the hand-set defaults). It keeps the frames where the
-    field is too narrow and breaks chains off (a short chain, the rest hidden, has
-    consistent spans), so the evidence against a narrow field stays in the refit. On those
-    training frames hard EM from 5x too wide and too narrow then reached 92 % and 99 % of
-    the supervised fit's accuracy gain (refitting every labelled frame: 62 % and 97 %),
-    at ``sqrt(Sigma_rr)`` 0.047 and 0.043, with occlusion and outlier penalties below the
-    derived ones (0.55-0.74 and 1.5-2.1 nats; supervised: 2.8 and 14.7). The stops of
-    broken-off chains pull the penalties down; they are also the evidence against a field
-    too narrow: leaving the stop step of such labelings out of the refit brought the
+    after round (measured on simulated training frames from parameters far too wide:
+    Sigma ended far wider than the supervised fit's, and looped cables were labelled worse
+    than with the hand-set defaults). It keeps the frames where the field is too narrow
+    and breaks chains off (a short chain, the rest hidden, has consistent spans), so the
+    evidence against a narrow field stays in the refit. On the same frames hard EM from
+    starts too wide and too narrow then reached most of the supervised fit's accuracy gain
+    (more than when every labelled frame was refitted), with Sigma wider than the
+    supervised fit's (far narrower than refitting the wrong labelings left it), and
+    occlusion and outlier penalties below the derived ones and the supervised fit's. The
+    stops of broken-off chains pull the penalties down; they are also the evidence against
+    a field too narrow: leaving the stop step of such labelings out of the refit brought the
     penalties and Sigma to the supervised values on some training frames, and on others
     kept a field 5x too narrow where it started (measured while choosing).
     ``"ok"`` keeps every frame the labeling could label (the former default).
@@ -820,9 +820,9 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     detection on the chain (a labeling that leaves a slot empty *and* a detection
     unexplained is more often a chain the walk broke off than a hidden marker beside a
     ghost). It selects a biased subset: it drops exactly the broken-off chains of a field
-    too narrow, the field fitted to the rest narrows further, and measured on
-    experiments/learn_noise.py's training frames it collapsed to labelling 11 % of clean
-    frames right, where ``"ok"`` and ``"spans"`` reach 100 %.
+    too narrow, the field fitted to the rest narrows further, and on simulated training
+    frames it collapsed to labelling few clean frames right, where ``"ok"`` and
+    ``"spans"`` label them all.
 
     Calibration (``calibrate``, default on): the first round's M-step fits the full NLL
     (selection and density, whatever ``density_weight``), so that Sigma is first set from

@@ -108,8 +108,7 @@ def _reconstruct(points, order, s, params, samples, refine, extrapolate):
         # Past the outermost observed marker no data act, and least bending would only
         # straighten the guessed end: it is predicted again from the refined observed
         # section, by the same continuation as the start (measured closer than the
-        # straightened end on smooth random and hanging cables, experiments/
-        # reconstruction_accuracy.py).
+        # straightened end on simulated smooth random and hanging cables).
         span = _observed_span(mask)
         # Frames with both ends observed keep x; the continuation is not differentiated
         # for them (its unused branch need not have a finite gradient).

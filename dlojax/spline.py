@@ -14,9 +14,8 @@ only a prior, and two are offered (``extrapolate=``), both at unit speed so that
 extrapolated piece has arc length equal to its parameter length: ``"line"`` (the default
 here), straight along the end tangent, the least-bending guess; ``"arc"``, the circle
 through the three outermost observed knots, the piecewise-constant-curvature guess of the
-paper's model. On smooth random and hanging cables the arc was measured closer (see
-``experiments/reconstruction_accuracy.py``), so :func:`dlojax.reconstruction.reconstruct`
-uses it.
+paper's model. On simulated smooth random and hanging cables the arc was measured closer
+to the truth, so :func:`dlojax.reconstruction.reconstruct` uses it.
 
 Boundary conditions: ``"natural"`` (zero second derivative at both end knots, the default:
 a free cable end carries no moment) or ``"clamped"`` (given first derivatives ``d0``, ``d1``

@@ -3,8 +3,8 @@
 XLA on CPU hands the elementwise work of larger arrays to a library ("ynn") whose kernels
 carry a high fixed cost. The labeling walk vmaps many frames' walks together (see
 :func:`dlojax.labeling.chunk_frames`), and each of a walk step's some sixty small kernels
-then paid that cost: the chunked walk ran about 2x slower with it
-(experiments/bench_label.py). dlojax turns it off for its own computations only, through
+then paid that cost: the chunked walk ran about 2x slower with it. dlojax turns it off
+for its own computations only, through
 ``jax.jit(..., compiler_options=...)``; nothing process-wide (``XLA_FLAGS``) is touched.
 
 Inside your own ``jax.jit`` around :func:`dlojax.label` or :func:`dlojax.estimate`, the
