@@ -23,6 +23,7 @@ _SOURCES = {
     "metrics": None, "sensor": None, "shapes": None, "sim": None,
     "label_naive": "baselines", "label_none": "baselines",
     "estimate": "estimator",
+    "use_compile_cache": "compile_cache",
     "FieldParams": "field", "default_params": "field", "null_logit": "field",
     "step_logits": "field",
     "read_estimate": "io", "read_points": "io", "write_estimate": "io",
@@ -63,6 +64,7 @@ def __dir__():
 if TYPE_CHECKING:  # what a type checker and an editor see
     from dlojax import metrics, sensor, shapes, sim
     from dlojax.baselines import label_naive, label_none
+    from dlojax.compile_cache import use_compile_cache
     from dlojax.estimator import estimate
     from dlojax.field import FieldParams, default_params, null_logit, step_logits
     from dlojax.io import read_estimate, read_points, write_estimate, write_points

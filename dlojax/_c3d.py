@@ -61,19 +61,35 @@ def read_points(path):
     return xyz, _frames(c, xyz.shape[0]), _unit(c, path), rate
 
 
-def write(path, xyz_m, residual, labels, frames, rate):
+FLAG_CHANNELS = ("status", "ok", "confidence")
+"""Analog channels of a labelled C3D file, one sample a frame: the frame's status code
+(its names in the parameter ``DLOJAX:STATUS_NAMES``, code k the k-th), 1 where the frame
+was labelled, and the chain's confidence."""
+
+
+def write(path, xyz_m, residual, labels, frames, rate, analogs=None, status_names=None):
     """Writes points (T, P, 3) given in metres as a C3D file in millimetres.
 
     Args:
         residual: (T, P) C3D residuals: < 0 missing, 0 computed, > 0 measured.
         labels: P point names.
         frames: frame numbers (the first one is kept); rate: Hz (default 100).
+        analogs: None, or a dict of channel name -> (T,) values, written as analog
+            channels at the point rate (one sample a frame).
+        status_names: names of the status codes, kept in ``DLOJAX:STATUS_NAMES``.
     """
     ezc3d = require()
     t, p, _ = xyz_m.shape
     valid = np.asarray(residual) >= 0
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [float(rate or 100.0)]
+    if analogs:
+        c["parameters"]["ANALOG"]["RATE"]["value"] = [float(rate or 100.0)]
+        c["parameters"]["ANALOG"]["LABELS"]["value"] = tuple(analogs)
+        c["parameters"]["ANALOG"]["UNITS"]["value"] = ("",) * len(analogs)
+        c["data"]["analogs"] = np.asarray(list(analogs.values()), np.float64)[None]
+    if status_names:
+        c.add_parameter("DLOJAX", "STATUS_NAMES", list(status_names))
     c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
     c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
     data = np.zeros((4, p, t))
@@ -106,5 +122,15 @@ def read_labelled(path) -> dict[str, np.ndarray]:
     res = np.asarray(c["data"]["meta_points"]["residuals"])[0, slots].T
     markers = np.transpose(pts, (2, 1, 0)) * _unit(c, path)
     markers[res < 0] = np.nan
-    return {"frame": _frames(c, markers.shape[0]), "markers": markers, "observed": res > 0,
-            "ok": np.all(res >= 0, axis=1), "slot_names": np.array([labels[i] for i in slots])}
+    out = {"frame": _frames(c, markers.shape[0]), "markers": markers, "observed": res > 0,
+           "ok": np.all(res >= 0, axis=1), "slot_names": np.array([labels[i] for i in slots]),
+           "rate": np.float64(c["header"]["points"]["frame_rate"])}
+    names = list(c["parameters"].get("ANALOG", {}).get("LABELS", {}).get("value", []))
+    if all(ch in names for ch in FLAG_CHANNELS):  # written by dlojax: the frames' flags
+        a = np.asarray(c["data"]["analogs"], np.float64)[0]
+        per = a.shape[-1] // max(markers.shape[0], 1)  # samples a frame
+        flag = {ch: a[names.index(ch), ::max(per, 1)][: markers.shape[0]] for ch in FLAG_CHANNELS}
+        out["status"] = flag["status"].round().astype(np.int32)
+        out["ok"] = flag["ok"] > 0.5
+        out["confidence"] = flag["confidence"]
+    return out

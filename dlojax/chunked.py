@@ -1,8 +1,11 @@
 """Estimating a recording longer than memory allows, K frames at a time.
 
-The estimator is compiled once for the chunk shape (K, M, 3); the last, shorter chunk is
-padded to K with empty frames and the padding sliced off, so every chunk reuses the same
-compiled code and a frame's result does not depend on where the chunk boundaries fall.
+The estimator is compiled once for the chunk shape (K, M', 3): every chunk, the last and
+a recording shorter than K included, is padded to K frames with empty ones (sliced off
+again), and its rows to M', the next multiple of :data:`ROW_BUCKET` (empty rows, which
+change no label). A frame's result does not depend on where the chunk boundaries fall,
+and recordings of other lengths and a few rows more or less reuse the compiled program
+(in a later process too, through :func:`dlojax.use_compile_cache`).
 """
 
 from __future__ import annotations
@@ -13,11 +16,28 @@ import numpy as np
 
 from dlojax.parallel import map_slices
 
-__all__ = ["estimate_chunks", "track_chunks", "DEFAULT_CHUNK"]
+__all__ = ["estimate_chunks", "track_chunks", "DEFAULT_CHUNK", "ROW_BUCKET", "bucket_rows"]
 
-DEFAULT_CHUNK = 4096
-"""Frames per chunk by default: large enough to amortise dispatch, small enough that the
-estimator's intermediates (a few kB a frame) stay well under a gigabyte."""
+DEFAULT_CHUNK = 512
+"""Frames per chunk by default: as fast a frame as larger chunks on a CPU (the batch is
+cut over the cores and walked in vmapped groups either way), a progress bar that moves
+every fraction of a second, and little padding for a short recording."""
+
+ROW_BUCKET = 8
+"""Rows a frame are padded to a multiple of this: recordings with a few detections more
+or less in their fullest frame share one compiled program."""
+
+
+def bucket_rows(m: int) -> int:
+    """The padded row count M' for M rows (the next multiple of :data:`ROW_BUCKET`)."""
+    return max(ROW_BUCKET, -(-int(m) // ROW_BUCKET) * ROW_BUCKET)
+
+
+def _pad_rows(a: np.ndarray, m: int) -> np.ndarray:
+    if a.shape[1] == m:
+        return a
+    pad = np.full((a.shape[0], m - a.shape[1]) + a.shape[2:], np.nan, a.dtype)
+    return np.concatenate([a, pad], axis=1)
 
 
 def _pad(a: np.ndarray, k: int, fill) -> np.ndarray:
@@ -76,7 +96,7 @@ def estimate_chunks(
             metres, NaN rows where nothing was seen.
         n_frames: T.
         spec: the :class:`dlojax.spec.DLOSpec`.
-        chunk: K, frames per call (capped at T).
+        chunk: K, frames per call (a shorter recording is padded to K).
         anchor: None, a point (3,), or ``get_anchor(a, b)`` -> (b-a, 3), metres.
         params, samples, refine: passed on to ``estimate``.
         jit: compile ``estimate`` once for the chunk shape (set False for a function that
@@ -88,7 +108,7 @@ def estimate_chunks(
     """
     if chunk < 1:
         raise ValueError(f"chunk must be at least 1 frame, got {chunk}")
-    k = min(int(chunk), int(n_frames))
+    k = int(chunk)
     anchor_fn = anchor if callable(anchor) else None
     fixed_anchor = None if anchor_fn is not None or anchor is None else np.asarray(anchor)
 
@@ -112,17 +132,23 @@ def estimate_chunks(
 
     def submit(a):
         b = min(a + k, n_frames)
-        pts = _pad(np.asarray(get_points(a, b)), k, np.nan)  # empty frames: flagged, sliced off
+        pts = np.asarray(get_points(a, b))
+        rows = pts.shape[1]
+        # empty frames and rows: flagged, sliced off
+        pts = _pad(_pad_rows(pts, bucket_rows(rows)), k, np.nan)
         if anchor_fn is not None:
             anc = _pad(np.asarray(anchor_fn(a, b)), k, None)
         else:
             anc = None if fixed_anchor is None else np.broadcast_to(fixed_anchor, (k, 3))
-        return a, b, call(pts, anc, params)
+        return a, b, rows, call(pts, anc, params)
 
     def finish(job):
-        a, b, out = job
+        a, b, rows, out = job
         fields = out._asdict() if hasattr(out, "_asdict") else dict(out)
-        return a, b, {name: np.asarray(v)[: b - a] for name, v in fields.items()}
+        fields = {name: np.asarray(v)[: b - a] for name, v in fields.items()}
+        if "labels" in fields:
+            fields["labels"] = fields["labels"][:, :rows]
+        return a, b, fields
 
     # One chunk in flight while the previous one is written: JAX dispatches asynchronously.
     pending = None
@@ -151,7 +177,8 @@ def track_chunks(
     so that the labels are those of one call over the whole recording; each chunk is then
     reconstructed from its tracked labels by :func:`dlojax.estimate`. Chunks are rounded
     up to whole tracking windows (:attr:`dlojax.tracking.TrackOptions.window`), which is
-    what makes their labels those of one call."""
+    what makes their labels those of one call, and padded as :func:`estimate_chunks`
+    pads them."""
     from dlojax.estimator import estimate
     from dlojax.tracking import TrackOptions, track
 
@@ -159,13 +186,16 @@ def track_chunks(
         raise ValueError(f"chunk must be at least 1 frame, got {chunk}")
     options = TrackOptions() if options is None else options
     window = options.window
-    k = min(-(-int(chunk) // window) * window, int(n_frames))
+    k = -(-int(chunk) // window) * window
     state = None
     for a in range(0, n_frames, k):
         b = min(a + k, n_frames)
         # the last chunk padded with empty frames (after the real ones: a tracker looks
-        # back only), so that every chunk has one shape
-        pts = _pad(np.asarray(get_points(a, b)), k, np.nan)
+        # back only), and the rows as estimate_chunks pads them, so that every chunk, of
+        # any recording, has one shape
+        pts = np.asarray(get_points(a, b))
+        rows = pts.shape[1]
+        pts = _pad(_pad_rows(pts, bucket_rows(rows)), k, np.nan)
         if callable(anchor):
             anc = _pad(np.asarray(anchor(a, b)), k, None)
         else:
@@ -176,4 +206,6 @@ def track_chunks(
                        labeling=tr.labeling)
         fields = est._asdict()
         fields["fresh"] = tr.fresh
-        yield a, b, {name: np.asarray(v)[: b - a] for name, v in fields.items()}
+        fields = {name: np.asarray(v)[: b - a] for name, v in fields.items()}
+        fields["labels"] = fields["labels"][:, :rows]
+        yield a, b, fields

@@ -20,56 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from dlojax import fit_cli, io
+from dlojax.compile_cache import CACHE_ENV, compile_cache_dir, use_compile_cache
 
 __all__ = ["main", "build_parser", "CLIError", "compile_cache_dir"]
 
 PROG = "dlojax"
-
-
-CACHE_ENV = "DLOJAX_COMPILE_CACHE"
-"""Environment variable: a directory for the command's compilation cache, or ``off``."""
-
-
-def compile_cache_dir(environ=None) -> Path | None:
-    """Where the command keeps compiled code between runs, or None for no cache of its own.
-
-    ``DLOJAX_COMPILE_CACHE``: a directory, or ``off`` (also ``0``, ``no``, ``false`` or
-    empty); unset, ``$XDG_CACHE_HOME/dlojax/jit`` (``~/.cache/dlojax/jit`` without
-    XDG_CACHE_HOME). Where ``JAX_COMPILATION_CACHE_DIR`` is set, JAX uses that cache and
-    the command adds none. ``environ``: a mapping in place of ``os.environ``.
-
-    The cache holds the larger compiles (a second or more: JAX's default), some megabytes
-    for each shape of recording seen; it may be deleted at any time.
-    """
-    env = os.environ if environ is None else environ
-    if env.get("JAX_COMPILATION_CACHE_DIR"):
-        return None
-    own = env.get(CACHE_ENV)
-    if own is not None:
-        if own.strip().lower() in ("", "0", "off", "no", "false"):
-            return None
-        return Path(own).expanduser()
-    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "dlojax" / "jit"
-
-
-def _use_compile_cache():
-    """Points JAX's persistent compilation cache at :func:`compile_cache_dir`. A directory
-    that cannot be made or written to means no cache (every run compiles afresh), not an
-    error."""
-    where = compile_cache_dir()
-    if where is None:
-        return
-    import jax
-
-    if jax.config.jax_compilation_cache_dir:  # set by the caller's own code
-        return
-    try:
-        where.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return
-    if os.access(where, os.W_OK):
-        jax.config.update("jax_compilation_cache_dir", str(where))
 
 
 class CLIError(Exception):
@@ -152,22 +107,6 @@ def _median_neighbour_distance(rec: io.Recording, max_frames: int = 200) -> floa
     return float(np.median(np.concatenate(d_all))) if d_all else float("nan")
 
 
-def _check_scale(rec: io.Recording, spacing_m: float, units: str) -> None:
-    nn = _median_neighbour_distance(rec)
-    if not math.isfinite(nn) or nn <= 0:
-        return
-    ratio = spacing_m / nn
-    # Neighbouring markers sit about one spacing apart (less on a bent cable, a multiple
-    # across hidden ones): a factor of 5 either way is no longer the same scale.
-    if ratio > 5 or ratio < 0.2:
-        nn_u = nn / io.UNITS[units]
-        hint = "--units mm for files in millimetres" if units == "m" else "--units m?"
-        _warn(
-            f"--spacing is {ratio:.3g} times the median distance between neighbouring "
-            f"detections ({nn_u:.4g} {units}): are the units right? ({hint})"
-        )
-
-
 def _positive(name, value, minimum=None):
     """Checks a number option: ``>= minimum`` where given, else positive and finite."""
     ok = value >= minimum if minimum is not None else (math.isfinite(value) and value > 0)
@@ -196,10 +135,98 @@ def _format_summary(counts: dict[str, int], total: int) -> str:
 # --------------------------------------------------------------------------- label
 
 
-def cmd_label(args) -> int:
-    from dlojax.chunked import estimate_chunks, track_chunks
-    from dlojax.spec import DLOSpec, FrameStatus, status_summary
+EXIT_CHECK = 3
+"""Exit status of a run whose output is written but whose checks say it is likely wrong
+(most frames not labelled, a marker count or a clamped end the arguments contradict);
+``--no-strict`` exits 0 all the same, ``--strict`` also on any warning."""
 
+CHUNK = 512  # dlojax.chunked.DEFAULT_CHUNK, here so that --help does not import JAX
+
+
+def _scale_fix(ratio: float, rec, units: str, spacing) -> str:
+    """What would bring the spacing (``ratio`` times the detections' neighbour distance)
+    and the recording to one scale: the recording's unit where it declares none, else
+    the unit of the numbers given."""
+    def off(u, k):
+        return abs(math.log(ratio * k(u)))
+
+    if rec.declared_units is None:  # the file's numbers read in the wrong unit?
+        u = min(io.UNITS, key=lambda u: off(u, lambda v: rec.to_metres / io.UNITS[v]))
+        if u != units and off(u, lambda v: rec.to_metres / io.UNITS[v]) < math.log(4):
+            k = io.UNITS[units] / io.UNITS[u]
+            return (f"if the recording is in {u}, give --units {u} and every number in {u} "
+                    f"(--spacing {_fmt([v * k for v in spacing])})")
+    u = min(io.UNITS, key=lambda u: off(u, lambda v: io.UNITS[v] / io.UNITS[units]))
+    if u != units and off(u, lambda v: io.UNITS[v] / io.UNITS[units]) < math.log(4):
+        return f"if the numbers given are in {u}, give --units {u}"
+    return "check --spacing and --units"
+
+
+def _check_scale(rec, spacing_m: float, units: str, spacing) -> tuple[str | None, str | None]:
+    """(problem, warning) from the spacing against the detections' neighbour distances."""
+    nn = _median_neighbour_distance(rec)
+    if not math.isfinite(nn) or nn <= 0:
+        return None, None
+    ratio = spacing_m / nn
+    # Neighbouring markers sit about one spacing apart (less on a bent cable, a multiple
+    # across hidden ones): a factor of 4 is suspicious, of 8 (a cm read as mm) wrong.
+    if 0.25 <= ratio <= 4:
+        return None, None
+    text = (f"--spacing is {ratio:.3g} times the median distance between neighbouring "
+            f"detections ({nn / io.UNITS[units]:.4g} {units}): "
+            f"{_scale_fix(ratio, rec, units, spacing)}")
+    return (text, None) if not 1 / 8 <= ratio <= 8 else (None, text)
+
+
+def _check_anchor(rec, anchor, length_m: float, units: str) -> str | None:
+    """A problem where the anchor lies farther from every detection than the cable is long
+    (in most frames): the wrong unit, or the wrong frame of reference."""
+    t = rec.n_frames
+    idx = np.unique(np.linspace(0, t - 1, min(t, 200)).astype(int))
+    far = []
+    for i in idx:
+        p = rec.chunk(int(i), int(i) + 1)[0]
+        p = p[np.all(np.isfinite(p), axis=-1)].astype(np.float64)
+        a = np.asarray(anchor(int(i), int(i) + 1)[0] if callable(anchor) else anchor, float)
+        if len(p) and np.all(np.isfinite(a)):
+            far.append((np.linalg.norm(p - a, axis=-1).min(), a, p))
+    if not far:
+        return None
+    d = float(np.median([f[0] for f in far]))
+    if d <= max(length_m, 1e-9):
+        return None
+    hint = "is it in the same unit and frame as the recording?"
+    for u in io.UNITS:
+        k = io.UNITS[u] / io.UNITS[units]  # the anchor's numbers read in u instead
+        if u != units and np.median([np.linalg.norm(p - a * k, axis=-1).min()
+                                     for _, a, p in far]) <= length_m:
+            hint = (f"its numbers look like {u}: every number given is read in {units} "
+                    f"(--units), so give the anchor in {units}")
+    return (f"the anchor is {d / io.UNITS[units]:.4g} {units} from the nearest detection in "
+            f"most frames, farther than the cable is long "
+            f"({length_m / io.UNITS[units]:.4g} {units}): {hint}")
+
+
+def _columns(text):
+    if text is None:
+        return None
+    names = [c.strip() for c in text.split(",")]
+    if len(names) != 4 or not all(names):
+        raise CLIError(f"--columns takes four names, FRAME,X,Y,Z, got {text!r}")
+    return names
+
+
+def _numbers_unit(args, rec) -> tuple[str, bool]:
+    """The unit of the numbers given (spacing, anchor, outputs) and whether it was said:
+    --units, else the unit the file declares, else metres (not said)."""
+    if args.units is not None:
+        return args.units, True
+    if rec.declared_units is not None:
+        return rec.declared_units, True
+    return "m", False
+
+
+def cmd_label(args) -> int:
     _positive("--markers", args.markers, minimum=2)
     for d in args.spacing:
         _positive("--spacing", d)
@@ -210,13 +237,28 @@ def cmd_label(args) -> int:
         )
     _positive("--samples", args.samples, minimum=2)
     _positive("--chunk", args.chunk, minimum=1)
+    if args.rate is not None:
+        _positive("--rate", args.rate)
     _check_output(args.out, io.ESTIMATE_FORMATS)
-    to_m = io.UNITS[args.units]
+    columns = _columns(args.columns)
 
-    rec = io.read_points(args.input, units=args.units)
+    rec = io.read_points(args.input, units=args.units, columns=columns)
+    units, said = _numbers_unit(args, rec)
+    to_m = io.UNITS[units]
     t = rec.n_frames
     gaps = np.asarray(args.spacing, dtype=np.float64) * to_m
-    spec = DLOSpec(n_markers=args.markers, spacing=float(gaps[0]) if gaps.size == 1 else gaps)
+    show = _show_progress(args)
+    if show:  # the first line on a terminal, before JAX is imported
+        where = "" if args.anchor is None and args.anchor_track is None else ", anchored"
+        print(f"{PROG} label: {args.input}: {t} frames, up to {rec.n_rows} detections a "
+              f"frame; {args.markers} markers {_fmt(args.spacing)} {units} apart{where}",
+              file=sys.stderr, flush=True)
+
+    problems, warnings = [], []
+    if not said and float(gaps.max()) > 2.0:
+        problems.append(f"--spacing {_fmt(args.spacing)} read in metres puts the markers "
+                        "over 2 m apart: give --units mm if the numbers are in millimetres "
+                        "(or --units m to keep metres)")
 
     anchor = None
     if args.anchor is not None:
@@ -229,25 +271,104 @@ def cmd_label(args) -> int:
         def anchor(a, b):
             return np.asarray(track[a:b], dtype=np.float64) * to_m
 
+    from dlojax.spec import DLOSpec
+
+    spec = DLOSpec(n_markers=args.markers, spacing=float(gaps[0]) if gaps.size == 1 else gaps)
     params = None
     if args.params is not None:
         params, spec = _load_params(args.params, spec)
         gaps = np.asarray(spec.gaps, np.float64)
 
-    _check_scale(rec, float(gaps.mean()), args.units)
+    problem, warning = _check_scale(rec, float(gaps.mean()), units, args.spacing)
+    problems += [problem] if problem else []
+    warnings += [warning] if warning else []
+    if anchor is not None:
+        length = float(np.broadcast_to(gaps, (spec.n_markers - 1,)).sum())
+        problem = _check_anchor(rec, anchor, length, units)
+        problems += [problem] if problem else []
+    if problems and args.strict is not False:
+        raise CLIError(problems[0] + " (--no-strict to label all the same)")
+    for line in problems + warnings:
+        _warn(line)
+
+    rate = args.rate if args.rate is not None else rec.rate
+    if rate is None and Path(args.out).suffix.lower() == ".c3d":
+        warnings.append("the input has no frame rate: the C3D file says 100 Hz (give --rate)")
+        _warn(warnings[-1])
+    counts, findings = _label_run(args, rec, spec, params, anchor, units, rate, show)
+    print(f"{args.out}: {_format_summary(counts, t)}")
+
+    from dlojax.spec import FrameStatus
+
+    failed = t - counts.get("ok", 0) - counts.get(FrameStatus.NAMES[FrameStatus.IN_DOUBT], 0)
+    serious = [f for f, grave in findings if grave]
+    if failed > t / 2:
+        serious.insert(0, f"{failed} of {t} frames could not be labelled: "
+                       + _failure_fix(problems + warnings + serious))
+    doubt = counts.get(FrameStatus.NAMES[FrameStatus.IN_DOUBT], 0)
+    if doubt:
+        _warn(f"{doubt} of {t} frames ({100 * doubt / max(t, 1):.1f} %) are in doubt (ok "
+              "false, labels kept): a detection near the chain left out, a span longer than "
+              "its arc, or another chain nearly as likely; their 'confidence' in the output "
+              "says how sure each chain is")
+    mild = [f for f, grave in findings if not grave]
+    for line in mild:
+        _warn(line)
+    for line in serious:
+        print(f"{PROG} label: {line}", file=sys.stderr)
+    if args.strict is False:
+        return 0
+    if serious or (args.strict and (problems or warnings or mild)):
+        return EXIT_CHECK
+    return 0
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{v:g}" for v in values) if len(values) < 4 else f"{values[0]:g}..."
+
+
+def _failure_fix(said: list[str]) -> str:
+    """The likeliest fix for a run whose frames mostly failed, from what the checks said."""
+    for line in said:
+        if "--units" in line or "--markers" in line or "--spacing" in line:
+            return line[line.rfind(":") + 1:].strip() if ":" in line else line
+    return ("check --markers, --spacing and --units against the recording (`dlojax fit` "
+            "reads the spacing off it)")
+
+
+def _show_progress(args) -> bool:
+    if args.progress is not None:
+        return bool(args.progress)
+    return sys.stderr.isatty()
+
+
+def _label_run(args, rec, spec, params, anchor, units, rate, show):
+    """Labels the recording chunk by chunk into the output; returns the status counts and
+    the checks' findings as (line, grave) pairs."""
+    from dlojax.chunked import bucket_rows, estimate_chunks, track_chunks
+    from dlojax.compile_cache import compile_cache_dir
+    from dlojax.diagnose import SlotJumpCheck, FixedEndCheck, MarkerCountCheck, SpacingCheck
+    from dlojax.progress import Progress
+    from dlojax.spec import FrameStatus, status_summary
+
     estimate = _estimator()
     if args.tangent != DEFAULT_TANGENT:
         estimate = functools.partial(estimate, tangent=args.tangent)
+    t = rec.n_frames
     writer = io.open_estimate_writer(
-        args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, args.units, rec.rate
+        args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, units, rate
     )
-    from dlojax.diagnose import SpacingCheck
-    from dlojax.progress import Progress
-
+    gaps = np.asarray(spec.gaps, np.float64)
     counts: dict[str, int] = {}
-    check = SpacingCheck(spec.n_markers, gaps)
+    spacing = SpacingCheck(spec.n_markers, gaps)
+    count = MarkerCountCheck(gaps)
+    fixed = FixedEndCheck(gaps) if anchor is None else None
+    swaps = SlotJumpCheck() if anchor is None else None
+    cache = compile_cache_dir()
+    waiting = (f"compiling for {bucket_rows(rec.n_rows)} rows x {args.chunk} frames "
+               f"(once per shape{'; kept for later runs' if cache else ''})")
     try:
-        with Progress(t, "label", enabled=args.progress) as bar:
+        with Progress(t, "label", enabled=show, waiting=waiting) as bar:
             if args.track:
                 chunks = track_chunks(rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
                                       params=params, samples=args.samples,
@@ -258,10 +379,16 @@ def cmd_label(args) -> int:
                     params=params, samples=args.samples, refine=not args.no_refine,
                 )
             for a, b, est in chunks:
-                writer.write(est)
+                pts = rec.chunk(a, b)
+                writer.write(est, points=pts,
+                             lines=None if rec.lines is None else rec.lines[a:b])
                 # frames in doubt keep their chains: the gaps are judged on them too
-                check.add(rec.chunk(a, b), est["order"],
-                          est["ok"] | (est["status"] == FrameStatus.IN_DOUBT))
+                kept = est["ok"] | (est["status"] == FrameStatus.IN_DOUBT)
+                spacing.add(pts, est["order"], kept)
+                count.add(pts, est["order"], est["labels"], est["ok"])
+                if fixed is not None:
+                    fixed.add(pts, est["order"], est["ok"])
+                    swaps.add(pts, est["order"], kept)
                 for name, n in status_summary(est["status"]).items():
                     counts[name] = counts.get(name, 0) + n
                 bar.update(b - a)
@@ -269,16 +396,15 @@ def cmd_label(args) -> int:
         writer.abort()
         raise
     writer.close()
-    print(f"{args.out}: {_format_summary(counts, t)}")
-    doubt = counts.get(FrameStatus.NAMES[FrameStatus.IN_DOUBT], 0)
-    if doubt:
-        _warn(f"{doubt} of {t} frames ({100 * doubt / max(t, 1):.1f} %) are in doubt (ok "
-              "false, labels kept): a detection near the chain left out, a span longer than "
-              "its arc, or another chain nearly as likely; their 'confidence' in the output "
-              "says how sure each chain is")
-    for line in check.messages():
-        _warn(line)
-    return 0
+    findings = [(line, False) for line in spacing.messages()]
+    line = count.message(spec.n_markers)
+    if line:
+        findings.append((line, True))
+    if fixed is not None:
+        line = fixed.message(io.UNITS[units], units) or swaps.message(args.track)
+        if line:
+            findings.append((line, True))
+    return counts, findings
 
 
 # --------------------------------------------------------------------------- simulate
@@ -305,6 +431,8 @@ def cmd_simulate(args) -> int:
     )
     io.write_points(args.out, rec.points, units=args.units, rate=args.rate)
     rec.save_truth(truth_path, units=args.units)
+    if Path(args.out).suffix.lower() == ".csv":
+        _rows_as_in_csv(truth_path, np.asarray(rec.points))
     # The robot flange that holds the cable is known in every frame: hand it on, since
     # it is what tells slot 0 from slot N-1.
     anchor_path = str(Path(args.out).with_suffix("")) + "_anchor.npy"
@@ -320,6 +448,23 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _rows_as_in_csv(truth_path, points) -> None:
+    """Renumbers the truth's rows as a CSV of ``points`` (T, M, 3) holds them: a CSV keeps
+    no empty rows, so a frame's detections after one move up."""
+    with np.load(truth_path, allow_pickle=False) as z:
+        truth = {k: z[k] for k in z.files}
+    seen = ~np.all(np.isnan(points), axis=-1)  # as io.write_points keeps them
+    new = np.where(seen, np.cumsum(seen, axis=1) - 1, -1)  # (T, M): row -> CSV row
+    t = np.arange(points.shape[0])[:, None]
+    labels = np.full_like(truth["labels"], -1)
+    labels[np.broadcast_to(t, seen.shape)[seen], new[seen]] = truth["labels"][seen]
+    order = truth["order"]
+    truth["labels"] = labels
+    truth["order"] = np.where(order >= 0, np.take_along_axis(new, np.clip(order, 0, None), 1),
+                              -1).astype(order.dtype)
+    np.savez(truth_path, **truth)
+
+
 # --------------------------------------------------------------------------- evaluate
 
 
@@ -327,7 +472,10 @@ def cmd_evaluate(args) -> int:
     from dlojax.report import evaluate_files, markdown_table
 
     rows = evaluate_files(args.pred, args.truth, units=args.units)
+    notes = rows.pop("notes")
     print(markdown_table([{"estimate": Path(args.pred).name, **rows}]))
+    for line in notes:
+        print(f"note: {line}")
     return 0
 
 
@@ -351,10 +499,18 @@ examples:
   {PROG} label detections.csv --markers 16 --spacing 0.0667 --chunk 2048 --out shape.csv
 
 input: .npz with points (T, M, 3) (NaN rows where nothing was seen), .npy of the same,
-CSV with a header and one detection a row (columns frame,x,y,z), or C3D.
-output: .npz (order, labels, markers, curve, score, ok, status, frame, units),
-CSV (frame,slot,x,y,z,observed) or C3D (points slot_00, slot_01, ... in mm).
-Frames that cannot be labelled are kept, flagged ok=False, and counted at the end."""
+CSV (one detection a row: frame,x,y,z; or one row a frame: Frame,X1,Y1,Z1,X2,...;
+delimiter sniffed; --columns for other names), or C3D.
+output: .npz (order, labels, markers, curve, score, ok, status, confidence, frame,
+units, rate), CSV (frame,slot,state,row,line,raw_x_U,raw_y_U,raw_z_U,x_U,y_U,z_U,ok,
+confidence,status: every detection, labelled or rejected, beside the refined slots) or
+C3D (points slot_00, ... in mm; analog channels status, ok, confidence).
+Frames that cannot be labelled are kept, flagged ok=False, and counted at the end.
+
+exit status: 0 done; 1 bad input (nothing written); 2 bad arguments; 3 written, but the
+checks say the labels are likely wrong (most frames failed, more markers than --markers,
+a clamped end and no --anchor): the line printed names the fix. --no-strict: 0 all the
+same; --strict: 3 on any warning too."""
 
 _SIM_EXAMPLE = f"""\
 example:
@@ -420,11 +576,27 @@ def build_parser() -> argparse.ArgumentParser:
                      help="label by tracking the markers from frame to frame (frames "
                      "labelled afresh where tracking doubts), the state carried from chunk "
                      "to chunk")
-    lab.add_argument("--chunk", type=int, default=4096, metavar="K",
-                     help="frames processed at a time; bounds the memory (4096)")
-    lab.add_argument("--units", choices=sorted(io.UNITS), default="m",
-                     help="unit of the spacing, the anchor, npz/npy/CSV input and the npz/CSV "
-                     "output (m); C3D files declare their own unit")
+    lab.add_argument("--chunk", type=int, default=CHUNK, metavar="K",
+                     help=f"frames processed at a time, the shape compiled for (every "
+                     f"recording is padded to whole chunks, so that one compiled program "
+                     f"serves them all); bounds the memory ({CHUNK})")
+    lab.add_argument("--units", choices=sorted(io.UNITS), default=None,
+                     help="unit of the numbers given (spacing, anchor, anchor track), of a "
+                     "recording that declares none, and of the npz/CSV output; default: the "
+                     "unit the recording declares (C3D, x_mm CSV columns, an npz's units), "
+                     "else m")
+    lab.add_argument("--columns", metavar="FRAME,X,Y,Z",
+                     help="CSV input: the names of the frame and x, y, z columns where they "
+                     "are named otherwise (e.g. time,px,py,pz)")
+    lab.add_argument("--rate", type=float, metavar="HZ",
+                     help="frames per second for the output (default: the input's, where "
+                     "it has one)")
+    strict = lab.add_mutually_exclusive_group()
+    strict.add_argument("--strict", dest="strict", action="store_true", default=None,
+                        help=f"exit {EXIT_CHECK} on any warning too")
+    strict.add_argument("--no-strict", dest="strict", action="store_false",
+                        help="label and exit 0 whatever the checks say (they are still "
+                        "printed)")
     lab.add_argument("--params", metavar="P.npz", help="estimator parameters from a fit")
     lab.add_argument("--out", required=True, help="output: .npz, .csv or .c3d")
     prog = lab.add_mutually_exclusive_group()
@@ -463,8 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("pred", help="estimate written by dlojax label (.npz, .csv or .c3d)")
     ev.add_argument("truth", help="ground truth written by dlojax simulate (.npz)")
-    ev.add_argument("--units", choices=sorted(io.UNITS), default="m",
-                    help="unit of a CSV estimate (m)")
+    ev.add_argument("--units", choices=sorted(io.UNITS), default=None,
+                    help="unit of an estimate that declares none (an older CSV); files "
+                    "written by dlojax declare theirs")
     ev.set_defaults(func=cmd_evaluate)
 
     fit = sub.add_parser(
@@ -495,7 +668,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        _use_compile_cache()
+        use_compile_cache()
         return args.func(args)
     except (CLIError, ValueError, OSError) as e:
         if os.environ.get("DLOJAX_DEBUG"):

@@ -1,4 +1,5 @@
-"""Say when the cable is not what the user said: the spacing against the recording.
+"""Say when the cable is not what the user said: the spacing, the marker count and a fixed
+end, against the recording.
 
 The labeler is given a nominal spacing; markers placed by hand sit some per cent off it,
 steadily over a recording. :class:`SpacingCheck` gathers, over the labelled frames of a
@@ -19,7 +20,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["gap_ratios", "GapFinding", "SpacingCheck"]
+__all__ = ["gap_ratios", "GapFinding", "SpacingCheck", "MarkerCountCheck", "FixedEndCheck",
+           "SlotJumpCheck"]
 
 _EDGES = np.linspace(0.0, 2.0, 801)  # chord / spacing, bins of 0.25 %
 
@@ -133,3 +135,190 @@ class SpacingCheck:
         return [f.describe() for f in found] + [
             "the spacing given does not fit this cable: give --spacing one arc length per "
             "gap (N - 1 values), or fit the field to the recording with `dlojax fit`"]
+
+
+def _end_markers(points, order):
+    """(B, 2, 3) the markers of slot 0 and slot N-1 (NaN where hidden), and (B, 2, 3) the
+    seen marker next to each end (NaN where none), metres."""
+    pts = np.asarray(points, float)
+    order = np.asarray(order)
+    at = np.take_along_axis(pts, np.clip(order, 0, None)[..., None], axis=1)
+    at = np.where((order >= 0)[..., None], at, np.nan)
+    return at[:, [0, -1]], at[:, [1, -2]]
+
+
+class MarkerCountCheck:
+    """Whether the cable has more markers than the labeler was told.
+
+    With N given for a cable of N + 1 markers, a frame that shows all of them is labelled
+    with one end marker left out: a detection outside the chain about one spacing beyond
+    an end of it, continuing the cable. A stray reflection sits there now and then; a
+    marker the labeler was not told of, in every frame that shows it. Counted over the
+    labelled frames whose end markers were seen.
+
+    Args:
+        spacing: scalar or (N - 1,) metres.
+        share: the share of judged frames that must show such a detection.
+        min_frames: judged frames needed before anything is said.
+    """
+
+    def __init__(self, spacing, share: float = 0.2, min_frames: int = 20):
+        self.gaps = np.atleast_1d(np.asarray(spacing, float))
+        self.share, self.min_frames = float(share), int(min_frames)
+        self.judged = self.beyond = 0
+
+    def add(self, points, order, labels, ok) -> None:
+        """Fold in a chunk: points (B, M, 3), order (B, N), labels (B, M), ok (B,)."""
+        pts = np.asarray(points, float)
+        ends, inner = _end_markers(pts, order)
+        ok = np.asarray(ok, bool) & np.all(np.isfinite(ends), axis=(1, 2))
+        left = (np.asarray(labels) < 0) & np.all(np.isfinite(pts), axis=-1)  # (B, M)
+        gap = np.array([self.gaps[0], self.gaps[-1]])
+        off = pts[:, None, :, :] - ends[:, :, None, :]  # (B, 2, M, 3): end to each row
+        dist = np.linalg.norm(off, axis=-1)
+        # beyond the end: away from its neighbour (where that one is seen)
+        outward = np.einsum("bemk,bek->bem", off, ends - inner)
+        outward = np.where(np.isnan(outward), 1.0, outward) > 0
+        near = (dist > 0.5 * gap[None, :, None]) & (dist < 1.15 * gap[None, :, None])
+        hit = np.any(near & outward & left[:, None, :], axis=(1, 2)) & ok
+        self.judged += int(ok.sum())
+        self.beyond += int(hit.sum())
+
+    def message(self, n_markers: int) -> str | None:
+        """The finding and the fix, or None where nothing points at another count."""
+        if (self.judged < self.min_frames or self.beyond < self.share * self.judged
+                or self.beyond < 10):
+            return None
+        return (f"in {self.beyond} of {self.judged} labelled frames "
+                f"({100 * self.beyond / self.judged:.0f} %) a detection left out sits about "
+                f"one spacing beyond an end of the chain: has the cable more than "
+                f"{n_markers} markers? (--markers)")
+
+
+class FixedEndCheck:
+    """Whether one end of the cable stays put while the rest moves (a clamp), in a
+    recording labelled without an anchor: an anchor there tells the ends apart in every
+    frame, which no frame's shape alone can.
+
+    Args:
+        spacing: scalar or (N - 1,) metres.
+        max_frames: end positions kept (every frame until then, then every other, ...).
+    """
+
+    def __init__(self, spacing, max_frames: int = 2000):
+        self.gaps = np.atleast_1d(np.asarray(spacing, float))
+        self.max_frames = int(max_frames)
+        self.ends: list[np.ndarray] = []
+        self.step, self.seen = 1, 0
+
+    def add(self, points, order, ok) -> None:
+        """Fold in a chunk: points (B, M, 3), order (B, N), ok (B,)."""
+        ends, _ = _end_markers(points, order)
+        keep = np.asarray(ok, bool) & np.all(np.isfinite(ends), axis=(1, 2))
+        for e in ends[keep]:
+            if self.seen % self.step == 0:
+                self.ends.append(e)
+            self.seen += 1
+            if len(self.ends) >= 2 * self.max_frames:
+                self.ends, self.step = self.ends[::2], self.step * 2
+
+    def fixed_end(self, tol: float = 0.25, share: float = 0.9):
+        """(3,) where one end stays within ``tol`` spacings in ``share`` of the frames
+        while the other end moves by more than a spacing, else None."""
+        if len(self.ends) < 20:
+            return None
+        e = np.asarray(self.ends)  # (F, 2, 3)
+        s = float(np.mean(self.gaps))
+        flat = e.reshape(-1, 3)
+        cand = flat[np.linspace(0, len(flat) - 1, min(len(flat), 64)).astype(int)]
+        d = np.linalg.norm(e[None] - cand[:, None, None], axis=-1)  # (C, F, 2)
+        near = d.min(-1) <= tol * s
+        best = int(np.argmax(near.mean(1)))
+        if near[best].mean() < share:
+            return None
+        centre = np.median(flat[(np.linalg.norm(flat - cand[best], axis=-1) <= tol * s)], 0)
+        far = np.where(d[best, :, :1] <= d[best, :, 1:], e[:, 1], e[:, 0])  # the other end
+        if np.linalg.norm(far.std(0)) <= s:
+            return None  # the whole cable still: nothing to swap
+        return centre
+
+    def message(self, to_units: float, units: str) -> str | None:
+        c = self.fixed_end()
+        if c is None:
+            return None
+        xyz = " ".join(f"{v / to_units:.4g}" for v in c)
+        return (f"one end of the cable stays at ({xyz}) {units} in the labelled frames while "
+                f"the rest moves, but no anchor was given: give --anchor {xyz} so that slot 0 "
+                "is that end in every frame (the ends cannot be told apart otherwise)")
+
+
+class SlotJumpCheck:
+    """Whether the slots move to other markers from one frame to the next, in a recording
+    labelled without an anchor: each frame's chain is read from whichever end its shape
+    favours, and where an end marker is hidden nothing in the frame says which slot the
+    first seen one is; a slot's label then means another marker from frame to frame.
+
+    Consecutive labelled frames (across chunks too) are compared marker by marker: a
+    frame jumps where its seen markers lie much closer to the previous frame's with the
+    slots shifted (by up to two) or reversed than as they are.
+
+    Args:
+        share: the share of consecutive pairs that must jump before anything is said.
+        min_pairs: pairs needed before anything is said.
+    """
+
+    def __init__(self, share: float = 0.05, min_pairs: int = 20):
+        self.share, self.min_pairs = float(share), int(min_pairs)
+        self.pairs = self.jumps = 0
+        self._last = None  # (N, 3) the seen markers of the previous chunk's last frame
+
+    @staticmethod
+    def _seen(points, order):
+        pts = np.asarray(points, float)
+        order = np.asarray(order)
+        at = np.take_along_axis(pts, np.clip(order, 0, None)[..., None], axis=1)
+        return np.where((order >= 0)[..., None], at, np.nan)
+
+    def add(self, points, order, ok) -> None:
+        """Fold in a chunk (consecutive frames): points (B, M, 3), order (B, N), ok (B,)."""
+        at = self._seen(points, order)
+        at = np.where(np.asarray(ok, bool)[:, None, None], at, np.nan)
+        if len(at) == 0:
+            return
+        first = self._last if self._last is not None else np.full(at.shape[1:], np.nan)
+        prev = np.concatenate([first[None], at[:-1]])
+        n = at.shape[1]
+
+        def mean_dist(mapped):
+            d = np.linalg.norm(at - mapped, axis=-1)  # (B, N), NaN where either hidden
+            both = np.isfinite(d)
+            with np.errstate(invalid="ignore"):
+                return np.where(both.sum(1) >= 3, np.nansum(d, 1) / np.maximum(both.sum(1), 1),
+                                np.nan)
+
+        def shifted(a, k):
+            out = np.full_like(a, np.nan)
+            if k >= 0:
+                out[:, k:] = a[:, : n - k]
+            else:
+                out[:, :k] = a[:, -k:]
+            return out
+
+        same = mean_dist(prev)
+        other = np.stack([mean_dist(shifted(p, k)) for p in (prev, prev[:, ::-1])
+                          for k in (-2, -1, 0, 1, 2) if (p is not prev or k != 0)])
+        best = np.nanmin(np.where(np.isfinite(other), other, np.inf), axis=0)
+        judged = np.isfinite(same)
+        self.pairs += int(judged.sum())
+        self.jumps += int((judged & (best < 0.5 * same)).sum())
+        self._last = at[-1]
+
+    def message(self, tracked: bool = False) -> str | None:
+        """The finding and the fix (``tracked``: the labels came from tracking), or None."""
+        if self.pairs < self.min_pairs or self.jumps < self.share * self.pairs:
+            return None
+        return (f"the slots move to other markers between {self.jumps} of {self.pairs} pairs "
+                f"of consecutive labelled frames ({100 * self.jumps / self.pairs:.0f} %): "
+                "without an anchor neither which end is slot 0 nor which slot a hidden end "
+                "leaves out can be told; give --anchor X Y Z or --anchor-track (where the "
+                "cable is held)" + ("" if tracked else ", or --track"))

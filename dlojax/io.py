@@ -30,6 +30,7 @@ input and C3D in/out are held in memory (their readers need the whole file).
 
 from __future__ import annotations
 
+import os
 import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -54,7 +55,7 @@ __all__ = [
     "OnDiskArray",
 ]
 
-UNITS = {"m": 1.0, "mm": 1e-3}
+UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 """Metres per unit of each unit name that plain files may be written in."""
 
 POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
@@ -135,13 +136,15 @@ def _check_points(points, path) -> None:
         raise ValueError(f"'{path}': empty recording (points of shape {shape})")
 
 
-def read_points(path, units: str = "m", *, columns=None) -> Recording:
+def read_points(path, units: str | None = "m", *, columns=None) -> Recording:
     """Reads a recording of unlabelled detections.
 
     Args:
         path: ``.npz``, ``.npy``, ``.csv`` or ``.c3d`` file.
-        units: unit of the numbers in npz/npy/CSV files, ``"m"`` or ``"mm"``; C3D files
-            declare their own.
+        units: unit of the numbers of a file that declares none (``"m"``, ``"cm"`` or
+            ``"mm"``; None: metres). A file's own declaration wins: C3D's
+            ``POINT:UNITS``, an npz's ``units`` array, a CSV's column names (``x_mm``);
+            :attr:`Recording.declared_units` says which it was.
         columns: CSV only: None, or the header names of the (frame, x, y, z) columns, four
             names or one string ``"time,px,py,pz"``.
 
@@ -152,7 +155,7 @@ def read_points(path, units: str = "m", *, columns=None) -> Recording:
         FileNotFoundError: no such file. ValueError: anything wrong with its content.
     """
     ext = _suffix(path, POINT_FORMATS, "input")
-    to_m = _metres_per(units)
+    to_m = _metres_per("m" if units is None else units)
     if not Path(path).is_file():
         raise FileNotFoundError(f"input file '{path}' does not exist")
     rate = lines = declared = None
@@ -161,22 +164,30 @@ def read_points(path, units: str = "m", *, columns=None) -> Recording:
             points, names = npz_member(path, "points")
             frames, _ = npz_member(path, "frame")
             rate_arr, _ = npz_member(path, "rate")
+            unit_arr, _ = npz_member(path, "units")
         except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-            raise ValueError(f"'{path}' is not a readable .npz file ({e})") from None
+            raise ValueError(f"'{path}' is not a readable .npz file ({_no_pickle(e)})") from None
         if points is None:
             raise ValueError(f"'{path}' has no array 'points' (it has: {', '.join(names)})")
         if rate_arr is not None:
             rate = float(np.asarray(rate_arr))
+        if unit_arr is not None:
+            declared = _declared(np.asarray(unit_arr), path)
     elif ext == ".npy":
         try:
             points = open_npy(path)
         except (OSError, ValueError, EOFError) as e:
-            raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
+            raise ValueError(f"'{path}' is not a readable .npy file ({_no_pickle(e)})") from None
         frames = None
     elif ext == ".csv":
         points, frames, lines, declared = _read_points_csv(path, columns)
+        if declared is not None:
+            declared = _declared(declared, path)
     else:
         points, frames, to_m, rate = _c3d.read_points(path)
+        declared = min(UNITS, key=lambda u: abs(np.log(UNITS[u] / to_m)))
+    if declared is not None:
+        to_m = UNITS[declared]
     _check_points(points, path)
     t = points.shape[0]
     if frames is None:
@@ -185,6 +196,22 @@ def read_points(path, units: str = "m", *, columns=None) -> Recording:
     if frames.shape != (t,):
         raise ValueError(f"'{path}': 'frame' must have shape ({t},), got {frames.shape}")
     return Recording(points, frames, to_m, rate, lines, declared)
+
+
+def _declared(name, path) -> str:
+    """A unit name a file declares, checked."""
+    name = str(name).strip().lower()
+    if name not in UNITS:
+        raise ValueError(f"'{path}' declares units {name!r}; dlojax reads {', '.join(UNITS)}")
+    return name
+
+
+def _no_pickle(e: BaseException) -> str:
+    """numpy's message for an object array, said without its invitation to unpickle."""
+    text = str(e)
+    if "allow_pickle" in text or "pickle" in text:
+        return "it holds Python objects, not arrays of numbers"
+    return text
 
 
 def _read_points_csv(path, columns=None) -> _csvfile.CsvPoints:
@@ -211,7 +238,7 @@ def write_points(path, points, frames=None, units: str = "m", rate: float | None
     scale = 1.0 / _metres_per(units)
     if ext == ".npz":
         extra = {} if rate is None else {"rate": np.float64(rate)}
-        np.savez(path, points=points * scale, frame=frames, **extra)
+        np.savez(path, points=points * scale, frame=frames, units=np.array(units), **extra)
     elif ext == ".npy":
         np.save(path, points * scale)
     elif ext == ".csv":
@@ -219,7 +246,7 @@ def write_points(path, points, frames=None, units: str = "m", rate: float | None
         fi, ri = np.nonzero(keep)
         rows = np.column_stack([frames[fi], points[fi, ri] * scale])
         with open(path, "w", newline="") as f:
-            f.write("frame,x,y,z\n")
+            f.write(f"frame,x_{units},y_{units},z_{units}\n")
             np.savetxt(f, rows, fmt=["%d", "%.17g", "%.17g", "%.17g"], delimiter=",")
     else:
         valid = np.all(np.isfinite(points), axis=-1)
@@ -228,6 +255,62 @@ def write_points(path, points, frames=None, units: str = "m", rate: float | None
 
 
 # --------------------------------------------------------------------------- estimates
+
+
+CSV_COLUMNS = ("frame", "slot", "state", "row", "line", "raw_x", "raw_y", "raw_z", "x", "y",
+               "z", "ok", "confidence", "status")
+"""Columns of a labelled CSV; the six positions carry the unit in their names
+(``raw_x_mm``, ``x_mm``, ...)."""
+
+CSV_STATES = ("observed", "filled", "rejected", "none")
+"""What a labelled CSV row is: a slot with its detection (``observed``), a hidden slot
+whose position was filled in (``filled``), a detection the chain left out (``rejected``,
+slot -1), a slot without a position (``none``: the frame could not be labelled)."""
+
+_POSITION_COLUMNS = ("raw_x", "raw_y", "raw_z", "x", "y", "z")
+
+
+def _csv_header(units: str) -> str:
+    return ",".join(f"{c}_{units}" if c in _POSITION_COLUMNS else c for c in CSV_COLUMNS)
+
+
+def _csv_rows(frames, est, points, lines, scale) -> list[str]:
+    """The labelled CSV's lines of K frames: N slot rows a frame, then its rejected
+    detections. ``points`` (K, M, 3) metres or None, ``lines`` (K, M) or None."""
+    order, labels, markers = est["order"], est["labels"], est["markers"]
+    k, n = order.shape
+    labelled = est["ok"] | (est["status"] == FrameStatus.IN_DOUBT)
+
+    def num(v):
+        return "" if not np.isfinite(v) else f"{v:.9g}"
+
+    out = []
+    for i in range(k):
+        head = f"{int(frames[i])}"
+        code = int(est["status"][i])
+        tail = (f"{int(bool(est['ok'][i]))},{num(float(est['confidence'][i]))},"
+                f"{FrameStatus.NAMES.get(code, f'code {code}')}")
+        for s in range(n):
+            r = int(order[i, s])
+            pos = markers[i, s] * scale
+            has = bool(labelled[i]) and np.all(np.isfinite(pos))
+            state = ("observed" if r >= 0 else "filled") if has else "none"
+            raw = (points[i, r] * scale if (points is not None and r >= 0 and labelled[i])
+                   else (np.nan,) * 3)
+            line = int(lines[i, r]) if (lines is not None and r >= 0 and labelled[i]) else -1
+            xyz = pos if has else (np.nan,) * 3
+            out.append(f"{head},{s},{state},{r if labelled[i] else -1},{line},"
+                       + ",".join(num(float(v)) for v in (*raw, *xyz)) + f",{tail}")
+        if points is None:
+            continue
+        seen = np.all(np.isfinite(points[i]), axis=-1)
+        mine = labels[i] if labelled[i] else np.full(labels.shape[1], -1)
+        for r in np.flatnonzero(seen & (mine < 0)):
+            line = int(lines[i, r]) if lines is not None else -1
+            raw = points[i, r] * scale
+            out.append(f"{head},-1,rejected,{r},{line},"
+                       + ",".join(num(float(v)) for v in raw) + f",,,,{tail}")
+    return out
 
 
 class EstimateWriter:
@@ -241,6 +324,9 @@ class EstimateWriter:
         self.t, self.n, self.frames = int(n_frames), int(n_markers), np.asarray(frames, np.int64)
         self.units, self.scale, self.rate = units, 1.0 / _metres_per(units), rate
         self.pos = 0
+        # written under a temporary name and renamed when complete: an interrupted run
+        # leaves no half-written output under the name asked for
+        self._partial = self.path.with_name(f".{self.path.stem}.partial{self.path.suffix}")
         if self.ext == ".npz":
             f = np.dtype(float_dtype)
             t, n = self.t, self.n
@@ -248,24 +334,33 @@ class EstimateWriter:
                       "markers": ((t, n, 3), f), "curve": ((t, int(samples), 3), f),
                       "score": ((t,), f), "ok": ((t,), np.bool_), "status": ((t,), np.int32),
                       "confidence": ((t,), f)}
-            self._npz = NpzStreamWriter(
-                path, fields, extras={"frame": self.frames, "units": np.array(units)}
-            )
+            extras = {"frame": self.frames, "units": np.array(units)}
+            if rate is not None:
+                extras["rate"] = np.float64(rate)
+            self._npz = NpzStreamWriter(path, fields, extras=extras)
         elif self.ext == ".csv":
-            self._csv = open(path, "w", newline="")
-            self._csv.write("frame,slot,x,y,z,observed\n")
+            self._csv = open(self._partial, "w", newline="")
+            self._csv.write(_csv_header(units) + "\n")
         else:
             _c3d.require()  # fail before any work is done
             self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
             self._res = np.full((self.t, self.n), -1.0, dtype=np.float32)
+            self._flags = np.zeros((3, self.t), dtype=np.float64)  # status, ok, confidence
 
-    def write(self, est) -> None:
-        """Appends the next K frames; ``est`` has the :class:`dlojax.spec.Estimate` fields
-        (numpy or jax arrays with a leading K axis, positions in metres)."""
+    def write(self, est, points=None, lines=None) -> None:
+        """Appends the next K frames.
+
+        Args:
+            est: the :class:`dlojax.spec.Estimate` fields (numpy or jax arrays with a
+                leading K axis, positions in metres).
+            points: (K, M, 3) the frames' detections, metres, for the CSV's raw and
+                rejected rows (None: those columns empty, no rejected rows).
+            lines: (K, M) int, the 1-based input line of each detection (-1 none), for
+                the CSV's ``line`` column.
+        """
         e = {k: np.asarray(getattr(est, k) if hasattr(est, k) else est[k]) for k in _ESTIMATE_KEYS}
         k = e["ok"].shape[0]
-        # a frame in doubt keeps its chain: CSV and C3D hold its positions (they have no
-        # place for the judgement; the .npz has its status and confidence)
+        # a frame in doubt keeps its chain: CSV and C3D hold its positions, and its status
         labelled = e["ok"] | (e["status"] == FrameStatus.IN_DOUBT)
         if self.pos + k > self.t:
             raise ValueError(f"more frames written than the {self.t} announced")
@@ -275,19 +370,16 @@ class EstimateWriter:
             e["curve"] = e["curve"] * self.scale
             self._npz.write(e)
         elif self.ext == ".csv":
-            fr = np.repeat(self.frames[sl], self.n)
-            slot = np.tile(np.arange(self.n), k)
-            xyz = e["markers"].reshape(-1, 3).astype(np.float64) * self.scale
-            # A slot is observed where a detection was labelled with it.
-            obs = ((e["order"] >= 0) & labelled[:, None]).reshape(-1).astype(np.int64)
-            rows = np.column_stack([fr, slot, xyz, obs])
-            np.savetxt(self._csv, rows, fmt=["%d", "%d", "%.9g", "%.9g", "%.9g", "%d"],
-                       delimiter=",")
+            pts = None if points is None else np.asarray(points, np.float64)
+            lin = None if lines is None else np.asarray(lines)
+            rows = _csv_rows(self.frames[sl], e, pts, lin, self.scale)
+            self._csv.write("\n".join(rows) + ("\n" if rows else ""))
         else:
             good = labelled[:, None] & np.all(np.isfinite(e["markers"]), axis=-1)
             self._xyz[sl] = e["markers"]
             # C3D residual: > 0 measured, 0 computed (a hidden marker filled in), < 0 none.
             self._res[sl] = np.where(good, np.where(e["order"] >= 0, 1.0, 0.0), -1.0)
+            self._flags[:, sl] = [e["status"], e["ok"], e["confidence"]]
         self.pos += k
 
     def close(self) -> None:
@@ -296,19 +388,23 @@ class EstimateWriter:
             raise ValueError(f"wrote {self.pos} of {self.t} frames")
         if self.ext == ".npz":
             self._npz.close()
-        elif self.ext == ".csv":
+            return
+        if self.ext == ".csv":
             self._csv.close()
         else:
             labels = [f"slot_{i:02d}" for i in range(self.n)]
-            _c3d.write(self.path, self._xyz.astype(np.float64), self._res, labels, self.frames,
-                       self.rate)
+            _c3d.write(self._partial, self._xyz.astype(np.float64), self._res, labels,
+                       self.frames, self.rate, analogs=dict(zip(_c3d.FLAG_CHANNELS, self._flags)),
+                       status_names=[FrameStatus.NAMES[c] for c in sorted(FrameStatus.NAMES)])
+        os.replace(self._partial, self.path)
 
     def abort(self) -> None:
         if self.ext == ".npz":
             self._npz.abort()
-        elif self.ext == ".csv":
+            return
+        if self.ext == ".csv":
             self._csv.close()
-            self.path.unlink(missing_ok=True)
+        self._partial.unlink(missing_ok=True)
 
 
 def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None,
@@ -339,20 +435,32 @@ def write_estimate(path, est, frames=None, units="m", rate=None) -> None:
     w.close()
 
 
-def read_estimate(path, units="m") -> dict[str, np.ndarray]:
+def read_estimate(path, units: str | None = "m") -> dict[str, np.ndarray]:
     """Reads an estimate written by dlojax (or a ground truth in the same layout).
 
-    Returns a dict of arrays with positions converted to metres: from ``.npz`` every array
-    in the file; from CSV and C3D ``frame`` (T,), ``markers`` (T, N, 3) and ``observed``
-    (T, N) (C3D: residual > 0), and ``ok`` (T,) where every slot has a position.
+    Args:
+        path: ``.npz``, ``.csv`` or ``.c3d``.
+        units: unit of a file that declares none (an older CSV); npz files carry
+            ``units``, CSV files their columns' suffix (``x_mm``), C3D ``POINT:UNITS``.
+
+    Returns a dict of arrays with positions converted to metres (``units``: what the file
+    declared, where it did): from ``.npz`` every array in the file; from a labelled CSV
+    ``frame`` (T,), ``markers`` (T, N, 3), ``order`` (T, N), ``labels``, ``points`` (the
+    raw detections) and ``line`` (T, M), ``observed`` (T, N), ``state`` (one a CSV row),
+    ``ok``, ``confidence`` and ``status`` (T,); from C3D ``frame``, ``markers``,
+    ``observed`` (residual > 0), ``ok``, ``status`` and ``confidence`` (where dlojax wrote
+    them) and ``rate``.
     """
     ext = _suffix(path, ESTIMATE_FORMATS, "estimate")
     if not Path(path).is_file():
         raise FileNotFoundError(f"file '{path}' does not exist")
-    to_m = _metres_per(units)
+    to_m = _metres_per("m" if units is None else units)
     if ext == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            out = {k: z[k] for k in z.files}
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out = {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+            raise ValueError(f"'{path}' is not a readable .npz file ({_no_pickle(e)})") from None
         if "units" in out:
             to_m = _metres_per(str(out["units"]))
         for k in _LENGTH_KEYS:
@@ -360,22 +468,86 @@ def read_estimate(path, units="m") -> dict[str, np.ndarray]:
                 out[k] = out[k] * to_m
         return out
     if ext == ".csv":
-        with open(path) as f:
-            cols = [c.strip() for c in f.readline().split(",")]
-            need = ["frame", "slot", "x", "y", "z", "observed"]
-            if any(c not in cols for c in need):
-                raise ValueError(f"'{path}': CSV header must name {','.join(need)}")
-            d = np.loadtxt(f, delimiter=",", usecols=[cols.index(c) for c in need], ndmin=2)
+        return _read_estimate_csv(path, to_m)
+    return dict(_c3d.read_labelled(path), units=np.array("mm"))
+
+
+def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
+    """A labelled CSV (:data:`CSV_COLUMNS`) back into arrays, positions in metres (the
+    unit read off the column names; ``to_m`` where they carry none)."""
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ValueError(f"'{path}' is empty")
+    header = [c.strip() for c in rows[0]]
+    units = {c.rsplit("_", 1)[1] for c in header if c.startswith(("raw_x_", "x_"))}
+    base = [c.rsplit("_", 1)[0] if c.rsplit("_", 1)[-1] in UNITS and "_" in c else c
+            for c in header]
+    if len(units) > 1:
+        raise ValueError(f"'{path}': position columns in more than one unit ({sorted(units)})")
+    declared = units.pop() if units else None
+    if declared:
+        to_m = _metres_per(declared)
+    if not set(CSV_COLUMNS) <= set(base):
+        old = ("frame", "slot", "x", "y", "z", "observed")  # the layout before the audit columns
+        if not set(old) <= set(base):
+            raise ValueError(f"'{path}': not a labelled CSV (its header must name "
+                             f"{','.join(CSV_COLUMNS)}; found {','.join(header)})")
+        d = np.array([[float(r[base.index(c)]) for c in old] for r in rows[1:] if r], float)
+        d = d.reshape(-1, len(old))
         fr, slot = d[:, 0].astype(np.int64), d[:, 1].astype(np.int64)
         uf, fi = np.unique(fr, return_inverse=True)
-        n = int(slot.max()) + 1
+        n = int(slot.max()) + 1 if slot.size else 0
         markers = np.full((uf.size, n, 3), np.nan)
         observed = np.zeros((uf.size, n), bool)
         markers[fi, slot] = d[:, 2:5] * to_m
         observed[fi, slot] = d[:, 5] > 0
         return {"frame": uf, "markers": markers, "observed": observed,
                 "ok": np.all(np.isfinite(markers), axis=(1, 2))}
-    return _c3d.read_labelled(path)
+    col = {c: base.index(c) for c in CSV_COLUMNS}
+    body = [r for r in rows[1:] if r]
+
+    def column(name, kind=float):
+        i = col[name]
+        try:
+            return np.array([kind(r[i]) if r[i] != "" else np.nan for r in body])
+        except (ValueError, IndexError):
+            raise ValueError(f"'{path}': column '{header[i]}' holds a value that is not a "
+                             "number") from None
+
+    frame, slot, row = (column(c).astype(np.int64) for c in ("frame", "slot", "row"))
+    line = column("line").astype(np.int64)
+    raw = np.stack([column(c) for c in ("raw_x", "raw_y", "raw_z")], -1) * to_m
+    xyz = np.stack([column(c) for c in ("x", "y", "z")], -1) * to_m
+    state = np.array([r[col["state"]] for r in body])
+    codes = {name: code for code, name in FrameStatus.NAMES.items()}
+    status_of = np.array([codes.get(r[col["status"]], -1) for r in body], np.int32)
+    uf, fi = np.unique(frame, return_inverse=True)
+    t = uf.size
+    slots = slot >= 0
+    n = int(slot.max()) + 1 if slot.size else 0
+    m = int(row.max()) + 1 if row.size and row.max() >= 0 else 0
+    markers = np.full((t, n, 3), np.nan)
+    order = np.full((t, n), -1, np.int32)
+    labels = np.full((t, m), -1, np.int32)
+    points = np.full((t, m, 3), np.nan)
+    lines = np.full((t, m), -1, np.int64)
+    markers[fi[slots], slot[slots]] = xyz[slots]
+    has_row = row >= 0
+    order[fi[slots & has_row], slot[slots & has_row]] = row[slots & has_row]
+    labels[fi[slots & has_row], row[slots & has_row]] = slot[slots & has_row]
+    points[fi[has_row], row[has_row]] = raw[has_row]
+    lines[fi[has_row], row[has_row]] = line[has_row]
+    per_frame = np.zeros(t, np.int64)
+    per_frame[fi] = np.arange(fi.size)  # any row of the frame: its flags are repeated
+    return {"frame": uf, "markers": markers, "order": order, "labels": labels,
+            "points": points, "line": lines,
+            "observed": np.zeros((t, n), bool) | (order >= 0),
+            "state": state, "ok": column("ok")[per_frame] > 0.5,
+            **({} if declared is None else {"units": np.array(declared)}),
+            "confidence": column("confidence")[per_frame], "status": status_of[per_frame]}
 
 
 def read_anchor_track(path, n_frames: int):

@@ -28,6 +28,8 @@ class Progress:
     Args:
         total: number of frames to do.
         label: text in front of the bar.
+        waiting: text drawn at once in place of the rate, until the first frames are done
+            (e.g. ``"compiling"``: what the wait before them is).
         stream: where to write; default ``sys.stderr``.
         enabled: True to always draw, False never, None (default) only on a terminal.
         min_interval: seconds between redraws (the last one is always drawn).
@@ -42,8 +44,8 @@ class Progress:
     width = 24
 
     def __init__(self, total, label="frames", stream=None, enabled=None, min_interval=0.2,
-                 clock=time.monotonic):
-        self.total, self.label = int(total), label
+                 clock=time.monotonic, waiting=None):
+        self.total, self.label, self.waiting = int(total), label, waiting
         self.stream = sys.stderr if stream is None else stream
         if enabled is None:
             isatty = getattr(self.stream, "isatty", None)
@@ -69,6 +71,10 @@ class Progress:
         ``label  42% |##########..............| 420/1000 1,200 frames/s ETA 0:01``."""
         frac = self.done / self.total if self.total else 1.0
         fill = int(round(frac * self.width))
+        if self.waiting and self._first is not None and self.done == self._first[1]:
+            # only the wait is measured yet: a rate from it would say nothing of the rest
+            return (f"{self.label} {frac:4.0%} |{'#' * fill}{'.' * (self.width - fill)}| "
+                    f"{self.done}/{self.total} ({self.waiting.split(' ')[0]} done) ETA ?")
         rate = self.rate
         eta = (self.total - self.done) / rate if rate > 0 else float("nan")
         return (
@@ -89,13 +95,25 @@ class Progress:
             self._drawn = True
 
     def close(self) -> None:
-        """Ends the line (with the final count and elapsed time) if anything was drawn."""
+        """Ends the line (with the final count, elapsed time and the wait before the first
+        frames where it was long) if anything was drawn."""
         if self.enabled and self._drawn:
-            elapsed = format_duration(self.clock() - self.start)
-            self.stream.write(f"\r{self.line()[: self.line().rfind(' ETA')]} in {elapsed}\x1b[K\n")
+            now = self.clock()
+            elapsed = format_duration(now - self.start)
+            text = self.line()[: self.line().rfind(" ETA")]
+            text = text.replace(f" ({(self.waiting or ' ').split(' ')[0]} done)", "")
+            wait = "" if self._first is None else self._first[0] - self.start
+            if wait and self.waiting and wait >= 1.0:
+                elapsed += f" ({format_duration(wait)} of it {self.waiting.split(' ')[0]})"
+            self.stream.write(f"\r{text} in {elapsed}\x1b[K\n")
             self.stream.flush()
 
     def __enter__(self):
+        if self.enabled and self.waiting:
+            self.stream.write(f"\r{self.label}   0% |{'.' * self.width}| 0/{self.total} "
+                              f"{self.waiting}\x1b[K")
+            self.stream.flush()
+            self._drawn = True
         return self
 
     def __exit__(self, *exc):

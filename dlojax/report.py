@@ -76,10 +76,22 @@ def measures(truth: dict, labels=None, markers=None, curve=None, ok=None) -> dic
     return out
 
 
-def evaluate_files(pred_path, truth_path, units: str = "m") -> dict[str, str]:
+def evaluate_files(pred_path, truth_path, units: str | None = None) -> dict[str, str]:
     """:func:`measures` of an estimate file (``.npz``, ``.csv``, ``.c3d``) against a truth
-    ``.npz``; CSV and C3D estimates hold markers only, so label accuracy and the shape
-    measures need the ``.npz``."""
+    ``.npz``, each in the unit it declares.
+
+    Args:
+        units: the unit of an estimate that declares none (an older CSV); None: metres,
+            and an estimate whose markers lie at another scale than the truth's is refused
+            rather than compared.
+
+    Returns:
+        As :func:`measures`, plus ``"notes"``: a list of lines on the measures the
+        estimate's format cannot give (a CSV or C3D holds no centerline; a C3D no labels).
+
+    Raises:
+        ValueError: files that do not match, or an estimate at another scale.
+    """
     from dlojax import io
 
     pred = io.read_estimate(pred_path, units=units)
@@ -92,8 +104,41 @@ def evaluate_files(pred_path, truth_path, units: str = "m") -> dict[str, str]:
             f"estimate and truth do not match: markers {pred['markers'].shape[:2]} "
             f"vs {truth['markers'].shape[:2]} (frames, slots)"
         )
-    return measures(truth, labels=pred.get("labels"), markers=pred["markers"],
-                    curve=pred.get("curve"), ok=pred.get("ok"))
+    ratio = _scale_ratio(pred["markers"], truth["markers"])
+    if "units" not in pred and ratio is not None and not 0.5 <= ratio <= 2.0:
+        said = "m" if units is None else units
+        fix = min(io.UNITS, key=lambda u: abs(np.log(ratio * io.UNITS[u] / io.UNITS[said])))
+        raise ValueError(
+            f"'{pred_path}' declares no unit, and read in {said} its markers lie "
+            f"{ratio:.3g} times as far apart as the truth's: give --units {fix}"
+        )
+    labels = pred.get("labels")
+    m = truth["labels"].shape[1]
+    if labels is not None and labels.shape[1] < m:  # rows never seen are not in a CSV
+        labels = np.concatenate(
+            [labels, np.full((labels.shape[0], m - labels.shape[1]), -1, labels.dtype)], 1)
+    out = measures(truth, labels=labels, markers=pred["markers"], curve=pred.get("curve"),
+                   ok=pred.get("ok"))
+    notes = []
+    if labels is None:
+        notes.append("frames exact and markers right need the labels, which a .npz or .csv "
+                     "estimate holds and a .c3d does not")
+    if pred.get("curve") is None:
+        notes.append("length and cross-section errors need the centerline, which only a "
+                     ".npz estimate holds (dlojax label --out est.npz)")
+    out["notes"] = notes
+    return out
+
+
+def _scale_ratio(pred, truth) -> float | None:
+    """Median neighbour chord of the estimate's markers over the truth's, or None."""
+    def chord(x):
+        c = np.linalg.norm(np.diff(np.asarray(x, float), axis=1), axis=-1)
+        c = c[np.isfinite(c) & (c > 0)]
+        return float(np.median(c)) if c.size else None
+
+    a, b = chord(pred), chord(truth)
+    return None if a is None or b is None else a / b
 
 
 def markdown_table(rows: list[dict[str, str]]) -> str:

@@ -229,7 +229,10 @@ def test_tangent_rule_reaches_the_labeling(runs, chunked):
     from dlojax import cli
     from dlojax.labeling import DEFAULT_TANGENT, TANGENTS
 
+    from dlojax.chunked import DEFAULT_CHUNK
+
     assert cli.TANGENTS == TANGENTS and cli.DEFAULT_TANGENT == DEFAULT_TANGENT
+    assert cli.CHUNK == DEFAULT_CHUNK  # the parser's copy, kept free of JAX
     d = runs[0]
     assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
                  "--chunk", "5", "--anchor", "0", "0", "0", "--tangent", "circle",
@@ -244,8 +247,8 @@ def test_each_output_format_holds_the_same_estimate(runs, chunked):
     base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
             "--chunk", "5", "--anchor", "0", "0", "0", "--out"]
     a = chunked
-    # CSV and C3D hold positions, not the judgement: a frame in doubt reads back with its
-    # chain's positions, as a frame with a position in every slot
+    # CSV and C3D hold a frame in doubt's positions (its chain kept) and each frame's
+    # judgement: ok, status and confidence
     labelled = a["ok"] | (a["status"] == FrameStatus.IN_DOUBT)
     observed = (a["order"] >= 0) & labelled[:, None]
     for ext, tol in ((".csv", 1e-7), (".c3d", 1e-6)):
@@ -254,8 +257,16 @@ def test_each_output_format_holds_the_same_estimate(runs, chunked):
         np.testing.assert_array_equal(r["frame"], np.arange(T))
         np.testing.assert_allclose(r["markers"][labelled], a["markers"][labelled], atol=tol)
         np.testing.assert_array_equal(r["observed"], observed)
-        np.testing.assert_array_equal(r["ok"], labelled & np.all(np.isfinite(a["markers"]),
-                                                                 axis=(1, 2)))
+        np.testing.assert_array_equal(r["ok"], a["ok"])
+        np.testing.assert_array_equal(r["status"], a["status"])
+        np.testing.assert_allclose(r["confidence"], a["confidence"], atol=1e-6)
+    r = io.read_estimate(d / "a.csv")  # the CSV's labels too, and the raw detections
+    np.testing.assert_array_equal(r["order"][labelled], a["order"][labelled])
+    pts = io.read_points(d / "rec.npz").chunk(0, T)
+    got = r["points"]
+    both = np.isfinite(got).all(-1)
+    assert both.sum() == np.isfinite(pts).all(-1).sum()  # every finite detection is there
+    np.testing.assert_allclose(got[both], pts[:, : got.shape[1]][both], atol=1e-7)
 
 
 def test_each_input_format_gives_the_same_estimate(runs):
@@ -269,7 +280,7 @@ def test_each_input_format_gives_the_same_estimate(runs):
     same[5] = False
     labelled = a["ok"] | (a["status"] == FrameStatus.IN_DOUBT)  # as above
     for r, tol in ((b, 1e-5), (c, 1e-5)):  # 0.01 mm
-        np.testing.assert_array_equal(r["ok"][same], labelled[same])
+        np.testing.assert_array_equal(r["ok"][same], a["ok"][same])
         good = same & labelled
         np.testing.assert_allclose(r["markers"][good], a["markers"][good], atol=tol)
         np.testing.assert_array_equal(r["observed"][good],
@@ -277,17 +288,23 @@ def test_each_input_format_gives_the_same_estimate(runs):
     assert list(c["slot_names"]) == [f"slot_{i:02d}" for i in range(N)]
 
 
-def test_unit_mistake_is_warned_about(runs, chunked, capsys):
-    d, _, _ = runs
-    # The same spec in metres, chunk shape and anchor kind as the runs before: no compiling.
-    rc = main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", "100",
-               "--units", "mm", "--chunk", "5", "--anchor", "0", "0", "0",
-               "--out", str(d / "mm.npz")])
+def test_unit_mistake_is_refused_with_the_fix(runs, chunked, capsys):
+    d, pts, _ = runs
+    np.save(d / "plain.npy", pts)  # a .npy declares no unit: --units applies to it
+    args = ["label", str(d / "plain.npy"), "--markers", str(N), "--spacing", "100",
+            "--units", "mm", "--chunk", "5", "--anchor", "0", "0", "0",
+            "--out", str(d / "mm.npz")]
+    rc = main(args)
     err = capsys.readouterr().err
-    assert rc == 0
-    assert "warning" in err and "units" in err
+    assert rc == 1 and not (d / "mm.npz").exists()
+    assert "--units m" in err and "--spacing 0.1" in err and len(err.strip().splitlines()) == 1
+    # the same spec in metres, chunk shape and anchor kind as the runs before: no compiling
+    assert main(args + ["--no-strict"]) == 0
     e = io.read_estimate(d / "mm.npz")
     assert e["markers"].shape == (T, N, 3)  # still labelled, every frame kept
+    # an npz that declares its unit (metres) with the numbers given in mm: right as it is
+    assert main(args[:1] + [str(d / "rec.npz")] + args[2:]) == 0
+    np.testing.assert_array_equal(io.read_estimate(d / "mm.npz")["order"], chunked["order"])
 
 
 # --------------------------------------------------------------------------- simulate, evaluate

@@ -358,8 +358,15 @@ def test_chunk_loop_compiles_once_for_all_chunks(rng):
         return _per_frame_stand_in(points, spec, **kw)
 
     pts = rng.normal(size=(10, 3, 3)).astype(np.float32)
-    list(estimate_chunks(counting, lambda a, b: pts[a:b], 10, DLOSpec(3, 0.1), chunk=3))
-    assert traces == [(3, 3, 3)]
+    out = list(estimate_chunks(counting, lambda a, b: pts[a:b], 10, DLOSpec(3, 0.1), chunk=3))
+    # rows padded to a multiple of ROW_BUCKET, and sliced off again
+    assert traces == [(3, 8, 3)]
+    assert [e["labels"].shape for _, _, e in out] == [(3, 3)] * 3 + [(1, 3)]
+    # a shorter recording with more rows: the same compiled shape
+    other = rng.normal(size=(2, 5, 3)).astype(np.float32)
+    out = list(estimate_chunks(counting, lambda a, b: other[a:b], 2, DLOSpec(3, 0.1), chunk=3))
+    assert traces == [(3, 8, 3)]  # compiled once for both
+    assert [e["labels"].shape for _, _, e in out] == [(2, 5)]
     with pytest.raises(ValueError, match="at least 1"):
         list(estimate_chunks(counting, lambda a, b: pts[a:b], 10, DLOSpec(3, 0.1), chunk=0))
 
