@@ -525,6 +525,7 @@ example:
 _FIT_EXAMPLE = """example:
   dlojax simulate --frames 2000 --markers 16 --out rec.npz   # also writes rec_truth.npz
   dlojax fit rec.npz --truth rec_truth.npz --markers 16 --spacing 0.0667 --out params.npz
+  dlojax fit take.csv --markers 12 --spacing 80 --units mm --out params.npz   # hard EM
   dlojax label rec.npz --markers 16 --spacing 0.0667 --params params.npz --out est.npz
 """
 

@@ -244,3 +244,35 @@ def test_slot_jump_check_sees_reversed_and_shifted_frames():
     check.add(pts[:20], jumpy[:20], np.ones(20, bool))  # in two chunks: the cut counts too
     check.add(pts[20:], jumpy[20:], np.ones(len(pts) - 20, bool))
     assert check.jumps >= 10 and "--anchor" in check.message()
+
+
+def test_evaluate_reads_each_file_in_its_unit_or_refuses(rec, capsys):
+    d, r = rec
+    from dlojax.cli import _rows_as_in_csv
+
+    r.save_truth(d / "truth.npz", units="m")
+    _rows_as_in_csv(d / "truth.npz", np.asarray(r.points))  # rows as the CSV holds them
+    args = ["--markers", N, "--spacing", SPACING_MM, "--units", "mm",
+            "--anchor-track", d / "anchor_mm.npy"]
+    assert _label(d, *args, out="lab.npz") == 0
+    assert _label(d, *args, out="lab.csv") == 0
+    capsys.readouterr()
+    tables = {}
+    for name in ("lab.npz", "lab.csv"):
+        assert main(["evaluate", str(d / name), str(d / "truth.npz")]) == 0
+        out = capsys.readouterr().out
+        head, _, row = out.splitlines()[:3]
+        tables[name] = dict(zip(head.split("|")[2:-1], row.split("|")[2:-1]))
+    npz, csv = tables["lab.npz"], tables["lab.csv"]
+    assert float(csv[" match M "]) > 0.5  # mm read as mm: not the 0.000 of m against mm
+    for k in (" frames exact % ", " markers right % ", " match M "):
+        assert csv[k] == npz[k]
+    # an estimate CSV that declares no unit, in mm: refused without --units, read with it
+    text = (d / "lab.csv").read_text().splitlines()
+    text[0] = text[0].replace("_mm", "")
+    (d / "old.csv").write_text("\n".join(text) + "\n")
+    assert main(["evaluate", str(d / "old.csv"), str(d / "truth.npz")]) == 1
+    assert "--units mm" in capsys.readouterr().err
+    assert main(["evaluate", str(d / "old.csv"), str(d / "truth.npz"), "--units", "mm"]) == 0
+    assert capsys.readouterr().out.splitlines()[2] == "|".join(
+        ["| old.csv "] + [f"{v}" for v in list(csv.values())]) + "|"
