@@ -61,10 +61,10 @@ def read_points(path):
     return xyz, _frames(c, xyz.shape[0]), _unit(c, path), rate
 
 
-FLAG_CHANNELS = ("status", "ok", "confidence")
+FLAG_CHANNELS = ("status", "ok", "confidence", "score")
 """Analog channels of a labelled C3D file, one sample a frame: the frame's status code
 (its names in the parameter ``DLOJAX:STATUS_NAMES``, code k the k-th), 1 where the frame
-was labelled, and the chain's confidence."""
+was labelled, the chain's confidence and its score (nats; NaN where no chain)."""
 
 
 def write(path, xyz_m, residual, labels, frames, rate, analogs=None, status_names=None):
@@ -133,4 +133,5 @@ def read_labelled(path) -> dict[str, np.ndarray]:
         out["status"] = flag["status"].round().astype(np.int32)
         out["ok"] = flag["ok"] > 0.5
         out["confidence"] = flag["confidence"]
+        out["score"] = np.where(np.isnan(flag["score"]), -np.inf, flag["score"])
     return out

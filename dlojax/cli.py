@@ -73,7 +73,10 @@ def _load_params(path, spec):
 
     if not Path(path).is_file():
         raise CLIError(f"parameter file '{path}' does not exist")
-    params, fitted_for, meta = learn.load_fit(path)
+    try:
+        params, fitted_for, meta = learn.load_fit(path)
+    except (ValueError, OSError, EOFError) as e:
+        raise CLIError(f"parameter file '{path}' cannot be read: {io._no_pickle(e)}") from None
     if fitted_for is None:
         return params, spec
     nominal = np.asarray(meta.get("nominal_spacing", fitted_for.gaps), float)
@@ -503,8 +506,8 @@ CSV (one detection a row: frame,x,y,z; or one row a frame: Frame,X1,Y1,Z1,X2,...
 delimiter sniffed; --columns for other names), or C3D.
 output: .npz (order, labels, markers, curve, score, ok, status, confidence, frame,
 units, rate), CSV (frame,slot,state,row,line,raw_x_U,raw_y_U,raw_z_U,x_U,y_U,z_U,ok,
-confidence,status: every detection, labelled or rejected, beside the refined slots) or
-C3D (points slot_00, ... in mm; analog channels status, ok, confidence).
+confidence,score,status: every detection, labelled or rejected, beside the refined
+slots) or C3D (points slot_00, ... in mm; analog channels status, ok, confidence, score).
 Frames that cannot be labelled are kept, flagged ok=False, and counted at the end.
 
 exit status: 0 done; 1 bad input (nothing written); 2 bad arguments; 3 written, but the

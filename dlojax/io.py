@@ -258,7 +258,7 @@ def write_points(path, points, frames=None, units: str = "m", rate: float | None
 
 
 CSV_COLUMNS = ("frame", "slot", "state", "row", "line", "raw_x", "raw_y", "raw_z", "x", "y",
-               "z", "ok", "confidence", "status")
+               "z", "ok", "confidence", "score", "status")
 """Columns of a labelled CSV; the six positions carry the unit in their names
 (``raw_x_mm``, ``x_mm``, ...)."""
 
@@ -289,7 +289,7 @@ def _csv_rows(frames, est, points, lines, scale) -> list[str]:
         head = f"{int(frames[i])}"
         code = int(est["status"][i])
         tail = (f"{int(bool(est['ok'][i]))},{num(float(est['confidence'][i]))},"
-                f"{FrameStatus.NAMES.get(code, f'code {code}')}")
+                f"{num(float(est['score'][i]))},{FrameStatus.NAMES.get(code, f'code {code}')}")
         for s in range(n):
             r = int(order[i, s])
             pos = markers[i, s] * scale
@@ -345,7 +345,7 @@ class EstimateWriter:
             _c3d.require()  # fail before any work is done
             self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
             self._res = np.full((self.t, self.n), -1.0, dtype=np.float32)
-            self._flags = np.zeros((3, self.t), dtype=np.float64)  # status, ok, confidence
+            self._flags = np.zeros((len(_c3d.FLAG_CHANNELS), self.t), np.float64)
 
     def write(self, est, points=None, lines=None) -> None:
         """Appends the next K frames.
@@ -379,7 +379,9 @@ class EstimateWriter:
             self._xyz[sl] = e["markers"]
             # C3D residual: > 0 measured, 0 computed (a hidden marker filled in), < 0 none.
             self._res[sl] = np.where(good, np.where(e["order"] >= 0, 1.0, 0.0), -1.0)
-            self._flags[:, sl] = [e["status"], e["ok"], e["confidence"]]
+            # a frame without a chain scores -inf: NaN, which C3D tools read as no value
+            score = np.where(np.isfinite(e["score"]), e["score"], np.nan)
+            self._flags[:, sl] = [e["status"], e["ok"], e["confidence"], score]
         self.pos += k
 
     def close(self) -> None:
@@ -547,7 +549,8 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
             "observed": np.zeros((t, n), bool) | (order >= 0),
             "state": state, "ok": column("ok")[per_frame] > 0.5,
             **({} if declared is None else {"units": np.array(declared)}),
-            "confidence": column("confidence")[per_frame], "status": status_of[per_frame]}
+            "confidence": column("confidence")[per_frame], "score": np.nan_to_num(column("score")[per_frame], nan=-np.inf),
+            "status": status_of[per_frame]}
 
 
 def read_anchor_track(path, n_frames: int):
@@ -561,7 +564,7 @@ def read_anchor_track(path, n_frames: int):
     try:
         track = open_npy(path)
     except (OSError, ValueError, EOFError) as e:
-        raise ValueError(f"'{path}' is not a readable .npy file ({e})") from None
+        raise ValueError(f"'{path}' is not a readable .npy file ({_no_pickle(e)})") from None
     if tuple(track.shape) != (int(n_frames), 3):
         raise ValueError(
             f"anchor track '{path}' must have shape ({n_frames}, 3), got {tuple(track.shape)}"

@@ -149,6 +149,7 @@ def test_labelled_csv_round_trips_labels_raw_points_and_flags(rec):
     for k in ("ok", "status"):
         np.testing.assert_array_equal(c[k], a[k])
     np.testing.assert_allclose(c["confidence"], a["confidence"], atol=1e-6)
+    np.testing.assert_allclose(c["score"], a["score"], rtol=1e-6)  # -inf: written empty
     np.testing.assert_allclose(c["markers"][kept], a["markers"][kept], atol=1e-8)
     # every detection is in the CSV, on the line of the input it came from
     pts = io.read_points(d / "rec.csv", units="mm")
@@ -177,6 +178,7 @@ def test_c3d_output_keeps_the_rate_and_the_flags(rec, capsys):
     assert float(c["rate"]) == 240
     np.testing.assert_array_equal(c["status"], a["status"])
     np.testing.assert_array_equal(c["ok"], a["ok"])
+    np.testing.assert_allclose(c["score"], a["score"], rtol=1e-6)
 
 
 def test_semicolons_and_other_column_names_read_alike(rec):
