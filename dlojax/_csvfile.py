@@ -30,6 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dlojax._ondisk import looks_like
+
 MAX_BYTES = 8 * 2**30
 """Largest (T, M) recording read, counting points (24 bytes a row) and lines (8)."""
 
@@ -302,6 +304,22 @@ def _frame_numbers(path, header, rows, lines, j, values) -> np.ndarray:
     return values.astype(np.int64)
 
 
+def _check_once(path, name, row_frame, row_line) -> None:
+    """One row a frame: a ValueError naming the first row whose frame came before (two
+    rows of one frame would be read as one frame of twice the markers)."""
+    _, first = np.unique(row_frame, return_index=True)
+    if first.size == row_frame.size:
+        return
+    again = np.ones(row_frame.size, bool)
+    again[first] = False
+    i = int(np.argmax(again))
+    j = int(np.flatnonzero(row_frame == row_frame[i])[0])
+    raise ValueError(
+        f"'{path}': line {row_line[i]}, column '{name}': frame {row_frame[i]} again (first "
+        f"on line {row_line[j]}); a CSV of one row a frame names each frame once"
+    )
+
+
 def _assemble(path, row_frame, row_line, det_row, det_xyz, max_bytes):
     """Detections into the padded (T, M, 3) layout.
 
@@ -358,6 +376,11 @@ def read_points(path, columns=None, *, max_bytes: int = MAX_BYTES) -> CsvPoints:
         >>> r.frames.tolist(), r.points[1, 0].tolist(), r.lines.tolist()
         ([3, 4], [4.0, 5.0, 6.0], [[2], [3]])
     """
+    seen = looks_like(path)
+    if seen not in ("a text (CSV) file", "empty"):  # empty: "lacks columns", as a text
+        why = ("it is UTF-16 text: save it as UTF-8" if seen == "UTF-16 text" else
+               f"it looks like {seen}" if seen else "it holds binary data")
+        raise ValueError(f"'{path}' is not a text CSV file ({why})")
     try:
         with open(path, newline="", encoding="utf-8-sig", errors="replace") as f:
             header, rows, lines = _read_rows(f)
@@ -374,6 +397,8 @@ def read_points(path, columns=None, *, max_bytes: int = MAX_BYTES) -> CsvPoints:
                                  [False] + [wide] * (len(cols) - 1))
     row_line = np.asarray(lines, dtype=np.int64)
     row_frame = _frame_numbers(path, header, rows, lines, frame, values[0])
+    if wide:
+        _check_once(path, header[frame], row_frame, row_line)
     xyz = np.stack(values[1:], axis=-1).reshape(len(rows), len(triplets), 3)  # (R, K, 3)
     if wide:
         # not seen: any axis empty/NaN, or the (0, 0, 0) exports write for a lost marker

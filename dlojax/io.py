@@ -31,14 +31,15 @@ input and C3D in/out are held in memory (their readers need the whole file).
 from __future__ import annotations
 
 import os
-import zipfile
+import shutil
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from dlojax import _c3d, _csvfile
-from dlojax._ondisk import NpzStreamWriter, OnDiskArray, npz_member, open_npy
+from dlojax._ondisk import (ZIP_ERRORS, NpzStreamWriter, OnDiskArray, load_npz, looks_like,
+                            npz_member, open_npy)
 from dlojax.status import FrameStatus
 
 __all__ = [
@@ -122,7 +123,11 @@ class Recording(NamedTuple):
     def chunk(self, start: int, stop: int) -> np.ndarray:
         """Frames ``start:stop`` as a float (K, M, 3) array in metres."""
         p = np.asarray(self.points[start:stop])
-        p = p.astype(p.dtype if p.dtype.kind == "f" else np.float64, copy=False)
+        # float32 or float64 in the machine's byte order (JAX takes no other; a file may be
+        # big-endian, or hold float16 or integers)
+        kind = p.dtype if p.dtype.kind == "f" and p.dtype.itemsize >= 4 else (
+            np.float32 if p.dtype.kind == "f" else np.float64)
+        p = p.astype(np.dtype(kind).newbyteorder("="), copy=False)
         return p if self.to_metres == 1.0 else p * p.dtype.type(self.to_metres)
 
 
@@ -165,19 +170,22 @@ def read_points(path, units: str | None = "m", *, columns=None) -> Recording:
             frames, _ = npz_member(path, "frame")
             rate_arr, _ = npz_member(path, "rate")
             unit_arr, _ = npz_member(path, "units")
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-            raise ValueError(f"'{path}' is not a readable .npz file ({_no_pickle(e)})") from None
+            if frames is not None:
+                frames = np.asarray(frames)
+        except (OSError, ValueError, *ZIP_ERRORS) as e:
+            raise ValueError(f"'{path}' is not a readable .npz file: {_no_pickle(e)}") from None
         if points is None:
-            raise ValueError(f"'{path}' has no array 'points' (it has: {', '.join(names)})")
+            raise ValueError(f"'{path}' has no array 'points' (it has: "
+                             f"{', '.join(names) or 'no arrays'})")
         if rate_arr is not None:
-            rate = float(np.asarray(rate_arr))
+            rate = _rate(rate_arr, path)
         if unit_arr is not None:
             declared = _declared(np.asarray(unit_arr), path)
     elif ext == ".npy":
         try:
             points = open_npy(path)
-        except (OSError, ValueError, EOFError) as e:
-            raise ValueError(f"'{path}' is not a readable .npy file ({_no_pickle(e)})") from None
+        except (OSError, ValueError) as e:
+            raise ValueError(f"'{path}' is not a readable .npy file: {_no_pickle(e)}") from None
         frames = None
     elif ext == ".csv":
         points, frames, lines, declared = _read_points_csv(path, columns)
@@ -190,12 +198,43 @@ def read_points(path, units: str | None = "m", *, columns=None) -> Recording:
         to_m = UNITS[declared]
     _check_points(points, path)
     t = points.shape[0]
-    if frames is None:
-        frames = np.arange(t, dtype=np.int64)
-    frames = np.asarray(frames).astype(np.int64).reshape(-1)
-    if frames.shape != (t,):
-        raise ValueError(f"'{path}': 'frame' must have shape ({t},), got {frames.shape}")
+    frames = np.arange(t, dtype=np.int64) if frames is None else _frame_numbers(frames, t, path)
     return Recording(points, frames, to_m, rate, lines, declared)
+
+
+def _frame_numbers(frames, t: int, path) -> np.ndarray:
+    """An npz's ``frame`` array checked: int64 (T,), whole numbers, increasing."""
+    frames = np.asarray(frames)
+    if frames.shape != (t,):
+        raise ValueError(f"'{path}': 'frame' must have shape ({t},) (one number a frame), "
+                         f"got {frames.shape}")
+    if frames.dtype.kind not in "iuf":
+        raise ValueError(f"'{path}': 'frame' must hold whole numbers, got dtype {frames.dtype}")
+    if frames.dtype.kind == "f":
+        whole = np.isfinite(frames) & (frames == np.round(frames)) & (np.abs(frames) <= 2**53)
+        if not np.all(whole):
+            i = int(np.argmin(whole))
+            raise ValueError(f"'{path}': 'frame' must hold whole numbers, got "
+                             f"{float(frames[i])!r} at index {i}")
+    elif frames.dtype.kind == "u" and t and int(frames.max()) >= 2**63:
+        raise ValueError(f"'{path}': 'frame' holds numbers too large ({int(frames.max())})")
+    frames = frames.astype(np.int64)
+    back = np.flatnonzero(np.diff(frames) <= 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise ValueError(f"'{path}': 'frame' must increase from frame to frame, but frame "
+                         f"{i} is numbered {frames[i]} after {frames[i - 1]}")
+    return frames
+
+
+def _rate(value, path) -> float:
+    """An npz's ``rate``: one positive, finite number (frames per second)."""
+    a = np.asarray(value)
+    if a.size != 1 or a.dtype.kind not in "iuf" or not (np.isfinite(a).all() and a.item() > 0):
+        shown = a.item() if a.size == 1 else f"an array of shape {a.shape}"
+        raise ValueError(f"'{path}': 'rate' must be one positive number (frames per second), "
+                         f"got {shown!r}")
+    return float(a.item())
 
 
 def _declared(name, path) -> str:
@@ -317,16 +356,26 @@ class EstimateWriter:
     """Writes an estimate frame chunk by frame chunk; see :func:`open_estimate_writer`."""
 
     def __init__(self, path, n_frames, n_markers, n_rows, samples, frames, units, rate,
-                 float_dtype=np.float32):
+                 float_dtype=np.float32, run_key=None, resume=False):
         self.path, self.ext = Path(path), _suffix(path, ESTIMATE_FORMATS, "output")
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"output folder '{self.path.parent}' does not exist")
         self.t, self.n, self.frames = int(n_frames), int(n_markers), np.asarray(frames, np.int64)
         self.units, self.scale, self.rate = units, 1.0 / _metres_per(units), rate
-        self.pos = 0
         # written under a temporary name and renamed when complete: an interrupted run
-        # leaves no half-written output under the name asked for
+        # leaves no half-written output under the name asked for, and (given a run_key)
+        # what it finished, to go on from with resume=True
         self._partial = self.path.with_name(f".{self.path.stem}.partial{self.path.suffix}")
+        self._work = self.path.with_name(f".{self.path.name}.partial")
+        self.run_key = run_key
+        self.pos = self._resumable_frames() if resume else 0
+        if resume and self.ext == ".c3d":
+            raise ValueError("a C3D output is written whole at the end and cannot be resumed: "
+                             "write .npz (or .csv) to resume, and convert after")
+        if self.pos == 0 and self._work.exists():  # an earlier run's leftovers
+            shutil.rmtree(self._work, ignore_errors=True)
+        if run_key is not None and self.ext != ".c3d":
+            self._work.mkdir(exist_ok=True)
         if self.ext == ".npz":
             f = np.dtype(float_dtype)
             t, n = self.t, self.n
@@ -337,10 +386,17 @@ class EstimateWriter:
             extras = {"frame": self.frames, "units": np.array(units)}
             if rate is not None:
                 extras["rate"] = np.float64(rate)
-            self._npz = NpzStreamWriter(path, fields, extras=extras)
+            self._npz = NpzStreamWriter(path, fields, extras=extras,
+                                        workdir=self._work if run_key is not None else None,
+                                        resume_from=self.pos)
         elif self.ext == ".csv":
-            self._csv = open(self._partial, "w", newline="")
-            self._csv.write(_csv_header(units) + "\n")
+            if self.pos:
+                self._csv = open(self._partial, "r+", newline="")
+                self._csv.truncate(self._progress()["bytes"])
+                self._csv.seek(0, os.SEEK_END)
+            else:
+                self._csv = open(self._partial, "w", newline="")
+                self._csv.write(_csv_header(units) + "\n")
         else:
             _c3d.require()  # fail before any work is done
             self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
@@ -384,15 +440,84 @@ class EstimateWriter:
             self._flags[:, sl] = [e["status"], e["ok"], e["confidence"], score]
         self.pos += k
 
+    # ------------------------------------------------------------- resuming a run
+
+    def _progress(self) -> dict:
+        import json
+
+        try:
+            return json.loads((self._work / "progress.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def _resumable_frames(self) -> int:
+        """Frames an earlier run of the same key left finished, 0 if none."""
+        done = self._progress()
+        if self.run_key is None or done.get("key") != self.run_key:
+            return 0
+        if self.ext == ".csv" and not self._partial.exists():
+            return 0
+        return int(done.get("frames", 0))
+
+    def commit(self, state=None) -> None:
+        """Records the frames written so far as finished (and ``state``, a dict of arrays
+        to resume with, e.g. a tracker's carry): a run killed after this resumes here."""
+        if self.run_key is None or self.ext == ".c3d":
+            return
+        import json
+
+        done = {"key": self.run_key, "frames": self.pos}
+        if self.ext == ".npz":
+            self._npz.flush()
+        else:
+            self._csv.flush()
+            done["bytes"] = self._csv.tell()
+        if state is not None:
+            tmp = self._work / "state.tmp.npz"
+            np.savez(tmp, **state)
+            os.replace(tmp, self._work / "state.npz")
+        tmp = self._work / "progress.tmp"
+        tmp.write_text(json.dumps(done))
+        os.replace(tmp, self._work / "progress.json")
+
+    def resumed_state(self) -> dict | None:
+        """The ``state`` of the last :meth:`commit` of the run resumed, or None."""
+        where = self._work / "state.npz"
+        if not self.pos or not where.exists():
+            return None
+        with np.load(where, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+    def read_back(self, start: int, stop: int) -> dict[str, np.ndarray]:
+        """``order``, ``labels``, ``ok`` and ``status`` of frames already written."""
+        if self.ext == ".npz":
+            self._npz.flush()
+            return {k: self._npz.read(k, start, stop) for k in ("order", "labels", "ok", "status")}
+        if not hasattr(self, "_csv_back"):
+            self._csv.flush()
+            back = _read_estimate_csv(self._partial, 1.0)
+            self._csv_back = {k: back[k] for k in ("order", "labels", "ok", "status")}
+        return {k: v[start:stop] for k, v in self._csv_back.items()}
+
+    def keep(self) -> None:
+        """Closes the files and keeps what was finished (a run interrupted, to resume)."""
+        if self.ext == ".npz":
+            for f in self._npz.files.values():
+                f.close()
+        elif self.ext == ".csv":
+            self._csv.close()
+
     def close(self) -> None:
         if self.pos != self.t:
             self.abort()
             raise ValueError(f"wrote {self.pos} of {self.t} frames")
         if self.ext == ".npz":
             self._npz.close()
+            shutil.rmtree(self._work, ignore_errors=True)
             return
         if self.ext == ".csv":
             self._csv.close()
+            shutil.rmtree(self._work, ignore_errors=True)
         else:
             labels = [f"slot_{i:02d}" for i in range(self.n)]
             _c3d.write(self._partial, self._xyz.astype(np.float64), self._res, labels,
@@ -401,16 +526,18 @@ class EstimateWriter:
         os.replace(self._partial, self.path)
 
     def abort(self) -> None:
+        """Removes what was written, finished or not."""
         if self.ext == ".npz":
             self._npz.abort()
-            return
-        if self.ext == ".csv":
+        elif self.ext == ".csv":
             self._csv.close()
         self._partial.unlink(missing_ok=True)
+        shutil.rmtree(self._work, ignore_errors=True)
 
 
 def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None,
-                         units="m", rate=None, float_dtype=np.float32) -> EstimateWriter:
+                         units="m", rate=None, float_dtype=np.float32, run_key=None,
+                         resume=False) -> EstimateWriter:
     """Opens ``path`` (``.npz``, ``.csv`` or ``.c3d``) to receive an estimate in chunks.
 
     Args:
@@ -419,13 +546,18 @@ def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None
         frames: int (T,) frame numbers, default 0..T-1.
         units: unit of positions in npz/CSV ("m" or "mm"); C3D is written in mm.
         rate: frames per second for the C3D header (default 100).
+        run_key: a string naming the run (its input and options): given, each
+            ``commit()`` records the frames finished next to the output
+            (``.NAME.partial``), so that a run killed midway can be resumed.
+        resume: continue the run of this ``run_key`` that an earlier process left
+            unfinished (``writer.pos`` frames done; 0 where there is none to continue).
 
-    Call ``write(est_chunk)`` with consecutive chunks, then ``close()``; ``abort()``
-    removes what was written.
+    Call ``write(est_chunk)`` with consecutive chunks (and ``commit()`` after each), then
+    ``close()``; ``abort()`` removes what was written, ``keep()`` leaves it to resume.
     """
     frames = np.arange(n_frames, dtype=np.int64) if frames is None else frames
     return EstimateWriter(path, n_frames, n_markers, n_rows, samples, frames, units, rate,
-                          float_dtype)
+                          float_dtype, run_key=run_key, resume=resume)
 
 
 def write_estimate(path, est, frames=None, units="m", rate=None) -> None:
@@ -459,12 +591,12 @@ def read_estimate(path, units: str | None = "m") -> dict[str, np.ndarray]:
     to_m = _metres_per("m" if units is None else units)
     if ext == ".npz":
         try:
-            with np.load(path, allow_pickle=False) as z:
-                out = {k: z[k] for k in z.files}
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-            raise ValueError(f"'{path}' is not a readable .npz file ({_no_pickle(e)})") from None
+            out = load_npz(path)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"'{path}' is not a readable .npz file: {_no_pickle(e)}") from None
+        _check_estimate(out, path)
         if "units" in out:
-            to_m = _metres_per(str(out["units"]))
+            to_m = UNITS[_declared(out["units"], path)]
         for k in _LENGTH_KEYS:
             if k in out:
                 out[k] = out[k] * to_m
@@ -474,13 +606,67 @@ def read_estimate(path, units: str | None = "m") -> dict[str, np.ndarray]:
     return dict(_c3d.read_labelled(path), units=np.array("mm"))
 
 
+# The arrays of an estimate or truth .npz that dlojax reads: (trailing shape, dtype kinds);
+# every one has a frame axis first.
+_ESTIMATE_LAYOUT = {
+    "markers": ((None, 3), "fiu"), "curve": ((None, 3), "fiu"), "points": ((None, 3), "fiu"),
+    "order": ((None,), "iu"), "labels": ((None,), "iu"), "visible": ((None,), "biu"),
+    "observed": ((None,), "biu"), "score": ((), "fiu"), "confidence": ((), "fiu"),
+    "ok": ((), "biu"), "status": ((), "iu"), "frame": ((), "iu"),
+}
+
+
+def _check_estimate(out: dict, path) -> None:
+    """A ValueError naming ``path`` where the arrays of an estimate or truth ``.npz`` are
+    not what dlojax writes: none of ``markers``, ``order``, ``labels``, an array of the
+    wrong rank or dtype, or arrays of different numbers of frames."""
+    if not {"markers", "order", "labels"} & set(out):
+        raise ValueError(f"'{path}' is not an estimate or ground truth: it has no array "
+                         f"'markers', 'order' or 'labels' (it has: "
+                         f"{', '.join(sorted(out)) or 'no arrays'})")
+    t, first = None, None
+    for k, (tail, kinds) in _ESTIMATE_LAYOUT.items():
+        if k not in out:
+            continue
+        a = out[k]
+        if a.dtype.kind not in kinds:
+            raise ValueError(f"'{path}': array '{k}' must hold numbers, got dtype {a.dtype}")
+        if a.ndim != 1 + len(tail) or any(n is not None and a.shape[1 + i] != n
+                                           for i, n in enumerate(tail)):
+            want = ", ".join(["T", *("K" if n is None else str(n) for n in tail)])
+            raise ValueError(f"'{path}': array '{k}' must have shape ({want}), got {a.shape}")
+        if t is None:
+            t, first = a.shape[0], k
+        elif a.shape[0] != t:
+            raise ValueError(f"'{path}': array '{k}' has {a.shape[0]} frames, '{first}' {t}")
+    for k in ("anchor", "spacing", "length"):
+        if k in out and out[k].dtype.kind not in "fiu":
+            raise ValueError(f"'{path}': array '{k}' must hold numbers, got dtype "
+                             f"{out[k].dtype}")
+
+
 def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
     """A labelled CSV (:data:`CSV_COLUMNS`) back into arrays, positions in metres (the
     unit read off the column names; ``to_m`` where they carry none)."""
     import csv
 
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    seen = looks_like(path)
+    if seen not in ("a text (CSV) file", "empty"):
+        raise ValueError(f"'{path}' is not a text CSV file (" + (
+            f"it looks like {seen})" if seen else "it holds binary data)"))
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            rows, lines = [], []
+            for r in reader:
+                if r:
+                    rows.append(r)
+                    lines.append(reader.line_num)
+    except UnicodeDecodeError as e:
+        raise ValueError(f"'{path}' is not a text (CSV) file: byte {e.start} is not "
+                         "UTF-8 text") from None
+    except csv.Error as e:
+        raise ValueError(f"'{path}' is not a readable CSV file ({e})") from None
     if not rows:
         raise ValueError(f"'{path}' is empty")
     header = [c.strip() for c in rows[0]]
@@ -489,68 +675,96 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
             for c in header]
     if len(units) > 1:
         raise ValueError(f"'{path}': position columns in more than one unit ({sorted(units)})")
-    declared = units.pop() if units else None
+    declared = _declared(units.pop(), path) if units else None
     if declared:
-        to_m = _metres_per(declared)
-    if not set(CSV_COLUMNS) <= set(base):
-        old = ("frame", "slot", "x", "y", "z", "observed")  # the layout before the audit columns
-        if not set(old) <= set(base):
-            raise ValueError(f"'{path}': not a labelled CSV (its header must name "
-                             f"{','.join(CSV_COLUMNS)}; found {','.join(header)})")
-        d = np.array([[float(r[base.index(c)]) for c in old] for r in rows[1:] if r], float)
-        d = d.reshape(-1, len(old))
-        fr, slot = d[:, 0].astype(np.int64), d[:, 1].astype(np.int64)
-        uf, fi = np.unique(fr, return_inverse=True)
-        n = int(slot.max()) + 1 if slot.size else 0
-        markers = np.full((uf.size, n, 3), np.nan)
-        observed = np.zeros((uf.size, n), bool)
-        markers[fi, slot] = d[:, 2:5] * to_m
-        observed[fi, slot] = d[:, 5] > 0
-        return {"frame": uf, "markers": markers, "observed": observed,
-                "ok": np.all(np.isfinite(markers), axis=(1, 2))}
-    col = {c: base.index(c) for c in CSV_COLUMNS}
-    body = [r for r in rows[1:] if r]
+        to_m = UNITS[declared]
+    old = ("frame", "slot", "x", "y", "z", "observed")  # the layout before the audit columns
+    layout = CSV_COLUMNS if set(CSV_COLUMNS) <= set(base) else old
+    if not set(layout) <= set(base):
+        found = ",".join(header)
+        found = found if len(found) <= 120 else found[:117] + "..."
+        raise ValueError(f"'{path}': not a labelled CSV (its header must name "
+                         f"{','.join(CSV_COLUMNS)}; found {found or 'nothing'})")
+    col = {c: base.index(c) for c in layout}
+    body, lines = rows[1:], lines[1:]
+    need = max(col.values()) + 1
+    for r, line in zip(body, lines):
+        if len(r) < need:
+            raise ValueError(f"'{path}': line {line} has {len(r)} fields, the header "
+                             f"{len(header)}")
 
-    def column(name, kind=float):
+    def column(name, whole=False):
         i = col[name]
+        strings = [r[i].strip() for r in body]
         try:
-            return np.array([kind(r[i]) if r[i] != "" else np.nan for r in body])
-        except (ValueError, IndexError):
-            raise ValueError(f"'{path}': column '{header[i]}' holds a value that is not a "
-                             "number") from None
+            values = np.array([float(x) if x else np.nan for x in strings], float)
+        except ValueError:
+            k = next(k for k, x in enumerate(strings) if not _is_number(x))
+            raise ValueError(f"'{path}': line {lines[k]}, column '{header[i]}': "
+                             f"{strings[k][:40]!r} is not a number") from None
+        if not whole:
+            return values
+        good = np.isfinite(values) & (values == np.round(values)) & (np.abs(values) < 2**53)
+        if not good.all():
+            k = int(np.argmin(good))
+            raise ValueError(f"'{path}': line {lines[k]}, column '{header[i]}': "
+                             f"{strings[k][:40]!r} is not a whole number")
+        return values.astype(np.int64)
 
-    frame, slot, row = (column(c).astype(np.int64) for c in ("frame", "slot", "row"))
-    line = column("line").astype(np.int64)
-    raw = np.stack([column(c) for c in ("raw_x", "raw_y", "raw_z")], -1) * to_m
-    xyz = np.stack([column(c) for c in ("x", "y", "z")], -1) * to_m
-    state = np.array([r[col["state"]] for r in body])
-    codes = {name: code for code, name in FrameStatus.NAMES.items()}
-    status_of = np.array([codes.get(r[col["status"]], -1) for r in body], np.int32)
+    def bounded(name, values, most):
+        if values.size and values.max() >= most:
+            k = int(np.argmax(values))
+            raise ValueError(f"'{path}': line {lines[k]}, column '{header[col[name]]}': "
+                             f"{values[k]} is out of range for a file of {len(body)} rows")
+        return int(values.max()) + 1 if values.size and values.max() >= 0 else 0
+
+    frame, slot = column("frame", whole=True), column("slot", whole=True)
     uf, fi = np.unique(frame, return_inverse=True)
     t = uf.size
+    n = bounded("slot", slot, max(len(body), 1))  # every frame has a row for each slot
     slots = slot >= 0
-    n = int(slot.max()) + 1 if slot.size else 0
-    m = int(row.max()) + 1 if row.size and row.max() >= 0 else 0
+    xyz = np.stack([column(c) for c in ("x", "y", "z")], -1) * to_m
     markers = np.full((t, n, 3), np.nan)
+    markers[fi[slots], slot[slots]] = xyz[slots]
+    if layout is old:
+        observed = np.zeros((t, n), bool)
+        observed[fi[slots], slot[slots]] = column("observed")[slots] > 0
+        return {"frame": uf, "markers": markers, "observed": observed,
+                "ok": np.all(np.isfinite(markers), axis=(1, 2))}
+    row, line = column("row", whole=True), column("line", whole=True)
+    # a frame's rows as read: the recording's padded rows, bounded as a CSV recording is
+    m = bounded("row", row, max(_CSV_MAX_BYTES // (40 * max(t, 1)), 1))
+    raw = np.stack([column(c) for c in ("raw_x", "raw_y", "raw_z")], -1) * to_m
+    state = np.array([r[col["state"]].strip() for r in body])
+    codes = {name: code for code, name in FrameStatus.NAMES.items()}
+    status_of = np.array([codes.get(r[col["status"]].strip(), -1) for r in body], np.int32)
     order = np.full((t, n), -1, np.int32)
     labels = np.full((t, m), -1, np.int32)
     points = np.full((t, m, 3), np.nan)
-    lines = np.full((t, m), -1, np.int64)
-    markers[fi[slots], slot[slots]] = xyz[slots]
+    lines_of = np.full((t, m), -1, np.int64)
     has_row = row >= 0
     order[fi[slots & has_row], slot[slots & has_row]] = row[slots & has_row]
     labels[fi[slots & has_row], row[slots & has_row]] = slot[slots & has_row]
     points[fi[has_row], row[has_row]] = raw[has_row]
-    lines[fi[has_row], row[has_row]] = line[has_row]
+    lines_of[fi[has_row], row[has_row]] = line[has_row]
     per_frame = np.zeros(t, np.int64)
     per_frame[fi] = np.arange(fi.size)  # any row of the frame: its flags are repeated
     return {"frame": uf, "markers": markers, "order": order, "labels": labels,
-            "points": points, "line": lines,
+            "points": points, "line": lines_of,
             "observed": np.zeros((t, n), bool) | (order >= 0),
             "state": state, "ok": column("ok")[per_frame] > 0.5,
             **({} if declared is None else {"units": np.array(declared)}),
-            "confidence": column("confidence")[per_frame], "score": np.nan_to_num(column("score")[per_frame], nan=-np.inf),
+            "confidence": column("confidence")[per_frame],
+            "score": np.nan_to_num(column("score")[per_frame], nan=-np.inf),
             "status": status_of[per_frame]}
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return bool(not text)
+    return True
 
 
 def read_anchor_track(path, n_frames: int):
@@ -563,10 +777,13 @@ def read_anchor_track(path, n_frames: int):
         raise FileNotFoundError(f"anchor track '{path}' does not exist")
     try:
         track = open_npy(path)
-    except (OSError, ValueError, EOFError) as e:
-        raise ValueError(f"'{path}' is not a readable .npy file ({_no_pickle(e)})") from None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"anchor track '{path}' is not a readable .npy file: "
+                         f"{_no_pickle(e)}") from None
     if tuple(track.shape) != (int(n_frames), 3):
         raise ValueError(
             f"anchor track '{path}' must have shape ({n_frames}, 3), got {tuple(track.shape)}"
         )
+    if track.dtype.kind not in "fiu":
+        raise ValueError(f"anchor track '{path}' must hold numbers, got dtype {track.dtype}")
     return track

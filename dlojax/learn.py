@@ -72,6 +72,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -80,6 +81,7 @@ import numpy as np
 import optax
 
 from dlojax import field as F
+from dlojax._ondisk import load_npz
 from dlojax.calibrate import calibrated_spec
 from dlojax.geometry import safe_arccos, safe_div, safe_norm, sinc_arc
 from dlojax.spec import DLOSpec
@@ -947,38 +949,80 @@ def load_fit(path):
         :class:`DLOSpec` it was fitted for (or None) and the meta dict.
 
     Raises:
-        ValueError: the file is not a parameter file of a known version or lacks a leaf.
+        FileNotFoundError: no such file.
+        ValueError: the file is not a parameter file of a known version, lacks a leaf, or
+            holds one that is not finite numbers of the leaf's shape (the message names
+            the file).
     """
-    with np.load(path, allow_pickle=False) as z:
-        keys = set(z.files)
-        if "format" not in keys or str(z["format"]) != _FORMAT:
-            raise ValueError(f"{path}: not a dlojax parameter file (no format {_FORMAT!r})")
-        if int(z["version"]) > _VERSION:
-            raise ValueError(f"{path}: parameter file version {int(z['version'])} is newer "
-                             f"than this dlojax reads ({_VERSION})")
-        leaves = {}
-        ref = F.default_params()
-        for name in F.FieldParams._fields:
-            k = f"param_{name}"
-            if k in keys:
-                leaves[name] = jnp.asarray(z[k], jnp.float32)
-            elif name in _SINCE_V2 and int(z["version"]) < 2:
-                # a fit from before the residual's tail: it had none, so the default one
-                leaves[name] = getattr(ref, name)
-            elif name in _SINCE_V3 and int(z["version"]) < 3:
-                # a fit from before the kink reading: its walk read none, so the default
-                leaves[name] = getattr(ref, name)
-            else:
-                raise ValueError(f"{path}: missing parameter {name!r}")
-        for name in F.FieldParams._fields:
-            if leaves[name].shape != getattr(ref, name).shape:
-                raise ValueError(f"{path}: parameter {name!r} has shape "
-                                 f"{leaves[name].shape}, expected {getattr(ref, name).shape}")
-        spec = None
-        if "n_markers" in keys:
-            sp = np.asarray(z["spacing"], float)
-            spec = DLOSpec(int(z["n_markers"]), float(sp) if sp.ndim == 0 else sp)
-        meta = json.loads(str(z["meta"])) if "meta" in keys else {}
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"parameter file '{path}' does not exist")
+    try:
+        z = load_npz(path)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"'{path}' is not a dlojax parameter file (written by dlojax fit): "
+                         f"{e}") from None
+    fmt = z.get("format")
+    if fmt is None or fmt.dtype.kind not in "US" or fmt.ndim or str(fmt) != _FORMAT:
+        raise ValueError(f"'{path}' is not a dlojax parameter file (no format {_FORMAT!r}; "
+                         f"it has: {', '.join(sorted(z)) or 'no arrays'})")
+
+    def number(key, kinds="iu"):
+        a = z[key]
+        if a.dtype.kind not in kinds or a.size != 1 or not np.isfinite(a).all():
+            raise ValueError(f"'{path}': '{key}' must be one number, got "
+                             f"{a.item() if a.size == 1 else a.shape!r}")
+        return a.item()
+
+    if "version" not in z:
+        raise ValueError(f"'{path}' is not a dlojax parameter file (no 'version')")
+    version = int(number("version"))
+    if version > _VERSION:
+        raise ValueError(f"'{path}': parameter file version {version} is newer than this "
+                         f"dlojax reads ({_VERSION})")
+    leaves = {}
+    ref = F.default_params()
+    for name in F.FieldParams._fields:
+        k = f"param_{name}"
+        if k in z:
+            a = z[k]
+            want = np.shape(getattr(ref, name))
+            if a.dtype.kind not in "fiu":
+                raise ValueError(f"'{path}': parameter {name!r} must hold numbers, got "
+                                 f"dtype {a.dtype}")
+            if a.shape != want:
+                raise ValueError(f"'{path}': parameter {name!r} has shape {a.shape}, "
+                                 f"expected {want}")
+            if not np.all(np.abs(a) <= np.finfo(np.float32).max):  # False for NaN too
+                raise ValueError(f"'{path}': parameter {name!r} holds numbers that are not "
+                                 f"finite ({a.tolist()})")
+            leaves[name] = jnp.asarray(a, jnp.float32)
+        elif name in _SINCE_V2 and version < 2:
+            # a fit from before the residual's tail: it had none, so the default one
+            leaves[name] = getattr(ref, name)
+        elif name in _SINCE_V3 and version < 3:
+            # a fit from before the kink reading: its walk read none, so the default
+            leaves[name] = getattr(ref, name)
+        else:
+            raise ValueError(f"'{path}': missing parameter {name!r}")
+    spec = None
+    if "n_markers" in z:
+        sp = z.get("spacing")
+        if sp is None or sp.dtype.kind not in "fiu" or sp.ndim > 1:
+            raise ValueError(f"'{path}': 'spacing' must be one number, or one a gap")
+        try:
+            spec = DLOSpec(int(number("n_markers")),
+                           float(sp) if sp.ndim == 0 else sp.astype(float))
+        except ValueError as e:
+            raise ValueError(f"'{path}': its 'n_markers' and 'spacing' are no cable ({e})"
+                             ) from None
+    meta = {}
+    if "meta" in z:
+        try:
+            meta = json.loads(str(z["meta"])) if z["meta"].dtype.kind in "US" else None
+        except ValueError:
+            meta = None
+        if not isinstance(meta, dict):
+            raise ValueError(f"'{path}': 'meta' is not the JSON object dlojax fit writes")
     return F.FieldParams(**leaves), spec, meta
 
 

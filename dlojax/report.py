@@ -99,9 +99,12 @@ def evaluate_files(pred_path, truth_path, units: str | None = None) -> dict[str,
     missing = [k for k in ("markers", "visible", "labels", "curve", "length") if k not in truth]
     if missing:
         raise ValueError(f"'{truth_path}' is not a ground truth (lacks {', '.join(missing)})")
+    if "markers" not in pred:
+        raise ValueError(f"'{pred_path}' is not an estimate (it has no 'markers')")
     if pred["markers"].shape[:2] != truth["markers"].shape[:2]:
         raise ValueError(
-            f"estimate and truth do not match: markers {pred['markers'].shape[:2]} "
+            f"estimate '{pred_path}' and truth '{truth_path}' do not match: markers "
+            f"{pred['markers'].shape[:2]} "
             f"vs {truth['markers'].shape[:2]} (frames, slots)"
         )
     ratio = _scale_ratio(pred["markers"], truth["markers"])
