@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
+import jax
 import numpy as np
 
 from dlojax.parallel import map_slices
@@ -86,6 +87,7 @@ def estimate_chunks(
     samples: int = 128,
     refine: bool = True,
     jit: bool = True,
+    start: int = 0,
 ) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
     """Runs ``estimate`` over frames ``0..n_frames-1`` in chunks, in order.
 
@@ -101,6 +103,8 @@ def estimate_chunks(
         params, samples, refine: passed on to ``estimate``.
         jit: compile ``estimate`` once for the chunk shape (set False for a function that
             cannot be traced).
+        start: the first frame (a multiple of ``chunk``, e.g. where an interrupted run
+            stopped): frames before it are not estimated.
 
     Yields:
         ``(a, b, est)`` with ``est`` a dict of numpy arrays (the Estimate's fields) for
@@ -150,15 +154,13 @@ def estimate_chunks(
             fields["labels"] = fields["labels"][:, :rows]
         return a, b, fields
 
-    # One chunk in flight while the previous one is written: JAX dispatches asynchronously.
-    pending = None
-    for a in range(0, n_frames, k):
-        job = submit(a)
-        if pending is not None:
-            yield finish(pending)
-        pending = job
-    if pending is not None:
-        yield finish(pending)
+    # each chunk handed on as soon as it is done (a batch cut over the cores is computed
+    # by the time the call returns: holding one back would only delay what a progress
+    # bar and an interrupted run see)
+    if start % k:
+        raise ValueError(f"start must be a multiple of the chunk ({k}), got {start}")
+    for a in range(int(start), n_frames, k):
+        yield finish(submit(a))
 
 
 def track_chunks(
@@ -171,6 +173,8 @@ def track_chunks(
     samples: int = 128,
     refine: bool = True,
     options=None,
+    start: int = 0,
+    state=None,
 ) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
     """As :func:`estimate_chunks`, the frames labelled by tracking
     (:func:`dlojax.tracking.track`), the tracker's state carried from chunk to chunk,
@@ -178,7 +182,10 @@ def track_chunks(
     reconstructed from its tracked labels by :func:`dlojax.estimate`. Chunks are rounded
     up to whole tracking windows (:attr:`dlojax.tracking.TrackOptions.window`), which is
     what makes their labels those of one call, and padded as :func:`estimate_chunks`
-    pads them."""
+    pads them. Each chunk's dict also holds ``track_state``, the tracker's
+    :class:`~dlojax.tracking.TrackState` after it: with ``start`` (a multiple of the
+    rounded chunk) and that ``state``, a run goes on from where it stopped with the labels
+    of one call."""
     from dlojax.estimator import estimate
     from dlojax.tracking import TrackOptions, track
 
@@ -187,8 +194,9 @@ def track_chunks(
     options = TrackOptions() if options is None else options
     window = options.window
     k = -(-int(chunk) // window) * window
-    state = None
-    for a in range(0, n_frames, k):
+    if start % k:
+        raise ValueError(f"start must be a multiple of the chunk ({k} frames), got {start}")
+    for a in range(int(start), n_frames, k):
         b = min(a + k, n_frames)
         # the last chunk padded with empty frames (after the real ones: a tracker looks
         # back only), and the rows as estimate_chunks pads them, so that every chunk, of
@@ -208,4 +216,5 @@ def track_chunks(
         fields["fresh"] = tr.fresh
         fields = {name: np.asarray(v)[: b - a] for name, v in fields.items()}
         fields["labels"] = fields["labels"][:, :rows]
+        fields["track_state"] = jax.tree_util.tree_map(np.asarray, state)
         yield a, b, fields

@@ -71,12 +71,7 @@ def _load_params(path, spec):
     than the one being labelled."""
     from dlojax import learn
 
-    if not Path(path).is_file():
-        raise CLIError(f"parameter file '{path}' does not exist")
-    try:
-        params, fitted_for, meta = learn.load_fit(path)
-    except (ValueError, OSError, EOFError) as e:
-        raise CLIError(f"parameter file '{path}' cannot be read: {io._no_pickle(e)}") from None
+    params, fitted_for, meta = learn.load_fit(path)  # its errors name the file
     if fitted_for is None:
         return params, spec
     nominal = np.asarray(meta.get("nominal_spacing", fitted_for.gaps), float)
@@ -345,6 +340,24 @@ def _show_progress(args) -> bool:
     return sys.stderr.isatty()
 
 
+def _run_key(args) -> str:
+    """What a run is: its input and every option that changes the output, with the
+    files' sizes and times, so that --resume never continues a different run."""
+    import hashlib
+    import json
+
+    def stat(path):
+        if path is None:
+            return None
+        st = Path(path).stat()
+        return [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
+
+    what = {k: v for k, v in sorted(vars(args).items())
+            if k not in ("func", "progress", "resume", "strict", "out")}
+    what["files"] = [stat(args.input), stat(args.anchor_track), stat(args.params)]
+    return hashlib.sha256(json.dumps(what, default=str).encode()).hexdigest()[:32]
+
+
 def _label_run(args, rec, spec, params, anchor, units, rate, show):
     """Labels the recording chunk by chunk into the output; returns the status counts and
     the checks' findings as (line, grave) pairs."""
@@ -359,42 +372,74 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
         estimate = functools.partial(estimate, tangent=args.tangent)
     t = rec.n_frames
     writer = io.open_estimate_writer(
-        args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, units, rate
+        args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, units, rate,
+        run_key=None if Path(args.out).suffix.lower() == ".c3d" else _run_key(args),
+        resume=args.resume,
     )
+    start = writer.pos
     gaps = np.asarray(spec.gaps, np.float64)
     counts: dict[str, int] = {}
     spacing = SpacingCheck(spec.n_markers, gaps)
     count = MarkerCountCheck(gaps)
     fixed = FixedEndCheck(gaps) if anchor is None else None
     swaps = SlotJumpCheck() if anchor is None else None
+
+    def judge(a, b, est):
+        """Folds frames a..b-1 into the counts and the checks."""
+        pts = rec.chunk(a, b)
+        # frames in doubt keep their chains: the gaps are judged on them too
+        kept = est["ok"] | (est["status"] == FrameStatus.IN_DOUBT)
+        spacing.add(pts, est["order"], kept)
+        count.add(pts, est["order"], est["labels"], est["ok"])
+        if fixed is not None:
+            fixed.add(pts, est["order"], est["ok"])
+            swaps.add(pts, est["order"], kept)
+        for name, n in status_summary(est["status"]).items():
+            counts[name] = counts.get(name, 0) + n
+        return pts
+
+    if start:  # what the interrupted run finished: judged again, not labelled again
+        if show:
+            print(f"{PROG} label: resuming '{args.out}' after frame {start} of {t}",
+                  file=sys.stderr, flush=True)
+        for a in range(0, start, args.chunk):
+            b = min(a + args.chunk, start)
+            judge(a, b, writer.read_back(a, b))
     cache = compile_cache_dir()
     waiting = (f"compiling for {bucket_rows(rec.n_rows)} rows x {args.chunk} frames "
                f"(once per shape{'; kept for later runs' if cache else ''})")
     try:
         with Progress(t, "label", enabled=show, waiting=waiting) as bar:
+            bar.done = start  # counted done, not timed: the rate is of this run's frames
             if args.track:
+                saved = writer.resumed_state()
+                state = None
+                if saved is not None:
+                    from dlojax.tracking import TrackState
+
+                    state = TrackState(**saved)
                 chunks = track_chunks(rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
                                       params=params, samples=args.samples,
-                                      refine=not args.no_refine)
+                                      refine=not args.no_refine, start=start, state=state)
             else:
                 chunks = estimate_chunks(
                     estimate, rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
                     params=params, samples=args.samples, refine=not args.no_refine,
+                    start=start,
                 )
             for a, b, est in chunks:
-                pts = rec.chunk(a, b)
+                pts = judge(a, b, est)
                 writer.write(est, points=pts,
                              lines=None if rec.lines is None else rec.lines[a:b])
-                # frames in doubt keep their chains: the gaps are judged on them too
-                kept = est["ok"] | (est["status"] == FrameStatus.IN_DOUBT)
-                spacing.add(pts, est["order"], kept)
-                count.add(pts, est["order"], est["labels"], est["ok"])
-                if fixed is not None:
-                    fixed.add(pts, est["order"], est["ok"])
-                    swaps.add(pts, est["order"], kept)
-                for name, n in status_summary(est["status"]).items():
-                    counts[name] = counts.get(name, 0) + n
+                tracked = est.get("track_state")
+                writer.commit(None if tracked is None else tracked._asdict())
                 bar.update(b - a)
+    except KeyboardInterrupt:
+        writer.keep()
+        if writer.run_key is not None and writer.pos:
+            print(f"\n{PROG} label: interrupted after {writer.pos} of {t} frames; run the "
+                  "same command with --resume to go on from there", file=sys.stderr)
+        raise
     except BaseException:
         writer.abort()
         raise
@@ -603,6 +648,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "printed)")
     lab.add_argument("--params", metavar="P.npz", help="estimator parameters from a fit")
     lab.add_argument("--out", required=True, help="output: .npz, .csv or .c3d")
+    lab.add_argument("--resume", action="store_true",
+                     help="go on from the last finished chunk of an interrupted run of the "
+                     "same command (npz or CSV output): the output is the same as an "
+                     "uninterrupted run's")
     prog = lab.add_mutually_exclusive_group()
     prog.add_argument("--progress", dest="progress", action="store_true", default=None,
                       help="always show the progress bar (default: only on a terminal)")

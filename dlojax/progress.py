@@ -104,7 +104,8 @@ class Progress:
             text = text.replace(f" ({(self.waiting or ' ').split(' ')[0]} done)", "")
             wait = "" if self._first is None else self._first[0] - self.start
             if wait and self.waiting and wait >= 1.0:
-                elapsed += f" ({format_duration(wait)} of it {self.waiting.split(' ')[0]})"
+                elapsed += (f" ({format_duration(wait)} to the first frames: "
+                            f"{self.waiting.split(' ')[0]})")
             self.stream.write(f"\r{text} in {elapsed}\x1b[K\n")
             self.stream.flush()
 

@@ -265,6 +265,9 @@ def test_evaluate_reads_each_file_in_its_unit_or_refuses(rec, capsys):
         out = capsys.readouterr().out
         head, _, row = out.splitlines()[:3]
         tables[name] = dict(zip(head.split("|")[2:-1], row.split("|")[2:-1]))
+        # what a CSV cannot give is said, not left out without a word
+        assert ("note: length and cross-section errors need the centerline" in out) == (
+            name == "lab.csv")
     npz, csv = tables["lab.npz"], tables["lab.csv"]
     assert float(csv[" match M "]) > 0.5  # mm read as mm: not the 0.000 of m against mm
     for k in (" frames exact % ", " markers right % ", " match M "):
