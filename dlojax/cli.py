@@ -176,33 +176,42 @@ def _check_scale(rec, spacing_m: float, units: str, spacing) -> tuple[str | None
     return (text, None) if not 1 / 8 <= ratio <= 8 else (None, text)
 
 
-def _check_anchor(rec, anchor, length_m: float, units: str) -> str | None:
-    """A problem where the anchor lies farther from every detection than the cable is long
-    (in most frames): the wrong unit, or the wrong frame of reference."""
+def _check_anchor(rec, anchor, length_m: float, spacing_m: float, units: str) -> str | None:
+    """A problem where the anchor's numbers look like another unit than the one they are
+    read in (the clamp, next to slot 0, lies much nearer the detections read so), or lie
+    farther from every detection than the cable is long (in most frames)."""
     t = rec.n_frames
     idx = np.unique(np.linspace(0, t - 1, min(t, 200)).astype(int))
-    far = []
+    seen = []
     for i in idx:
         p = rec.chunk(int(i), int(i) + 1)[0]
         p = p[np.all(np.isfinite(p), axis=-1)].astype(np.float64)
         a = np.asarray(anchor(int(i), int(i) + 1)[0] if callable(anchor) else anchor, float)
         if len(p) and np.all(np.isfinite(a)):
-            far.append((np.linalg.norm(p - a, axis=-1).min(), a, p))
-    if not far:
+            seen.append((a, p))
+    if not seen:
         return None
-    d = float(np.median([f[0] for f in far]))
-    if d <= max(length_m, 1e-9):
-        return None
-    hint = "is it in the same unit and frame as the recording?"
+
+    def nearest(k):
+        """Median over the frames of the anchor's distance, its numbers scaled by k, to
+        the nearest detection."""
+        return float(np.median([np.linalg.norm(p - a * k, axis=-1).min() for a, p in seen]))
+
+    d = nearest(1.0)
+    shown = f"the anchor is {d / io.UNITS[units]:.4g} {units} from the nearest detection"
     for u in io.UNITS:
         k = io.UNITS[u] / io.UNITS[units]  # the anchor's numbers read in u instead
-        if u != units and np.median([np.linalg.norm(p - a * k, axis=-1).min()
-                                     for _, a, p in far]) <= length_m:
-            hint = (f"its numbers look like {u}: every number given is read in {units} "
-                    f"(--units), so give the anchor in {units}")
-    return (f"the anchor is {d / io.UNITS[units]:.4g} {units} from the nearest detection in "
-            f"most frames, farther than the cable is long "
-            f"({length_m / io.UNITS[units]:.4g} {units}): {hint}")
+        # slot 0 is within a spacing or so of the clamp: read in u, the anchor would be
+        # there, and it is not as given
+        if u != units and d > 0.5 * spacing_m and nearest(k) < min(d / 4, spacing_m):
+            return (f"{shown} in most frames, {nearest(k) / io.UNITS[units]:.3g} {units} if its "
+                    f"numbers are in {u}: every number given is read in {units} (--units), "
+                    f"so give the anchor in {units}")
+    if d <= max(length_m, 1e-9):
+        return None
+    return (f"{shown} in most frames, farther than the cable is long "
+            f"({length_m / io.UNITS[units]:.4g} {units}): is it in the unit and frame of "
+            "the recording?")
 
 
 def _columns(text):
@@ -282,7 +291,7 @@ def cmd_label(args) -> int:
     warnings += [warning] if warning else []
     if anchor is not None:
         length = float(np.broadcast_to(gaps, (spec.n_markers - 1,)).sum())
-        problem = _check_anchor(rec, anchor, length, units)
+        problem = _check_anchor(rec, anchor, length, float(gaps.mean()), units)
         problems += [problem] if problem else []
     if problems and args.strict is not False:
         raise CLIError(problems[0] + " (--no-strict to label all the same)")

@@ -39,6 +39,15 @@ def rec(tmp_path_factory):
                    delimiter=",")
     np.save(d / "anchor_mm.npy", np.asarray(r.anchor) * 1e3)
     np.save(d / "anchor_m.npy", np.asarray(r.anchor))
+    # the same with the clamp 16 cm from the tracker's origin: an anchor in m read as mm
+    # lies at the origin, within a cable length of the detections but two spacings from
+    # the end it holds
+    near = offset - [0.15, 0.05, 0.0]
+    with open(d / "origin.csv", "w") as f:
+        f.write("frame,x,y,z\n")
+        np.savetxt(f, np.column_stack([fi, pts[fi, ri] - near * 1e3]),
+                   fmt=["%d"] + ["%.6f"] * 3, delimiter=",")
+    np.save(d / "origin_anchor_m.npy", np.asarray(r.anchor) - near)
     return d, r
 
 
@@ -84,6 +93,10 @@ def test_an_anchor_in_metres_with_units_mm_is_refused(rec, capsys):
     rc = _label(d, "--markers", N, "--spacing", SPACING_MM, "--units", "mm", "--anchor",
                 0.1, 0.2, 0.3, out="x.npz")
     assert rc == 1 and "anchor" in capsys.readouterr().err
+    rc = main(["label", str(d / "origin.csv"), "--markers", str(N), "--spacing",
+               str(SPACING_MM), "--units", "mm", "--anchor-track",
+               str(d / "origin_anchor_m.npy"), *RUN, "--out", str(d / "x.npz")])
+    assert rc == 1 and "if its numbers are in m" in capsys.readouterr().err
 
 
 def test_one_marker_too_few_exits_3_naming_markers(rec, capsys):
