@@ -82,16 +82,62 @@ def cycle(frames: np.ndarray, n_base: int) -> np.ndarray:
     return np.where(phase < n_base, phase, period - phase)
 
 
-def write_recording(path: Path, n_frames: int, base: np.ndarray, chunk: int = 65536):
+FAULTS = {"nan burst": 0.02, "empty": 0.01, "strays": 0.05, "duplicated rows": 0.01,
+          "full (3N detections)": 0.005, "inf": 0.005}
+"""Tracker faults a --faults recording injects, and the share of frames each hits: NaN
+rows in bursts of frames, frames with no detection, 1-3 strays, a detection repeated
+exactly, frames whose every one of the 3N rows holds a detection, an inf coordinate."""
+
+
+def inject_faults(points: np.ndarray, frames: np.ndarray, n_markers: int,
+                  counts: dict) -> np.ndarray:
+    """``points`` (K, M, 3) with the :data:`FAULTS` injected into a copy with 3N rows,
+    drawn from each frame's number (the same faults wherever a chunk starts); counts the
+    frames each fault hit into ``counts``."""
+    k = points.shape[0]
+    out = np.full((k, 3 * n_markers, 3), np.nan, np.float32)
+    out[:, : points.shape[1]] = points[:, : 3 * n_markers]
+    for i, f in enumerate(frames):
+        rng = np.random.default_rng(int(f) * 7919 + 1)
+        u = rng.random(len(FAULTS))
+        seen = np.flatnonzero(np.isfinite(out[i]).all(-1))
+        centre = out[i][seen].mean(0) if seen.size else np.zeros(3, np.float32)
+        free = np.flatnonzero(~np.isfinite(out[i]).all(-1))
+        hit = dict(zip(FAULTS, u < np.array(list(FAULTS.values())), strict=True))
+        hit["nan burst"] = (int(f) // 25) % 50 == 0  # 25 frames in a row, every 1250
+        if hit["nan burst"] and seen.size:
+            out[i, rng.choice(seen, size=max(1, seen.size // 3), replace=False)] = np.nan
+        if hit["strays"] and free.size:
+            n = min(free.size, int(rng.integers(1, 4)))
+            out[i, free[:n]] = centre + rng.normal(scale=0.5, size=(n, 3))
+            free = free[n:]
+        if hit["duplicated rows"] and seen.size and free.size:
+            out[i, free[0]] = out[i, rng.choice(seen)]
+        if hit["full (3N detections)"]:
+            gone = ~np.isfinite(out[i]).all(-1)
+            out[i, gone] = centre + rng.normal(scale=0.5, size=(int(gone.sum()), 3))
+        if hit["inf"] and seen.size:
+            out[i, rng.choice(seen), int(rng.integers(3))] = np.inf
+        if hit["empty"]:
+            out[i] = np.nan
+        for name, h in hit.items():
+            counts[name] = counts.get(name, 0) + int(h)
+    return out
+
+
+def write_recording(path: Path, n_frames: int, base: np.ndarray, chunk: int = 65536,
+                    faults_for: int | None = None, counts: dict | None = None):
     """Writes ``n_frames`` frames cycling through ``base`` (see :func:`cycle`), a chunk at
-    a time."""
-    m = base.shape[1]
+    a time; with ``faults_for`` = N, the :data:`FAULTS` injected (counted in ``counts``)."""
+    m = base.shape[1] if faults_for is None else 3 * faults_for
     w = NpzStreamWriter(path, {"points": ((n_frames, m, 3), np.float32),
                                "frame": ((n_frames,), np.int64)})
     for a in range(0, n_frames, chunk):
         b = min(a + chunk, n_frames)
-        w.write({"points": base[cycle(np.arange(a, b), base.shape[0])],
-                 "frame": np.arange(a, b)})
+        pts = base[cycle(np.arange(a, b), base.shape[0])]
+        if faults_for is not None:
+            pts = inject_faults(pts, np.arange(a, b), faults_for, counts)
+        w.write({"points": pts, "frame": np.arange(a, b)})
     w.close()
 
 
@@ -116,7 +162,7 @@ def run_label(rec: Path, out: Path, n_markers: int, spacing: float, chunk: int, 
                DLOJAX_COMPILE_CACHE="off", JAX_COMPILATION_CACHE_DIR="")
     cmd = [sys.executable, "-m", "dlojax", "label", str(rec), "--markers", str(n_markers),
            "--spacing", f"{spacing:.9g}", "--chunk", str(chunk), "--progress", "--out", str(out),
-           *extra]
+           "--no-strict", *extra]  # a benchmark: no anchor, and the checks say so
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True)
     stdout = proc.stdout.read()
@@ -140,6 +186,9 @@ def main(argv=None):
                     help="with --track, frames compared with one track call (3 chunks)")
     ap.add_argument("--workdir", help="where the recording and estimate go (default: a "
                     "temporary folder, removed after)")
+    ap.add_argument("--faults", action="store_true",
+                    help="a soak: tracker faults injected (NaN bursts, empty and full "
+                    "frames, strays, duplicated rows, inf), every frame checked out in order")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", choices=("moving", "swung"), default="moving",
                     help="the base recording: the simulated moving cable (fast: most of its "
@@ -154,9 +203,12 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
         tmp = Path(tmp)
         rows = []
+        injected: dict = {}
         for label, t in (("floor (2 chunks)", 2 * args.chunk), ("long recording", args.frames)):
             rec = tmp / f"rec_{t}.npz"
-            write_recording(rec, t, base)
+            injected.clear()
+            write_recording(rec, t, base, faults_for=args.markers if args.faults else None,
+                            counts=injected)
             in_mb = rec.stat().st_size / 2**20
             seconds, rss, summary = run_label(rec, tmp / f"est_{t}.npz", args.markers, spacing,
                                               args.chunk, extra)
@@ -164,6 +216,9 @@ def main(argv=None):
             ok, _ = npz_member(out, "ok")
             curve, _ = npz_member(out, "curve")
             assert ok.shape == (t,) and curve.shape[0] == t, "output lost frames"
+            frame, _ = npz_member(out, "frame")
+            in_order = bool(np.array_equal(np.asarray(frame[:]), np.arange(t)))
+            assert in_order, "output frames out of order"
             rows.append({"run": label, "frames": t, "input MiB": in_mb,
                          "output MiB": out.stat().st_size / 2**20, "seconds": seconds,
                          "frames/s": t / seconds, "peak RSS MiB": rss,
@@ -200,6 +255,11 @@ def main(argv=None):
         f"{hi['peak RSS MiB'] - lo['peak RSS MiB']:+.0f} MiB from the floor; holding its "
         f"output in memory would take {hi['output MiB']:.0f} MiB.",
     ]
+    if args.faults:
+        lines += ["", f"Faults injected into the long recording (frames hit; a frame may have "
+                  f"several): " + ", ".join(f"{k} {v:,}" for k, v in injected.items())
+                  + ". Every frame came out, in order (the output's `frame` is 0..T-1); the "
+                  "command's summary of the frames by reason: " + hi["summary"]]
     if agree is not None:
         lines += ["", f"Labels of the first {agree[1]:,} frames: {agree[0]:,} the same as one "
                   f"`dlojax.track` call on those frames."]
@@ -211,7 +271,8 @@ def main(argv=None):
     results.mkdir(parents=True, exist_ok=True)
     small = "" if args.frames >= 1_000_000 else "_small"
     name = (f"bench_long_recording{'_track' if args.track else ''}"
-            f"{'_swung' if args.data == 'swung' else ''}{small}.md")
+            f"{'_swung' if args.data == 'swung' else ''}{'_faults' if args.faults else ''}"
+            f"{small}.md")
     (results / name).write_text(table + "\n")
 
 
