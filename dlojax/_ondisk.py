@@ -206,6 +206,17 @@ def _stored_crc(path, start: int, size: int) -> int:
     return crc
 
 
+def _check_member(zf, info, key) -> None:
+    """Refuses a zipped member ``key`` whose .npy header is damaged, holds Python objects,
+    or announces more or fewer bytes than the member has."""
+    with zf.open(info) as f:
+        shape, _, dtype = _member_header(f, key)
+        at = f.tell()
+    if dtype.hasobject:
+        raise ValueError(f"its array '{key}': {OBJECTS}")
+    _check_size(shape, dtype, info.file_size - at, f"its array '{key}'")
+
+
 def npz_member(path, key):
     """The member ``key`` of an ``.npz``: on disk if stored uncompressed, else loaded.
 
@@ -225,12 +236,7 @@ def npz_member(path, key):
                 return None, names
             info = zf.getinfo(key + ".npy")
             if info.compress_type != zipfile.ZIP_STORED:
-                with zf.open(info) as f:
-                    shape, _, dtype = _member_header(f, key)
-                    at = f.tell()
-                if dtype.hasobject:
-                    raise ValueError(f"its array '{key}': {OBJECTS}")
-                _check_size(shape, dtype, info.file_size - at, f"its array '{key}'")
+                _check_member(zf, info, key)
                 with np.load(path, allow_pickle=False) as z:
                     return z[key], names
         with open(path, "rb") as f:
@@ -272,13 +278,7 @@ def load_npz(path) -> dict[str, np.ndarray]:
             for info in zf.infolist():
                 if not info.filename.endswith(".npy"):
                     continue
-                key = info.filename[:-4]
-                with zf.open(info) as f:
-                    shape, _, dtype = _member_header(f, key)
-                    at = f.tell()
-                if dtype.hasobject:
-                    raise ValueError(f"its array '{key}': {OBJECTS}")
-                _check_size(shape, dtype, info.file_size - at, f"its array '{key}'")
+                _check_member(zf, info, info.filename[:-4])
         with np.load(path, allow_pickle=False) as z:
             for k in z.files:
                 out[k] = z[k]
