@@ -1155,11 +1155,13 @@ def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
 def frame_in_doubt(points, lab: Labeling, spec, params):
     """:func:`chain_doubt` of one frame's detection rows ``points`` (M, 3), NaN rows empty,
     and its labeling ``lab`` (no batch axis). A frame with too few detections for any
-    chain is not in doubt: no wider search can find one (and an empty frame, such as the
-    padding of a batch, would otherwise cost a wide search)."""
+    chain, or flagged non-finite, is not in doubt: no wider search changes its status
+    (and an empty frame, such as the padding of a batch, would otherwise cost a wide
+    search)."""
     pts, valid, _ = _sanitize(points)
+    # a frame flagged too few or non-finite keeps its status whatever a search finds
     return (chain_doubt(pts, valid, lab.order, lab.labels, lab.ok, spec, params)
-            & (lab.status != FrameStatus.TOO_FEW))
+            & (lab.status != FrameStatus.TOO_FEW) & (lab.status != FrameStatus.NON_FINITE))
 
 
 CONFIDENT = 0.5
@@ -1543,6 +1545,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         raise ValueError(f"max_skip must be >= 1 or None, got {max_skip}")
     if n_starts is not None and int(n_starts) < 1:
         raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
+    if pts.shape[0] == 0:  # an empty batch: nothing to walk (the walk's queue needs a frame)
+        return _empty_labeling(pts.shape[1], spec.n_markers, pts.dtype)
     kw = dict(spec=spec, params=params, max_skip=F.max_steps(spec.n_markers, max_skip),
               tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
               has_anchor=has_anchor, tie_margin=float(tie_margin), merges=bool(merges))
@@ -1579,6 +1583,13 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     elif wide:
         greedy = _widen(pts, a, greedy, wide, dict(kw, n_starts=wide_starts))
     return _judge_core(pts, greedy, spec, params)
+
+
+def _empty_labeling(m: int, n: int, dtype) -> Labeling:
+    """The :class:`Labeling` of a batch of no frames, M rows and N slots."""
+    return Labeling(order=jnp.zeros((0, n), jnp.int32), labels=jnp.zeros((0, m), jnp.int32),
+                    score=jnp.zeros((0,), dtype), ok=jnp.zeros((0,), bool),
+                    status=jnp.zeros((0,), jnp.int32), confidence=jnp.zeros((0,), dtype))
 
 
 def _widen(pts, a, greedy: Labeling, wide, kw) -> Labeling:

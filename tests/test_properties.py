@@ -651,10 +651,6 @@ def test_an_empty_batch_reconstructs_and_tracks_to_empty_results(dtype):
         dlojax.track(pts, SPEC2)
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=(
-    "label of an empty batch (0, M, 3) raises TypeError ('Slice size at index 0 in gather op "
-    "is out of range') while tracing _label_batch: the walk queue's while_loop body gathers "
-    "points[f] from a zero-length frame axis; reconstruct and track return empty results"))
 @pytest.mark.parametrize("anchored", [True, False])
 def test_an_empty_batch_is_labelled(anchored):
     pts = np.zeros((0, rows(2), 3), np.float32)
@@ -662,9 +658,6 @@ def test_an_empty_batch_is_labelled(anchored):
     assert lab.order.shape == (0, 2) and lab.status.shape == (0,)
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=(
-    "estimate of an empty batch (0, M, 3) raises TypeError from the labeling's walk "
-    "queue (see test_an_empty_batch_is_labelled)"))
 def test_an_empty_batch_is_estimated():
     est = dlojax.estimate(np.zeros((0, rows(2), 3), np.float32), SPEC2, anchor=np.zeros(3))
     assert est.markers.shape == (0, 2, 3) and est.status.shape == (0,)
@@ -717,12 +710,6 @@ def test_a_burst_read_a_slot_short_from_the_anchor_is_not_ok():
                                                                    lab.order[0])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a frame with a non-finite row is in doubt (frame_in_doubt = ~ok | ...), so label "
-    "searches it wide although its status is NON_FINITE whatever the search finds: one "
-    "such frame in a batch costs the whole wide search (padded to 16 frames), 0.3 s -> "
-    "11.5 s a call at N = 12, M = 40 with an anchor on this CPU; TOO_FEW frames are "
-    "already exempt"))
 def test_a_frame_with_a_non_finite_row_is_not_searched_wide():
     from dlojax.labeling import frame_in_doubt
 
