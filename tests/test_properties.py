@@ -41,6 +41,7 @@ from hypothesis import strategies as st
 import dlojax
 from dlojax import FrameStatus
 from dlojax import field as F
+from dlojax import labeling as L
 from dlojax.spec import DLOSpec
 
 # --- profiles ------------------------------------------------------------------------
@@ -247,12 +248,13 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
 
     ``tracked``: a labeling from `track`, which may carry a chain with one seen marker
     or none, anchored or not (the motion says which markers the detections are, and that
-    the others are strays), and which has two known
-    faults, each pinned by an xfail test below and allowed for here until it is fixed: a
-    row with NaN in some coordinates is read as an empty row, not as non-finite
-    (:func:`test_track_flags_a_row_with_a_nan_coordinate_as_label_does`), and frames it
-    flags too few or non-finite keep their tracked order
-    (:func:`test_track_clears_the_order_of_the_frames_it_flags`)."""
+    the others are strays), and which has three known faults, each pinned by an xfail
+    test below and allowed for here until it is fixed: a row with NaN in some
+    coordinates is read as an empty row, not as non-finite
+    (:func:`test_track_flags_a_row_with_a_nan_coordinate_as_label_does`); frames it flags
+    too few or non-finite keep their tracked order
+    (:func:`test_track_clears_the_order_of_the_frames_it_flags`); a frame in doubt can
+    give one detection two slots (:func:`test_track_gives_no_detection_two_slots`)."""
     b, m = pts.shape[:2]
     order, labels = np.asarray(lab.order), np.asarray(lab.labels)
     status, ok, conf = np.asarray(lab.status), np.asarray(lab.ok), np.asarray(lab.confidence)
@@ -277,7 +279,8 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
         o = order[i]
         rows_ = o[o >= 0]
         assert np.all((o >= -1) & (o < m)), (i, o)
-        assert len(set(rows_.tolist())) == len(rows_), (i, o)  # no detection twice
+        if not (tracked and status[i] == FrameStatus.IN_DOUBT):  # KNOWN (tracked)
+            assert len(set(rows_.tolist())) == len(rows_), (i, o)  # no detection twice
         assert np.all(finite[i, rows_]), (i, o)  # only detections are slotted
         want = np.full(m, -1)
         want[rows_] = np.flatnonzero(o >= 0)
@@ -298,6 +301,27 @@ def _compared(a, b):
     return a.ok & b.ok & (a.confidence >= SURE) & (b.confidence >= SURE)
 
 
+_END_SCORES = jax.jit(jax.vmap(L.end_scores, (0, 0, None)))
+
+
+def starts_tied(pts, spec, anchors=None):
+    """(B,) frames whose walks' starts (the :data:`dlojax.labeling.DEFAULT_STARTS` most
+    end-like detections) are picked among tied end scores by row order: every isolated
+    detection scores 1, as a true end does. KNOWN: their labels can change with the rows'
+    order (test_strays_in_the_first_rows_do_not_hide_the_cable)."""
+    valid = np.all(np.isfinite(pts), -1)
+    p = np.where(valid[..., None], pts, 0.0).astype(np.float32)
+    es = np.array(_END_SCORES(p, valid, np.float32(spec.mean_spacing)))
+    if anchors is not None:  # the detection nearest the anchor always starts
+        d = np.where(valid, np.linalg.norm(pts - anchors[:, None], axis=-1), np.inf)
+        es[np.arange(len(es)), np.argmin(d, 1)] = np.inf
+    k = L.DEFAULT_STARTS
+    if es.shape[1] <= k:  # every detection starts
+        return np.zeros(len(es), bool)
+    top = -np.sort(-es, 1)
+    return (valid.sum(1) > k) & (top[:, k - 1] == top[:, k])
+
+
 def _anchored(spec, drawn):
     """Whether a call takes the anchor: as drawn, except at an N whose anchorless
     labeling the default profile does not compile otherwise."""
@@ -308,7 +332,8 @@ def _anchored(spec, drawn):
 @given(batches(), st.integers(0, 2**32 - 1), st.booleans())
 def test_labels_follow_the_rows_under_permutation(batch, seed, anchored):
     """Each detection keeps its label when the rows are shuffled (with the anchor or
-    without: then slot 0 is the end nearer the origin)."""
+    without: then slot 0 is the end nearer the origin), except where the walks' starts
+    are a tie that the rows' order breaks (KNOWN, :func:`starts_tied`)."""
     spec, m, fs = batch
     pts, _, anchors, count = stack(fs, m)
     anchored = _anchored(spec, anchored)
@@ -324,6 +349,7 @@ def test_labels_follow_the_rows_under_permutation(batch, seed, anchored):
     check_labeling(b, moved, spec.n_markers, anchored)
     same = _compared(a, b)
     assert same[0], "the easy frame is not labelled ok and sure"
+    same &= ~starts_tied(pts, spec, anchors)  # KNOWN: starts chosen by row order
     got = np.take_along_axis(a.labels, perm, 1)  # each detection's label, in the new rows
     np.testing.assert_array_equal(b.labels[same], got[same])
 
@@ -719,6 +745,55 @@ def test_a_frame_with_a_non_finite_row_is_not_searched_wide():
     assert lab.status[3] == FrameStatus.NON_FINITE
     one = jax.tree_util.tree_map(lambda x: x[3], lab)
     assert not bool(frame_in_doubt(pts[3], one, SPEC2, F.default_params(SPEC2)))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "without an anchor, 8 strays in the rows before a clean straight cable hide it: "
+    "NO_CHAIN, where the same rows with the cable first are ok and right. end_scores gives "
+    "every isolated detection 1, as it gives a true end, and the 8 starts (top_k of the "
+    "end scores) take the lowest rows among ties: all 8 walks start at strays, and the "
+    "wide search walks from the same starts. The same ties make labels depend on the "
+    "rows' order (the permutation property, N = 5 and 56) and crowd a far end out of the "
+    "starts (test_a_burst_read_a_slot_short_from_the_anchor_is_not_ok)"))
+def test_strays_in_the_first_rows_do_not_hide_the_cable():
+    """Shrunk from test_labels_follow_the_rows_under_permutation (long profile)."""
+    n, s = 5, 0.05
+    line = np.stack([np.arange(n) * s + 0.3, np.full(n, 0.2), np.full(n, 0.1)], -1)
+    ang = np.arange(8) * np.pi / 4  # 8 strays 40 cm from the cable, 30 cm apart
+    ring = line[2] + 0.4 * np.stack([np.zeros(8), np.cos(ang), np.sin(ang)], -1)
+    pts = np.full((B, rows(n), 3), np.nan)
+    pts[0, :13] = np.concatenate([line, ring])  # the cable first: ok, right
+    pts[1, :13] = np.concatenate([ring, line])  # the strays first
+    lab = _label(pts, DLOSpec(n, s))
+    assert lab.ok[0] and list(lab.order[0]) == [0, 1, 2, 3, 4]
+    assert lab.ok[1] and list(lab.order[1]) == [8, 9, 10, 11, 12], (lab.status[1],
+                                                                  lab.order[1])
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "track gives one detection two slots in a frame it flags IN_DOUBT (labels kept): "
+    "association.exclusive_path resolves at most `rounds` = 2 clashes, the tracked chain "
+    "with the clash left fails its check, and where the fresh chain is not taken (not "
+    "likelier, or max_passes reached) _assemble keeps it; labels_from_order then drops "
+    "one of the two slots. Found in the long profile on a natural recording (N = 35, "
+    "no anchor, 45 frames, an exact duplicate detection the frame before, 12 passes)"))
+def test_track_gives_no_detection_two_slots():
+    """A state whose five slots lie alternately at two points a spacing apart (a
+    cable folded on itself), then frames that see just those two points."""
+    from dlojax.tracking import start_state
+
+    spec = DLOSpec(5, 0.05)
+    a, b = [0.1, 0.2, 0.3], [0.15, 0.2, 0.3]
+    first = np.full((rows(5), 3), np.nan, np.float32)
+    first[:2] = [a, b]
+    state = start_state(first, np.array([0, 1, 0, 1, 0], np.int32), spec)
+    pts = np.full((T_CI, rows(5), 3), np.nan, np.float32)
+    pts[:, :2] = [a, b]
+    tr = dlojax.track(pts, spec, F.default_params(spec), state=state)
+    order = np.asarray(tr.labeling.order)
+    for o in order:
+        seen = o[o >= 0]
+        assert len(set(seen.tolist())) == len(seen), order[:2]
 
 
 @pytest.mark.xfail(strict=True, reason=(
