@@ -88,15 +88,24 @@ def _load_params(path, spec):
     return params, fitted_for
 
 
-def _median_neighbour_distance(rec: io.Recording, max_frames: int = 200) -> float:
-    """Median distance from each detection to its nearest other detection, metres,
-    over up to ``max_frames`` frames spread through the recording; NaN if none."""
+def _sampled_frames(rec: io.Recording, max_frames: int = 200) -> list:
+    """Up to ``max_frames`` frames spread through the recording, each as (frame index,
+    its finite detections (K, 3) in metres): what the checks before labelling look at,
+    read once."""
     t = rec.n_frames
     idx = np.unique(np.linspace(0, t - 1, min(t, max_frames)).astype(int))
-    d_all = []
+    out = []
     for i in idx:
         p = rec.chunk(int(i), int(i) + 1)[0]
-        p = p[np.all(np.isfinite(p), axis=-1)].astype(np.float64)
+        out.append((int(i), p[np.all(np.isfinite(p), axis=-1)].astype(np.float64)))
+    return out
+
+
+def _median_neighbour_distance(frames) -> float:
+    """Median distance from each detection to its nearest other detection, metres, over
+    the :func:`_sampled_frames`; NaN if none."""
+    d_all = []
+    for _, p in frames:
         if len(p) < 2:
             continue
         d = np.linalg.norm(p[:, None] - p[None], axis=-1)
@@ -160,9 +169,11 @@ def _scale_fix(ratio: float, rec, units: str, spacing) -> str:
     return "check --spacing and --units"
 
 
-def _check_scale(rec, spacing_m: float, units: str, spacing) -> tuple[str | None, str | None]:
-    """(problem, warning) from the spacing against the detections' neighbour distances."""
-    nn = _median_neighbour_distance(rec)
+def _check_scale(rec, frames, spacing_m: float, units: str,
+                 spacing) -> tuple[str | None, str | None]:
+    """(problem, warning) from the spacing against the detections' neighbour distances
+    in the :func:`_sampled_frames` of ``rec``."""
+    nn = _median_neighbour_distance(frames)
     if not math.isfinite(nn) or nn <= 0:
         return None, None
     ratio = spacing_m / nn
@@ -176,17 +187,15 @@ def _check_scale(rec, spacing_m: float, units: str, spacing) -> tuple[str | None
     return (text, None) if not 1 / 8 <= ratio <= 8 else (None, text)
 
 
-def _check_anchor(rec, anchor, length_m: float, spacing_m: float, units: str) -> str | None:
+def _check_anchor(frames, anchor, length_m: float, spacing_m: float,
+                  units: str) -> str | None:
     """A problem where the anchor's numbers look like another unit than the one they are
     read in (the clamp, next to slot 0, lies much nearer the detections read so), or lie
-    farther from every detection than the cable is long (in most frames)."""
-    t = rec.n_frames
-    idx = np.unique(np.linspace(0, t - 1, min(t, 200)).astype(int))
+    farther from every detection than the cable is long (in most of the
+    :func:`_sampled_frames`)."""
     seen = []
-    for i in idx:
-        p = rec.chunk(int(i), int(i) + 1)[0]
-        p = p[np.all(np.isfinite(p), axis=-1)].astype(np.float64)
-        a = np.asarray(anchor(int(i), int(i) + 1)[0] if callable(anchor) else anchor, float)
+    for i, p in frames:
+        a = np.asarray(anchor(i, i + 1)[0] if callable(anchor) else anchor, float)
         if len(p) and np.all(np.isfinite(a)):
             seen.append((a, p))
     if not seen:
@@ -286,12 +295,13 @@ def cmd_label(args) -> int:
         params, spec = _load_params(args.params, spec)
         gaps = np.asarray(spec.gaps, np.float64)
 
-    problem, warning = _check_scale(rec, float(gaps.mean()), units, args.spacing)
+    frames = _sampled_frames(rec)
+    problem, warning = _check_scale(rec, frames, float(gaps.mean()), units, args.spacing)
     problems += [problem] if problem else []
     warnings += [warning] if warning else []
     if anchor is not None:
         length = float(np.broadcast_to(gaps, (spec.n_markers - 1,)).sum())
-        problem = _check_anchor(rec, anchor, length, float(gaps.mean()), units)
+        problem = _check_anchor(frames, anchor, length, float(gaps.mean()), units)
         problems += [problem] if problem else []
     if problems and args.strict is not False:
         raise CLIError(problems[0] + " (--no-strict to label all the same)")

@@ -20,10 +20,23 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["gap_ratios", "GapFinding", "SpacingCheck", "MarkerCountCheck", "FixedEndCheck",
-           "SlotJumpCheck"]
+__all__ = ["seen_markers", "gap_ratios", "GapFinding", "SpacingCheck", "MarkerCountCheck",
+           "FixedEndCheck", "SlotJumpCheck"]
 
 _EDGES = np.linspace(0.0, 2.0, 801)  # chord / spacing, bins of 0.25 %
+
+
+def seen_markers(points, order) -> np.ndarray:
+    """(B, N, 3) the detection of each slot, metres, NaN where the slot is hidden.
+
+    Args:
+        points: (B, M, 3) detections (NaN rows empty); order: (B, N) int, row of each
+            slot (-1 hidden).
+    """
+    pts = np.asarray(points, float)
+    order = np.asarray(order)
+    at = np.take_along_axis(pts, np.clip(order, 0, None)[..., None], axis=1)
+    return np.where((order >= 0)[..., None], at, np.nan)
 
 
 def gap_ratios(points, order, spacing):
@@ -34,11 +47,7 @@ def gap_ratios(points, order, spacing):
         order: (B, N) int, row of each slot (-1 hidden).
         spacing: scalar or (N - 1,) arc length of each gap, metres.
     """
-    pts = np.asarray(points, float)
-    order = np.asarray(order)
-    at = np.take_along_axis(pts, np.clip(order, 0, None)[..., None], axis=1)
-    at = np.where((order >= 0)[..., None], at, np.nan)
-    chord = np.linalg.norm(np.diff(at, axis=1), axis=-1)
+    chord = np.linalg.norm(np.diff(seen_markers(points, order), axis=1), axis=-1)
     gaps = np.broadcast_to(np.asarray(spacing, float), chord.shape[-1:])
     return chord / gaps
 
@@ -140,10 +149,7 @@ class SpacingCheck:
 def _end_markers(points, order):
     """(B, 2, 3) the markers of slot 0 and slot N-1 (NaN where hidden), and (B, 2, 3) the
     seen marker next to each end (NaN where none), metres."""
-    pts = np.asarray(points, float)
-    order = np.asarray(order)
-    at = np.take_along_axis(pts, np.clip(order, 0, None)[..., None], axis=1)
-    at = np.where((order >= 0)[..., None], at, np.nan)
+    at = seen_markers(points, order)
     return at[:, [0, -1]], at[:, [1, -2]]
 
 
@@ -272,16 +278,9 @@ class SlotJumpCheck:
         self.pairs = self.jumps = 0
         self._last = None  # (N, 3) the seen markers of the previous chunk's last frame
 
-    @staticmethod
-    def _seen(points, order):
-        pts = np.asarray(points, float)
-        order = np.asarray(order)
-        at = np.take_along_axis(pts, np.clip(order, 0, None)[..., None], axis=1)
-        return np.where((order >= 0)[..., None], at, np.nan)
-
     def add(self, points, order, ok) -> None:
         """Fold in a chunk (consecutive frames): points (B, M, 3), order (B, N), ok (B,)."""
-        at = self._seen(points, order)
+        at = seen_markers(points, order)
         at = np.where(np.asarray(ok, bool)[:, None, None], at, np.nan)
         if len(at) == 0:
             return
