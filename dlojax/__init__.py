@@ -20,7 +20,7 @@ __version__ = "0.1.0"
 # imported on first use (PEP 562), so that `import dlojax` and `dlojax --help` do not
 # import JAX.
 _SOURCES = {
-    "metrics": None, "sensor": None, "shapes": None, "sim": None,
+    "load": None, "metrics": None, "sensor": None, "shapes": None, "sim": None,
     "label_naive": "baselines", "label_none": "baselines",
     "estimate": "estimator",
     "use_compile_cache": "compile_cache",
@@ -33,6 +33,7 @@ _SOURCES = {
     "fit_em": "learn", "fit_supervised": "learn", "load_fit": "learn",
     "load_params": "learn", "log_prior": "learn", "save_params": "learn",
     "span_consistent": "learn",
+    "centre_of_mass": "load",
     "Reconstruction": "reconstruction", "reconstruct": "reconstruction",
     "label_reference": "reference",
     "RefineParams": "refine", "RefineResult": "refine",
@@ -62,7 +63,7 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # what a type checker and an editor see
-    from dlojax import metrics, sensor, shapes, sim
+    from dlojax import load, metrics, sensor, shapes, sim
     from dlojax.baselines import label_naive, label_none
     from dlojax.compile_cache import use_compile_cache
     from dlojax.estimator import estimate
@@ -72,6 +73,7 @@ if TYPE_CHECKING:  # what a type checker and an editor see
     from dlojax.learn import (Prior, consistent_frames, default_prior, fit_em,
                               fit_supervised, load_fit, load_params, log_prior,
                               save_params, span_consistent)
+    from dlojax.load import centre_of_mass
     from dlojax.reconstruction import Reconstruction, reconstruct
     from dlojax.reference import label_reference
     from dlojax.refine import RefineParams, RefineResult
