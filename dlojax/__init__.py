@@ -20,7 +20,8 @@ __version__ = "0.1.0"
 # imported on first use (PEP 562), so that `import dlojax` and `dlojax --help` do not
 # import JAX.
 _SOURCES = {
-    "load": None, "metrics": None, "sensor": None, "shapes": None, "sim": None,
+    "camera": None, "load": None, "metrics": None, "sensor": None, "shapes": None,
+    "sim": None,
     "label_naive": "baselines", "label_none": "baselines",
     "estimate": "estimator",
     "use_compile_cache": "compile_cache",
@@ -63,7 +64,7 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # what a type checker and an editor see
-    from dlojax import load, metrics, sensor, shapes, sim
+    from dlojax import camera, load, metrics, sensor, shapes, sim
     from dlojax.baselines import label_naive, label_none
     from dlojax.compile_cache import use_compile_cache
     from dlojax.estimator import estimate
