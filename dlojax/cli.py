@@ -255,6 +255,10 @@ def cmd_label(args) -> int:
     _positive("--chunk", args.chunk, minimum=1)
     if args.rate is not None:
         _positive("--rate", args.rate)
+    if args.density is not None:
+        _positive("--density", args.density)
+    if not all(math.isfinite(g) for g in args.gravity):
+        raise CLIError("--gravity must be three finite numbers (m/s^2)")
     _check_output(args.out, io.ESTIMATE_FORMATS)
     columns = _columns(args.columns)
 
@@ -377,6 +381,16 @@ def _run_key(args) -> str:
     return hashlib.sha256(json.dumps(what, default=str).encode()).hexdigest()[:32]
 
 
+def _weigh(curve, clamp, density, gravity, keys) -> dict:
+    """``keys`` of :class:`dlojax.load.Weight` for a chunk's curves (K, S, 3) metres: the
+    centre of mass, and with a density (kg/m) the weight's force and its moment about
+    the clamp (the anchor (3,) or (K, 3) where given, else each curve's slot-0 end)."""
+    from dlojax.load import weight
+
+    w = weight(curve, 1.0 if density is None else density, gravity=gravity, clamp=clamp)
+    return {k: np.asarray(getattr(w, k)) for k in keys}
+
+
 def _label_run(args, rec, spec, params, anchor, units, rate, show):
     """Labels the recording chunk by chunk into the output; returns the status counts and
     the checks' findings as (line, grave) pairs."""
@@ -390,10 +404,11 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
     if args.tangent != DEFAULT_TANGENT:
         estimate = functools.partial(estimate, tangent=args.tangent)
     t = rec.n_frames
+    vectors = io.WEIGHT_KEYS if args.density is not None else ("centre_of_mass",)
     writer = io.open_estimate_writer(
         args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, units, rate,
         run_key=None if Path(args.out).suffix.lower() == ".c3d" else _run_key(args),
-        resume=args.resume,
+        resume=args.resume, vectors=vectors,
     )
     start = writer.pos
     gaps = np.asarray(spec.gaps, np.float64)
@@ -448,6 +463,8 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
                 )
             for a, b, est in chunks:
                 pts = judge(a, b, est)
+                est.update(_weigh(est["curve"], anchor(a, b) if callable(anchor) else anchor,
+                                  args.density, args.gravity, vectors))
                 writer.write(est, points=pts,
                              lines=None if rec.lines is None else rec.lines[a:b])
                 tracked = est.get("track_state")
@@ -568,10 +585,12 @@ examples:
 input: .npz with points (T, M, 3) (NaN rows where nothing was seen), .npy of the same,
 CSV (one detection a row: frame,x,y,z; or one row a frame: Frame,X1,Y1,Z1,X2,...;
 delimiter sniffed; --columns for other names), or C3D.
-output: .npz (order, labels, markers, curve, score, ok, status, confidence, frame,
-units, rate), CSV (frame,slot,state,row,line,raw_x_U,raw_y_U,raw_z_U,x_U,y_U,z_U,ok,
-confidence,score,status: every detection, labelled or rejected, beside the refined
-slots) or C3D (points slot_00, ... in mm; analog channels status, ok, confidence, score).
+output: .npz (order, labels, markers, curve, score, ok, status, confidence,
+centre_of_mass, frame, units, rate; force, moment with --density), CSV (frame,slot,state,
+row,line,raw_x_U,raw_y_U,raw_z_U,x_U,y_U,z_U,ok,confidence,score,status,com_x_U,com_y_U,
+com_z_U[,force_x_N,...,moment_x_Nm,...]: every detection, labelled or rejected, beside
+the refined slots) or C3D (points slot_00, ... in mm; analog channels status, ok,
+confidence, score).
 Frames that cannot be labelled are kept, flagged ok=False, and counted at the end.
 
 exit status: 0 done; 1 bad input (nothing written); 2 bad arguments; 3 written, but the
@@ -666,6 +685,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="label and exit 0 whatever the checks say (they are still "
                         "printed)")
     lab.add_argument("--params", metavar="P.npz", help="estimator parameters from a fit")
+    lab.add_argument("--density", type=float, metavar="KG/M",
+                     help="the cable's mass per metre, kg/m whatever --units: the output "
+                     "then carries the force (N) and moment (N m) of its weight about the "
+                     "clamp (the anchor where given, else slot 0's end) beside the centre of "
+                     "mass it always carries")
+    lab.add_argument("--gravity", type=float, nargs=3, default=(0.0, 0.0, -9.81),
+                     metavar=("GX", "GY", "GZ"),
+                     help="gravity in the recording's axes, m/s^2 (0 0 -9.81: z up; "
+                     "0 -9.81 0 for a y-up tracker)")
     lab.add_argument("--out", required=True, help="output: .npz, .csv or .c3d")
     lab.add_argument("--resume", action="store_true",
                      help="go on from the last finished chunk of an interrupted run of the "

@@ -63,8 +63,15 @@ POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
 ESTIMATE_FORMATS = (".npz", ".csv", ".c3d")
 _ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status",
                   "confidence")
+WEIGHT_KEYS = ("centre_of_mass", "force", "moment")
+"""Per-frame (T, 3) vectors an estimate may carry (:mod:`dlojax.load`): the centre of mass
+(a position, in the file's unit), the weight's force on the clamp (N) and its moment
+about the clamp (N m)."""
+_WEIGHT_CSV = {"centre_of_mass": ("com", None), "force": ("force", "N"),
+               "moment": ("moment", "Nm")}  # CSV column stem, unit (None: the file's)
 # Arrays of a saved estimate or truth that are lengths, converted by the file's unit.
-_LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length")
+_LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length",
+                "centre_of_mass")
 _CSV_MAX_BYTES = 8 * 2**30  # a CSV recording is held in memory as float64 (T, M, 3)
 
 
@@ -309,13 +316,19 @@ slot -1), a slot without a position (``none``: the frame could not be labelled).
 _POSITION_COLUMNS = ("raw_x", "raw_y", "raw_z", "x", "y", "z")
 
 
-def _csv_header(units: str) -> str:
-    return ",".join(f"{c}_{units}" if c in _POSITION_COLUMNS else c for c in CSV_COLUMNS)
+def _csv_header(units: str, vectors=()) -> str:
+    names = [f"{c}_{units}" if c in _POSITION_COLUMNS else c for c in CSV_COLUMNS]
+    for key in vectors:
+        stem, unit = _WEIGHT_CSV[key]
+        names += [f"{stem}_{a}_{unit or units}" for a in "xyz"]
+    return ",".join(names)
 
 
-def _csv_rows(frames, est, points, lines, scale) -> list[str]:
+def _csv_rows(frames, est, points, lines, scale, vectors=()) -> list[str]:
     """The labelled CSV's lines of K frames: N slot rows a frame, then its rejected
-    detections. ``points`` (K, M, 3) metres or None, ``lines`` (K, M) or None."""
+    detections. ``points`` (K, M, 3) metres or None, ``lines`` (K, M) or None;
+    ``vectors``: the :data:`WEIGHT_KEYS` of ``est`` to append to every row (in the
+    file's units)."""
     order, labels, markers = est["order"], est["labels"], est["markers"]
     k, n = order.shape
     labelled = est["ok"] | (est["status"] == FrameStatus.IN_DOUBT)
@@ -329,6 +342,7 @@ def _csv_rows(frames, est, points, lines, scale) -> list[str]:
         code = int(est["status"][i])
         tail = (f"{int(bool(est['ok'][i]))},{num(float(est['confidence'][i]))},"
                 f"{num(float(est['score'][i]))},{FrameStatus.NAMES.get(code, f'code {code}')}")
+        tail += "".join("," + ",".join(num(float(v)) for v in est[key][i]) for key in vectors)
         for s in range(n):
             r = int(order[i, s])
             pos = markers[i, s] * scale
@@ -356,8 +370,13 @@ class EstimateWriter:
     """Writes an estimate frame chunk by frame chunk; see :func:`open_estimate_writer`."""
 
     def __init__(self, path, n_frames, n_markers, n_rows, samples, frames, units, rate,
-                 float_dtype=np.float32, run_key=None, resume=False):
+                 float_dtype=np.float32, run_key=None, resume=False, vectors=()):
         self.path, self.ext = Path(path), _suffix(path, ESTIMATE_FORMATS, "output")
+        unknown = [k for k in vectors if k not in WEIGHT_KEYS]
+        if unknown:
+            raise ValueError(f"unknown per-frame vectors {unknown}; use {', '.join(WEIGHT_KEYS)}")
+        # C3D holds the markers only
+        self.vectors = () if self.ext == ".c3d" else tuple(k for k in WEIGHT_KEYS if k in vectors)
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"output folder '{self.path.parent}' does not exist")
         self.t, self.n, self.frames = int(n_frames), int(n_markers), np.asarray(frames, np.int64)
@@ -382,7 +401,7 @@ class EstimateWriter:
             fields = {"order": ((t, n), np.int32), "labels": ((t, int(n_rows)), np.int32),
                       "markers": ((t, n, 3), f), "curve": ((t, int(samples), 3), f),
                       "score": ((t,), f), "ok": ((t,), np.bool_), "status": ((t,), np.int32),
-                      "confidence": ((t,), f)}
+                      "confidence": ((t,), f), **{k: ((t, 3), f) for k in self.vectors}}
             extras = {"frame": self.frames, "units": np.array(units)}
             if rate is not None:
                 extras["rate"] = np.float64(rate)
@@ -396,7 +415,7 @@ class EstimateWriter:
                 self._csv.seek(0, os.SEEK_END)
             else:
                 self._csv = open(self._partial, "w", newline="")
-                self._csv.write(_csv_header(units) + "\n")
+                self._csv.write(_csv_header(units, self.vectors) + "\n")
         else:
             _c3d.require()  # fail before any work is done
             self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
@@ -408,13 +427,17 @@ class EstimateWriter:
 
         Args:
             est: the :class:`dlojax.spec.Estimate` fields (numpy or jax arrays with a
-                leading K axis, positions in metres).
+                leading K axis, positions in metres), and the writer's ``vectors``
+                (e.g. ``centre_of_mass`` (K, 3) metres, ``force`` N, ``moment`` N m).
             points: (K, M, 3) the frames' detections, metres, for the CSV's raw and
                 rejected rows (None: those columns empty, no rejected rows).
             lines: (K, M) int, the 1-based input line of each detection (-1 none), for
                 the CSV's ``line`` column.
         """
-        e = {k: np.asarray(getattr(est, k) if hasattr(est, k) else est[k]) for k in _ESTIMATE_KEYS}
+        e = {k: np.asarray(getattr(est, k) if hasattr(est, k) else est[k])
+             for k in _ESTIMATE_KEYS + self.vectors}
+        if "centre_of_mass" in e:
+            e["centre_of_mass"] = e["centre_of_mass"] * self.scale
         k = e["ok"].shape[0]
         # a frame in doubt keeps its chain: CSV and C3D hold its positions, and its status
         labelled = e["ok"] | (e["status"] == FrameStatus.IN_DOUBT)
@@ -428,7 +451,7 @@ class EstimateWriter:
         elif self.ext == ".csv":
             pts = None if points is None else np.asarray(points, np.float64)
             lin = None if lines is None else np.asarray(lines)
-            rows = _csv_rows(self.frames[sl], e, pts, lin, self.scale)
+            rows = _csv_rows(self.frames[sl], e, pts, lin, self.scale, self.vectors)
             self._csv.write("\n".join(rows) + ("\n" if rows else ""))
         else:
             good = labelled[:, None] & np.all(np.isfinite(e["markers"]), axis=-1)
@@ -537,7 +560,7 @@ class EstimateWriter:
 
 def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None,
                          units="m", rate=None, float_dtype=np.float32, run_key=None,
-                         resume=False) -> EstimateWriter:
+                         resume=False, vectors=()) -> EstimateWriter:
     """Opens ``path`` (``.npz``, ``.csv`` or ``.c3d``) to receive an estimate in chunks.
 
     Args:
@@ -551,21 +574,31 @@ def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None
             (``.NAME.partial``), so that a run killed midway can be resumed.
         resume: continue the run of this ``run_key`` that an earlier process left
             unfinished (``writer.pos`` frames done; 0 where there is none to continue).
+        vectors: which of :data:`WEIGHT_KEYS` every chunk carries too (npz arrays
+            (T, 3), CSV columns ``com_x_U``..., ``force_x_N``..., ``moment_x_Nm``...;
+            not in C3D).
 
     Call ``write(est_chunk)`` with consecutive chunks (and ``commit()`` after each), then
     ``close()``; ``abort()`` removes what was written, ``keep()`` leaves it to resume.
     """
     frames = np.arange(n_frames, dtype=np.int64) if frames is None else frames
     return EstimateWriter(path, n_frames, n_markers, n_rows, samples, frames, units, rate,
-                          float_dtype, run_key=run_key, resume=resume)
+                          float_dtype, run_key=run_key, resume=resume, vectors=vectors)
 
 
-def write_estimate(path, est, frames=None, units="m", rate=None) -> None:
-    """Writes a whole estimate (an :class:`dlojax.spec.Estimate`, positions in metres)."""
+def write_estimate(path, est, frames=None, units="m", rate=None, weight=None) -> None:
+    """Writes a whole estimate (an :class:`dlojax.spec.Estimate`, positions in metres),
+    and with ``weight`` (a :class:`dlojax.load.Weight` of its frames) their centre of
+    mass, force and moment."""
     t, n = np.shape(est.order)
+    vectors = () if weight is None else WEIGHT_KEYS
     w = open_estimate_writer(path, t, n, np.shape(est.labels)[1], np.shape(est.curve)[1],
-                             frames, units, rate, np.asarray(est.markers).dtype)
-    w.write(est)
+                             frames, units, rate, np.asarray(est.markers).dtype,
+                             vectors=vectors)
+    fields = est._asdict()
+    if weight is not None:
+        fields.update({k: getattr(weight, k) for k in WEIGHT_KEYS})
+    w.write(fields)
     w.close()
 
 
@@ -581,7 +614,8 @@ def read_estimate(path, units: str | None = "m") -> dict[str, np.ndarray]:
     declared, where it did): from ``.npz`` every array in the file; from a labelled CSV
     ``frame`` (T,), ``markers`` (T, N, 3), ``order`` (T, N), ``labels``, ``points`` (the
     raw detections) and ``line`` (T, M), ``observed`` (T, N), ``state`` (one a CSV row),
-    ``ok``, ``confidence`` and ``status`` (T,); from C3D ``frame``, ``markers``,
+    ``ok``, ``confidence``, ``status`` (T,) and those of ``centre_of_mass`` (metres),
+    ``force`` (N) and ``moment`` (N m) (T, 3) it has; from C3D ``frame``, ``markers``,
     ``observed`` (residual > 0), ``ok``, ``status`` and ``confidence`` (where dlojax wrote
     them) and ``rate``.
     """
@@ -613,6 +647,7 @@ _ESTIMATE_LAYOUT = {
     "order": ((None,), "iu"), "labels": ((None,), "iu"), "visible": ((None,), "biu"),
     "observed": ((None,), "biu"), "score": ((), "fiu"), "confidence": ((), "fiu"),
     "ok": ((), "biu"), "status": ((), "iu"), "frame": ((), "iu"),
+    **{k: ((3,), "fiu") for k in WEIGHT_KEYS},
 }
 
 
@@ -686,6 +721,12 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
         raise ValueError(f"'{path}': not a labelled CSV (its header must name "
                          f"{','.join(CSV_COLUMNS)}; found {found or 'nothing'})")
     col = {c: base.index(c) for c in layout}
+    carried = {}  # the WEIGHT_KEYS the file has columns for: key -> (names, in metres)
+    for key, (stem, unit) in _WEIGHT_CSV.items():
+        names = [f"{stem}_{a}" if unit is None else f"{stem}_{a}_{unit}" for a in "xyz"]
+        if layout is CSV_COLUMNS and all(c in base for c in names):
+            col.update({c: base.index(c) for c in names})
+            carried[key] = (names, unit is None)
     body, lines = rows[1:], lines[1:]
     need = max(col.values()) + 1
     for r, line in zip(body, lines):
@@ -749,7 +790,11 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
     lines_of[fi[has_row], row[has_row]] = line[has_row]
     per_frame = np.zeros(t, np.int64)
     per_frame[fi] = np.arange(fi.size)  # any row of the frame: its flags are repeated
-    return {"frame": uf, "markers": markers, "order": order, "labels": labels,
+    vectors = {}
+    for key, (names, length) in carried.items():
+        v = np.stack([column(c) for c in names], -1)[per_frame]
+        vectors[key] = v * to_m if length else v
+    return {**vectors, "frame": uf, "markers": markers, "order": order, "labels": labels,
             "points": points, "line": lines_of,
             "observed": np.zeros((t, n), bool) | (order >= 0),
             "state": state, "ok": column("ok")[per_frame] > 0.5,

@@ -83,7 +83,11 @@ def _weight_frame(curve, clamp, density, masses, at, gravity):
     # no mass (a curve of zero length, no point masses): the samples' mean, finite gradients
     com = jnp.where(has, first / jnp.where(has, mass, 1.0), jnp.mean(curve, axis=0))
     force = mass * gravity
-    return Weight(com, mass, force, jnp.cross(com - clamp, force))
+    out = Weight(com, mass, force, jnp.cross(com - clamp, force))
+    # a frame without a curve (NaN samples: not reconstructed) weighs NaN, not nothing
+    # (safe_norm reads a NaN segment as of no length)
+    whole = jnp.all(jnp.isfinite(curve))
+    return jax.tree_util.tree_map(lambda a: jnp.where(whole, a, jnp.nan), out)
 
 
 _weight_batch = jax.jit(jax.vmap(_weight_frame, in_axes=(0, 0, None, None, None, None)))

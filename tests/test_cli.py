@@ -212,6 +212,13 @@ def test_label_npz_output_follows_the_contract(runs):
     assert e["status"][5] == FrameStatus.NON_FINITE
     assert e["status"][3] == e["status"][7] == FrameStatus.TOO_FEW
     np.testing.assert_array_equal(e["ok"], e["status"] == FrameStatus.OK)
+    # each frame's centre of mass, from its curve; no load figures without --density
+    from dlojax.load import centre_of_mass
+
+    assert e["centre_of_mass"].shape == (T, 3) and "force" not in e and "moment" not in e
+    np.testing.assert_allclose(e["centre_of_mass"], centre_of_mass(e["curve"]), atol=1e-6)
+    assert np.isnan(e["centre_of_mass"][[3, 7]]).all()  # frames not reconstructed
+    assert np.isfinite(e["centre_of_mass"][0]).all()
     stdout = out["npz"].stdout
     assert "non-finite coordinates" in stdout and "too few detections" in stdout
     assert f"{T} frames" in stdout
@@ -261,6 +268,7 @@ def test_each_output_format_holds_the_same_estimate(runs, chunked):
         np.testing.assert_array_equal(r["status"], a["status"])
         np.testing.assert_allclose(r["confidence"], a["confidence"], atol=1e-6)
     r = io.read_estimate(d / "a.csv")  # the CSV's labels too, and the raw detections
+    np.testing.assert_allclose(r["centre_of_mass"], a["centre_of_mass"], atol=1e-7)
     np.testing.assert_array_equal(r["order"][labelled], a["order"][labelled])
     pts = io.read_points(d / "rec.npz").chunk(0, T)
     got = r["points"]

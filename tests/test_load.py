@@ -5,11 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _synth import random_rotation
 from jax.test_util import check_grads
 
 from dlojax.load import GRAVITY, centre_of_mass, weight
-
-from _synth import random_rotation
 
 
 def _arc(theta, r=0.5, s=257):
@@ -83,7 +82,7 @@ def test_a_batch_is_its_frames_one_by_one_and_jits(rng):
     batch = weight(curves, 0.1, clamp=clamps)
     for i in range(5):
         one = weight(curves[i], 0.1, clamp=clamps[i])
-        for a, b in zip(batch, one):
+        for a, b in zip(batch, one, strict=True):
             np.testing.assert_allclose(a[i], b, rtol=1e-6, atol=1e-7)
     jitted = jax.jit(lambda c, d: weight(c, d))(curves, 0.1)
     np.testing.assert_allclose(jitted.moment, weight(curves, 0.1).moment, rtol=1e-6)
@@ -108,7 +107,7 @@ def test_gradients_are_right_and_finite_where_the_curve_degenerates(rng):
     dup = curve.at[3].set(curve[4])
     point = jnp.zeros((4, 3))
     for c, d in ((dup, 0.3), (point, 0.0)):
-        g = jax.grad(lambda c: jnp.sum(centre_of_mass(c, d)))(c)
+        g = jax.grad(lambda c, d=d: jnp.sum(centre_of_mass(c, d)))(c)
         assert np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_allclose(centre_of_mass(point + 1.0, 0.0), [1.0, 1.0, 1.0])
 

@@ -58,7 +58,8 @@ def _same(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # NaN equal to NaN
 
 
-@pytest.mark.parametrize("out, extra", [("e.npz", ()), ("e.csv", ()), ("t.npz", ("--track",))])
+@pytest.mark.parametrize("out, extra", [("e.npz", ()), ("e.csv", ("--density", "0.1")),
+                                        ("t.npz", ("--track",))])
 def test_an_interrupted_run_resumes_to_the_uninterrupted_output(rec, monkeypatch, capsys, out,
                                                                  extra):
     d = rec
@@ -66,7 +67,8 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_output(rec, monkeypatch
     assert main(_args(d, whole, *extra)) == 0
     # --track rounds chunks up to whole tracking windows (1024 frames): windows of 16
     # here, so that the tracked run too has chunks to stop between
-    if extra:
+    tracked = "--track" in extra
+    if tracked:
         _small_windows(monkeypatch)
     seen = _interrupt_after(monkeypatch, 1)
     assert main(_args(d, out, *extra)) == 130
@@ -74,17 +76,21 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_output(rec, monkeypatch
     assert not (d / out).exists()  # nothing under the output's name until it is whole
     assert (d / f".{out}.partial").is_dir() and seen == [16]
     monkeypatch.undo()
-    if extra:
+    if tracked:
         _small_windows(monkeypatch)
     calls = _interrupt_after(monkeypatch, 99)
     assert main(_args(d, out, *extra, "--resume")) == 0
     assert calls == [32, 40]  # from the chunk after the last finished one
     assert "resuming" not in capsys.readouterr().err  # --no-progress: quiet
     assert not (d / f".{out}.partial").exists()
-    if extra:  # compare with a whole run in the same windows
+    if tracked:  # compare with a whole run in the same windows
         assert main(_args(d, whole, *extra)) == 0
         monkeypatch.undo()
-    _same(io.read_estimate(d / whole), io.read_estimate(d / out))
+    resumed = io.read_estimate(d / out)
+    _same(io.read_estimate(d / whole), resumed)
+    # the centre of mass always, the weight's force and moment where --density is given
+    assert "centre_of_mass" in resumed
+    assert ({"force", "moment"} <= set(resumed)) == ("--density" in extra)
 
 
 def test_without_resume_a_run_starts_over(rec, monkeypatch):
