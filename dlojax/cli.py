@@ -261,8 +261,10 @@ def cmd_label(args) -> int:
         raise CLIError("--gravity must be three finite numbers (m/s^2)")
     _check_output(args.out, io.ESTIMATE_FORMATS)
     columns = _columns(args.columns)
+    if not args.frame_id.strip():
+        raise CLIError("--frame-id must name a frame (e.g. world)")
 
-    rec = io.read_points(args.input, units=args.units, columns=columns)
+    rec = io.read_points(args.input, units=args.units, columns=columns, topic=args.topic)
     units, said = _numbers_unit(args, rec)
     to_m = io.UNITS[units]
     t = rec.n_frames
@@ -270,7 +272,8 @@ def cmd_label(args) -> int:
     show = _show_progress(args)
     if show:  # the first line on a terminal, before JAX is imported
         where = "" if args.anchor is None and args.anchor_track is None else ", anchored"
-        print(f"{PROG} label: {args.input}: {t} frames, up to {rec.n_rows} detections a "
+        topic = "" if rec.topic is None else f" ({rec.topic})"
+        print(f"{PROG} label: {args.input}{topic}: {t} frames, up to {rec.n_rows} detections a "
               f"frame; {args.markers} markers {_fmt(args.spacing)} {units} apart{where}",
               file=sys.stderr, flush=True)
 
@@ -315,6 +318,10 @@ def cmd_label(args) -> int:
     rate = args.rate if args.rate is not None else rec.rate
     if rate is None and Path(args.out).suffix.lower() == ".c3d":
         warnings.append("the input has no frame rate: the C3D file says 100 Hz (give --rate)")
+        _warn(warnings[-1])
+    if rate is None and rec.stamps is None and Path(args.out).suffix.lower() in io.BAG_FORMATS:
+        warnings.append("the input has no stamps or frame rate: the bag stamps its frames "
+                        "from 0 s at 100 Hz (give --rate)")
         _warn(warnings[-1])
     counts, findings = _label_run(args, rec, spec, params, anchor, units, rate, show)
     print(f"{args.out}: {_format_summary(counts, t)}")
@@ -408,6 +415,7 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
     writer = io.open_estimate_writer(
         args.out, t, spec.n_markers, rec.n_rows, args.samples, rec.frames, units, rate,
         run_key=None if Path(args.out).suffix.lower() == ".c3d" else _run_key(args),
+        stamps=rec.stamps, frame_id=args.frame_id,
         resume=args.resume, vectors=vectors,
     )
     start = writer.pos
@@ -640,13 +648,16 @@ examples:
 
 input: .npz with points (T, M, 3) (NaN rows where nothing was seen), .npy of the same,
 CSV (one detection a row: frame,x,y,z; or one row a frame: Frame,X1,Y1,Z1,X2,...;
-delimiter sniffed; --columns for other names), or C3D.
+delimiter sniffed; --columns for other names), C3D, or a ROS bag (.bag, .db3, .mcap or
+a ROS 2 bag folder: PoseArray, MarkerArray or PointCloud2 messages, --topic to choose).
 output: .npz (order, labels, markers, curve, score, ok, status, confidence,
-centre_of_mass, frame, units, rate; force, moment with --density), CSV (frame,slot,state,
-row,line,raw_x_U,raw_y_U,raw_z_U,x_U,y_U,z_U,ok,confidence,score,status,com_x_U,com_y_U,
-com_z_U[,force_x_N,...,moment_x_Nm,...]: every detection, labelled or rejected, beside
-the refined slots) or C3D (points slot_00, ... in mm; analog channels status, ok,
-confidence, score).
+centre_of_mass, frame, units, rate; force, moment with --density; stamp from a bag),
+CSV (frame,slot,state,row,line,raw_x_U,raw_y_U,raw_z_U,x_U,y_U,z_U,ok,confidence,score,
+status,com_x_U,com_y_U,com_z_U[,force_x_N,...,moment_x_Nm,...][,stamp_ns]: every
+detection, labelled or rejected, beside the refined slots) or C3D (points slot_00, ...
+in mm; analog channels status, ok, confidence, score).
+ROS bag out (.bag ROS 1, .db3/.mcap ROS 2): a nav_msgs/Path of the centerline on
+/dlojax/curve and a PoseArray of the markers on /dlojax/markers a frame (--frame-id).
 Frames that cannot be labelled are kept, flagged ok=False, and counted at the end.
 
 exit status: 0 done; 1 bad input (nothing written); 2 bad arguments; 3 written, but the
@@ -713,7 +724,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Labels the markers of every frame, fills in hidden ones and samples the "
         "centerline.", epilog=_LABEL_EXAMPLE, **kw,
     )
-    lab.add_argument("input", help="recording: .npz, .npy, .csv or .c3d")
+    lab.add_argument("input", help="recording: .npz, .npy, .csv, .c3d or a ROS bag (.bag, "
+                     ".db3, .mcap, a ROS 2 bag folder)")
     lab.add_argument("--markers", type=int, required=True, metavar="N",
                      help="markers on the cable")
     lab.add_argument("--spacing", type=float, nargs="+", required=True, metavar="D",
@@ -749,6 +761,11 @@ def build_parser() -> argparse.ArgumentParser:
     lab.add_argument("--columns", metavar="FRAME,X,Y,Z",
                      help="CSV input: the names of the frame and x, y, z columns where they "
                      "are named otherwise (e.g. time,px,py,pz)")
+    lab.add_argument("--topic", metavar="TOPIC",
+                     help="ROS bag input: the topic of detections (PoseArray, MarkerArray or "
+                     "PointCloud2); needed where the bag has more than one")
+    lab.add_argument("--frame-id", default="world", metavar="FRAME",
+                     help="ROS bag output: the frame_id of its messages (world)")
     lab.add_argument("--rate", type=float, metavar="HZ",
                      help="frames per second for the output (default: the input's, where "
                      "it has one)")
@@ -768,7 +785,8 @@ def build_parser() -> argparse.ArgumentParser:
                      metavar=("GX", "GY", "GZ"),
                      help="gravity in the recording's axes, m/s^2 (0 0 -9.81: z up; "
                      "0 -9.81 0 for a y-up tracker)")
-    lab.add_argument("--out", required=True, help="output: .npz, .csv or .c3d")
+    lab.add_argument("--out", required=True,
+                     help="output: .npz, .csv, .c3d or a ROS bag (.bag, .db3, .mcap)")
     lab.add_argument("--resume", action="store_true",
                      help="go on from the last finished chunk of an interrupted run of the "
                      "same command (npz or CSV output): the output is the same as an "
@@ -868,6 +886,8 @@ def main(argv=None) -> int:
         if os.environ.get("DLOJAX_DEBUG"):
             raise
         print(f"{PROG} {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        for line in getattr(e, "details", ()):  # e.g. a bag's topics, one a line
+            print(f"  {line}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted", file=sys.stderr)

@@ -7,8 +7,9 @@
                [--anchor X Y Z | --anchor-track A.npy] [--units m|mm] --out PARAMS.npz
 
 ``IN`` is a recording as every command reads it (:func:`dlojax.io.read_points`: ``.npz``
-with ``points`` (T, M, 3), NaN rows for nothing there, ``.npy``, CSV or C3D), in
-``--units`` (as are ``--spacing``, ``--noise`` and the anchor; C3D declares its own). A
+with ``points`` (T, M, 3), NaN rows for nothing there, ``.npy``, CSV, C3D or a ROS bag,
+``--topic`` naming its topic where it has several), in ``--units`` (as are ``--spacing``,
+``--noise`` and the anchor; C3D and ROS bags declare their own). A
 supervised fit needs the ground truth as ``order`` (T, N) (row of each slot, -1 hidden)
 or ``labels`` (T, M) (slot of each row, -1 for none): in an input ``.npz`` itself or in
 ``--truth`` (e.g. the truth file of ``dlojax simulate``). Without ground truth (or with
@@ -61,8 +62,12 @@ def _hold(text, default):
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the arguments of ``dlojax fit`` to ``p`` (a parser or a subparser)."""
-    p.add_argument("input", help="recording: .npz, .npy, .csv or .c3d; an .npz may also "
+    p.add_argument("input", help="recording: .npz, .npy, .csv, .c3d or a ROS bag (.bag, "
+                   ".db3, .mcap, a ROS 2 bag folder); an .npz may also "
                    "hold 'order' (T, N) or 'labels' (T, M) ground truth")
+    p.add_argument("--topic", default=None,
+                   help="ROS bag input: the topic of detections (PoseArray, MarkerArray or "
+                   "PointCloud2); needed where the bag has more than one")
     p.add_argument("--truth", default=None,
                    help="ground truth .npz with 'order' or 'labels' (e.g. from dlojax "
                    "simulate), if not in the input itself")
@@ -210,7 +215,7 @@ def fit_main(args) -> int:
     spec = DLOSpec(int(args.markers), float(args.spacing) * to_m)
     truth_keys = ("order", "labels")
     _check_plain(args.input, "input", keys=("points", "frame", "rate") + truth_keys)
-    rec = io.read_points(args.input, units=args.units)
+    rec = io.read_points(args.input, units=args.units, topic=args.topic)
     t, m = rec.n_frames, rec.n_rows
     points = np.asarray(rec.chunk(0, t), np.float32)  # (T, M, 3) metres
     order = None

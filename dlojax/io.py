@@ -11,11 +11,15 @@ Formats (the data contract of the project's design notes):
   ``Marker1:X,...``; an empty field or (0, 0, 0) is a marker not seen); other column names
   are mapped with ``columns=(frame, x, y, z)``, and a unit suffix such as ``x_mm`` or
   ``x [mm]`` is reported as the file's declared unit; C3D (the unlabelled points of a
-  motion-capture file; needs the optional ``ezc3d``).
+  motion-capture file; needs the optional ``ezc3d``); a ROS bag (``.bag``, ``.db3``,
+  ``.mcap`` or a ROS 2 bag folder: one topic of PoseArray, MarkerArray or PointCloud2
+  messages, one message a frame, each frame's stamp kept; needs the optional ``rosbags``).
 - Estimate out: ``.npz`` with ``order`` (T, N), ``labels`` (T, M), ``markers`` (T, N, 3),
   ``curve`` (T, S, 3), ``score`` (T,), ``ok`` (T,), ``status`` (T,), ``frame`` (T,) and
   ``units``; CSV with one row per frame and slot, ``frame,slot,x,y,z,observed``; C3D with
-  the markers as points named ``slot_00``, ``slot_01``, ... in millimetres.
+  the markers as points named ``slot_00``, ``slot_01``, ... in millimetres; a ROS bag
+  (``.bag`` ROS 1, ``.db3``/``.mcap`` ROS 2) with a Path of the centerline and a
+  PoseArray of the markers a frame, in metres (:mod:`dlojax._rosbag`).
 
 Units: positions inside dlojax are metres. Plain files (npz, npy, CSV) carry no unit, so
 the caller names it (``units="m"`` or ``"mm"``); C3D files declare theirs
@@ -37,7 +41,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from dlojax import _c3d, _csvfile
+from dlojax import _c3d, _csvfile, _rosbag
 from dlojax._ondisk import (ZIP_ERRORS, NpzStreamWriter, OnDiskArray, load_npz, looks_like,
                             npz_member, open_npy)
 from dlojax.status import FrameStatus
@@ -53,6 +57,7 @@ __all__ = [
     "read_anchor_track",
     "POINT_FORMATS",
     "ESTIMATE_FORMATS",
+    "BAG_FORMATS",
     "OnDiskArray",
 ]
 
@@ -60,7 +65,9 @@ UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 """Metres per unit of each unit name that plain files may be written in."""
 
 POINT_FORMATS = (".npz", ".npy", ".csv", ".c3d")
-ESTIMATE_FORMATS = (".npz", ".csv", ".c3d")
+BAG_FORMATS = _rosbag.FORMATS
+"""ROS bag files (a ROS 2 bag folder is read too), in and out."""
+ESTIMATE_FORMATS = (".npz", ".csv", ".c3d", *BAG_FORMATS)
 _ESTIMATE_KEYS = ("order", "labels", "markers", "curve", "score", "ok", "status",
                   "confidence")
 WEIGHT_KEYS = ("centre_of_mass", "force", "moment")
@@ -72,6 +79,7 @@ _WEIGHT_CSV = {"centre_of_mass": ("com", None), "force": ("force", "N"),
 # Arrays of a saved estimate or truth that are lengths, converted by the file's unit.
 _LENGTH_KEYS = ("markers", "curve", "points", "anchor", "spacing", "length",
                 "centre_of_mass")
+_STAMP_CSV = "stamp_ns"  # the labelled CSV's column of each frame's stamp, where it has one
 _CSV_MAX_BYTES = 8 * 2**30  # a CSV recording is held in memory as float64 (T, M, 3)
 
 
@@ -110,6 +118,9 @@ class Recording(NamedTuple):
             -1 where there is none (CSV only, else None).
         declared_units: the unit the file itself declares (CSV: a header suffix such as
             ``x_mm``), else None.
+        stamps: int64 (T,) each frame's time stamp, nanoseconds since the epoch (ROS
+            bags only, else None).
+        topic: the topic read (ROS bags only, else None).
     """
 
     points: Any
@@ -118,6 +129,8 @@ class Recording(NamedTuple):
     rate: float | None = None
     lines: Any = None
     declared_units: str | None = None
+    stamps: Any = None
+    topic: str | None = None
 
     @property
     def n_frames(self) -> int:
@@ -148,24 +161,37 @@ def _check_points(points, path) -> None:
         raise ValueError(f"'{path}': empty recording (points of shape {shape})")
 
 
-def read_points(path, units: str | None = "m", *, columns=None) -> Recording:
+def read_points(path, units: str | None = "m", *, columns=None,
+                topic=None) -> Recording:
     """Reads a recording of unlabelled detections.
 
     Args:
-        path: ``.npz``, ``.npy``, ``.csv`` or ``.c3d`` file.
+        path: ``.npz``, ``.npy``, ``.csv`` or ``.c3d`` file, or a ROS bag (``.bag``,
+            ``.db3``, ``.mcap`` or a ROS 2 bag folder; needs ``dlojax[ros]``).
         units: unit of the numbers of a file that declares none (``"m"``, ``"cm"`` or
             ``"mm"``; None: metres). A file's own declaration wins: C3D's
             ``POINT:UNITS``, an npz's ``units`` array, a CSV's column names (``x_mm``);
             :attr:`Recording.declared_units` says which it was.
         columns: CSV only: None, or the header names of the (frame, x, y, z) columns, four
             names or one string ``"time,px,py,pz"``.
+        topic: ROS bags only: the topic to read (None: the bag's one topic of
+            PoseArray, MarkerArray or PointCloud2 messages). ROS positions are metres.
 
     Returns:
         A :class:`Recording`; ``recording.chunk(a, b)`` gives frames a..b-1 in metres.
 
     Raises:
-        FileNotFoundError: no such file. ValueError: anything wrong with its content.
+        FileNotFoundError: no such file. ValueError: anything wrong with its content (a
+        bag's topic missing, or not given among several: a ValueError whose ``details``
+        list the bag's topics).
     """
+    if _rosbag.is_bag(path):
+        _metres_per("m" if units is None else units)
+        bag = _rosbag.read_points(path, topic)
+        _check_points(bag.points, path)
+        t = bag.points.shape[0]
+        return Recording(bag.points, np.arange(t, dtype=np.int64), 1.0, rate=bag.rate,
+                         declared_units="m", stamps=bag.stamps, topic=bag.topic)
     ext = _suffix(path, POINT_FORMATS, "input")
     to_m = _metres_per("m" if units is None else units)
     if not Path(path).is_file():
@@ -316,19 +342,19 @@ slot -1), a slot without a position (``none``: the frame could not be labelled).
 _POSITION_COLUMNS = ("raw_x", "raw_y", "raw_z", "x", "y", "z")
 
 
-def _csv_header(units: str, vectors=()) -> str:
+def _csv_header(units: str, vectors=(), stamped=False) -> str:
     names = [f"{c}_{units}" if c in _POSITION_COLUMNS else c for c in CSV_COLUMNS]
     for key in vectors:
         stem, unit = _WEIGHT_CSV[key]
         names += [f"{stem}_{a}_{unit or units}" for a in "xyz"]
-    return ",".join(names)
+    return ",".join(names + [_STAMP_CSV] * stamped)
 
 
-def _csv_rows(frames, est, points, lines, scale, vectors=()) -> list[str]:
+def _csv_rows(frames, est, points, lines, scale, vectors=(), stamps=None) -> list[str]:
     """The labelled CSV's lines of K frames: N slot rows a frame, then its rejected
     detections. ``points`` (K, M, 3) metres or None, ``lines`` (K, M) or None;
     ``vectors``: the :data:`WEIGHT_KEYS` of ``est`` to append to every row (in the
-    file's units)."""
+    file's units); ``stamps``: int (K,) ns, the last column, or None."""
     order, labels, markers = est["order"], est["labels"], est["markers"]
     k, n = order.shape
     labelled = est["ok"] | (est["status"] == FrameStatus.IN_DOUBT)
@@ -343,6 +369,7 @@ def _csv_rows(frames, est, points, lines, scale, vectors=()) -> list[str]:
         tail = (f"{int(bool(est['ok'][i]))},{num(float(est['confidence'][i]))},"
                 f"{num(float(est['score'][i]))},{FrameStatus.NAMES.get(code, f'code {code}')}")
         tail += "".join("," + ",".join(num(float(v)) for v in est[key][i]) for key in vectors)
+        tail += "" if stamps is None else f",{int(stamps[i])}"
         for s in range(n):
             r = int(order[i, s])
             pos = markers[i, s] * scale
@@ -370,7 +397,7 @@ class EstimateWriter:
     """Writes an estimate frame chunk by frame chunk; see :func:`open_estimate_writer`."""
 
     def __init__(self, path, n_frames, n_markers, n_rows, samples, frames, units, rate,
-                 float_dtype=np.float32, run_key=None, resume=False, vectors=()):
+                 float_dtype=np.float32, run_key=None, resume=False, vectors=(), stamps=None):
         self.path, self.ext = Path(path), _suffix(path, ESTIMATE_FORMATS, "output")
         unknown = [k for k in vectors if k not in WEIGHT_KEYS]
         if unknown:
@@ -381,6 +408,7 @@ class EstimateWriter:
             raise FileNotFoundError(f"output folder '{self.path.parent}' does not exist")
         self.t, self.n, self.frames = int(n_frames), int(n_markers), np.asarray(frames, np.int64)
         self.units, self.scale, self.rate = units, 1.0 / _metres_per(units), rate
+        self.stamps = None if self.ext == ".c3d" else _checked_stamps(stamps, self.t)
         # written under a temporary name and renamed when complete: an interrupted run
         # leaves no half-written output under the name asked for, and (given a run_key)
         # what it finished, to go on from with resume=True
@@ -405,6 +433,8 @@ class EstimateWriter:
             extras = {"frame": self.frames, "units": np.array(units)}
             if rate is not None:
                 extras["rate"] = np.float64(rate)
+            if self.stamps is not None:
+                extras["stamp"] = self.stamps
             self._npz = NpzStreamWriter(path, fields, extras=extras,
                                         workdir=self._work if run_key is not None else None,
                                         resume_from=self.pos)
@@ -415,7 +445,8 @@ class EstimateWriter:
                 self._csv.seek(0, os.SEEK_END)
             else:
                 self._csv = open(self._partial, "w", newline="")
-                self._csv.write(_csv_header(units, self.vectors) + "\n")
+                self._csv.write(_csv_header(units, self.vectors, self.stamps is not None)
+                                + "\n")
         else:
             _c3d.require()  # fail before any work is done
             self._xyz = np.full((self.t, self.n, 3), np.nan, dtype=np.float32)
@@ -451,7 +482,8 @@ class EstimateWriter:
         elif self.ext == ".csv":
             pts = None if points is None else np.asarray(points, np.float64)
             lin = None if lines is None else np.asarray(lines)
-            rows = _csv_rows(self.frames[sl], e, pts, lin, self.scale, self.vectors)
+            rows = _csv_rows(self.frames[sl], e, pts, lin, self.scale, self.vectors,
+                             None if self.stamps is None else self.stamps[sl])
             self._csv.write("\n".join(rows) + ("\n" if rows else ""))
         else:
             good = labelled[:, None] & np.all(np.isfinite(e["markers"]), axis=-1)
@@ -560,15 +592,22 @@ class EstimateWriter:
 
 def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None,
                          units="m", rate=None, float_dtype=np.float32, run_key=None,
-                         resume=False, vectors=()) -> EstimateWriter:
-    """Opens ``path`` (``.npz``, ``.csv`` or ``.c3d``) to receive an estimate in chunks.
+                         resume=False, vectors=(), stamps=None,
+                         frame_id="world") -> EstimateWriter:
+    """Opens ``path`` (``.npz``, ``.csv``, ``.c3d`` or a ROS bag: ``.bag``, ``.db3``,
+    ``.mcap``) to receive an estimate in chunks.
 
     Args:
         path: output file; its extension picks the format.
         n_frames, n_markers, n_rows, samples: T, N, M and S of the whole estimate.
         frames: int (T,) frame numbers, default 0..T-1.
         units: unit of positions in npz/CSV ("m" or "mm"); C3D is written in mm.
-        rate: frames per second for the C3D header (default 100).
+        rate: frames per second for the C3D header (default 100), and of a bag's stamps
+            where ``stamps`` is None.
+        stamps: int (T,) each frame's stamp, ns since the epoch (a ROS bag input's), or
+            None: npz keeps them as ``stamp``, CSV as a last column ``stamp_ns``, a ROS
+            bag in its messages (None: from 0 s at ``rate``); C3D has none.
+        frame_id: ROS bags: the frame every message is in.
         run_key: a string naming the run (its input and options): given, each
             ``commit()`` records the frames finished next to the output
             (``.NAME.partial``), so that a run killed midway can be resumed.
@@ -582,19 +621,38 @@ def open_estimate_writer(path, n_frames, n_markers, n_rows, samples, frames=None
     ``close()``; ``abort()`` removes what was written, ``keep()`` leaves it to resume.
     """
     frames = np.arange(n_frames, dtype=np.int64) if frames is None else frames
+    if Path(path).suffix.lower() in BAG_FORMATS:  # not resumed: every run writes it whole
+        return _rosbag.EstimateBagWriter(path, n_frames, n_markers, frames,
+                                         _checked_stamps(stamps, n_frames), rate, frame_id,
+                                         resume=resume)
     return EstimateWriter(path, n_frames, n_markers, n_rows, samples, frames, units, rate,
-                          float_dtype, run_key=run_key, resume=resume, vectors=vectors)
+                          float_dtype, run_key=run_key, resume=resume, vectors=vectors,
+                          stamps=stamps)
 
 
-def write_estimate(path, est, frames=None, units="m", rate=None, weight=None) -> None:
+def _checked_stamps(stamps, t: int) -> np.ndarray | None:
+    """``stamps`` as int64 (T,) nanoseconds, or None; a ValueError where they are not."""
+    if stamps is None:
+        return None
+    s = np.asarray(stamps)
+    if s.shape != (t,) or (s.size and s.dtype.kind not in "iu"):
+        raise ValueError(f"stamps must have shape ({t},) of integer nanoseconds, got "
+                         f"{s.dtype} {s.shape}")
+    if s.size and s.min() < 0:
+        raise ValueError("stamps must not be negative (nanoseconds since the epoch)")
+    return s.astype(np.int64)
+
+
+def write_estimate(path, est, frames=None, units="m", rate=None, weight=None,
+                   stamps=None) -> None:
     """Writes a whole estimate (an :class:`dlojax.spec.Estimate`, positions in metres),
     and with ``weight`` (a :class:`dlojax.load.Weight` of its frames) their centre of
-    mass, force and moment."""
+    mass, force and moment; ``stamps`` as :func:`open_estimate_writer` takes them."""
     t, n = np.shape(est.order)
     vectors = () if weight is None else WEIGHT_KEYS
     w = open_estimate_writer(path, t, n, np.shape(est.labels)[1], np.shape(est.curve)[1],
                              frames, units, rate, np.asarray(est.markers).dtype,
-                             vectors=vectors)
+                             vectors=vectors, stamps=stamps)
     fields = est._asdict()
     if weight is not None:
         fields.update({k: getattr(weight, k) for k in WEIGHT_KEYS})
@@ -614,11 +672,14 @@ def read_estimate(path, units: str | None = "m") -> dict[str, np.ndarray]:
     declared, where it did): from ``.npz`` every array in the file; from a labelled CSV
     ``frame`` (T,), ``markers`` (T, N, 3), ``order`` (T, N), ``labels``, ``points`` (the
     raw detections) and ``line`` (T, M), ``observed`` (T, N), ``state`` (one a CSV row),
-    ``ok``, ``confidence``, ``status`` (T,) and those of ``centre_of_mass`` (metres),
-    ``force`` (N) and ``moment`` (N m) (T, 3) it has; from C3D ``frame``, ``markers``,
-    ``observed`` (residual > 0), ``ok``, ``status`` and ``confidence`` (where dlojax wrote
-    them) and ``rate``.
+    ``ok``, ``confidence``, ``status`` (T,), ``stamp`` (T,) ns where it has them, and
+    those of ``centre_of_mass`` (metres), ``force`` (N) and ``moment`` (N m) (T, 3); from
+    C3D ``frame``, ``markers``, ``observed`` (residual > 0), ``ok``, ``status`` and
+    ``confidence`` (where dlojax wrote them) and ``rate``; from a ROS bag written by
+    dlojax ``frame``, ``stamp`` (T,) ns, ``markers``, ``curve``, ``ok`` and ``frame_id``.
     """
+    if _rosbag.is_bag(path):
+        return _rosbag.read_estimate(path)
     ext = _suffix(path, ESTIMATE_FORMATS, "estimate")
     if not Path(path).is_file():
         raise FileNotFoundError(f"file '{path}' does not exist")
@@ -646,7 +707,7 @@ _ESTIMATE_LAYOUT = {
     "markers": ((None, 3), "fiu"), "curve": ((None, 3), "fiu"), "points": ((None, 3), "fiu"),
     "order": ((None,), "iu"), "labels": ((None,), "iu"), "visible": ((None,), "biu"),
     "observed": ((None,), "biu"), "score": ((), "fiu"), "confidence": ((), "fiu"),
-    "ok": ((), "biu"), "status": ((), "iu"), "frame": ((), "iu"),
+    "ok": ((), "biu"), "status": ((), "iu"), "frame": ((), "iu"), "stamp": ((), "iu"),
     **{k: ((3,), "fiu") for k in WEIGHT_KEYS},
 }
 
@@ -727,6 +788,8 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
         if layout is CSV_COLUMNS and all(c in base for c in names):
             col.update({c: base.index(c) for c in names})
             carried[key] = (names, unit is None)
+    if layout is CSV_COLUMNS and _STAMP_CSV in base:
+        col[_STAMP_CSV] = base.index(_STAMP_CSV)
     body, lines = rows[1:], lines[1:]
     need = max(col.values()) + 1
     for r, line in zip(body, lines):
@@ -751,6 +814,17 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
             raise ValueError(f"'{path}': line {lines[k]}, column '{header[i]}': "
                              f"{strings[k][:40]!r} is not a whole number")
         return values.astype(np.int64)
+
+    def stamps():  # ns since the epoch pass 2**53: read as integers, not floats
+        i, out = col[_STAMP_CSV], []
+        for r, line in zip(body, lines, strict=True):
+            x = r[i].strip()
+            v = int(x) if x.isdigit() else -1
+            if not 0 <= v < 2**63:
+                raise ValueError(f"'{path}': line {line}, column '{header[i]}': {x[:40]!r} "
+                                 "is not a stamp (whole nanoseconds)")
+            out.append(v)
+        return np.array(out, np.int64)
 
     def bounded(name, values, most):
         if values.size and values.max() >= most:
@@ -794,6 +868,8 @@ def _read_estimate_csv(path, to_m) -> dict[str, np.ndarray]:
     for key, (names, length) in carried.items():
         v = np.stack([column(c) for c in names], -1)[per_frame]
         vectors[key] = v * to_m if length else v
+    if _STAMP_CSV in col:
+        vectors["stamp"] = stamps()[per_frame]
     return {**vectors, "frame": uf, "markers": markers, "order": order, "labels": labels,
             "points": points, "line": lines_of,
             "observed": np.zeros((t, n), bool) | (order >= 0),

@@ -429,7 +429,8 @@ def test_tracked_labels_are_the_same_in_chunks(runs, chunked):
 def test_help_does_not_import_jax(argv):
     # JAX takes seconds to import: asking the command how to call it should not wait on it
     code = ("import sys\nfrom dlojax.cli import main\ntry:\n    main(sys.argv[1:])\n"
-            "except SystemExit:\n    pass\nassert 'jax' not in sys.modules, 'jax imported'\n")
+            "except SystemExit:\n    pass\nassert 'jax' not in sys.modules, 'jax imported'\n"
+            "assert 'rosbags' not in sys.modules, 'rosbags imported'\n")
     done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "usage: dlojax" in done.stdout

@@ -11,11 +11,15 @@ whose one-line message names the file and never mentions pickle; through the com
 (in-process) each command exits 1 with one line on stderr, ``dlojax <command>: error:``
 naming the file, no traceback, and nothing left in the output folder.
 
+ROS bags (``.bag``, ``.mcap``, ``.db3``, written by rosbags where it is installed) take
+the same damage: cut, corrupted, empty, another format under the extension.
+
 Inf and huge coordinates are values, not file errors: a recording 1e30 times off (a unit
 mistake) is refused by the spacing check before any work; single inf or 1e30 coordinates
 are flagged frame by frame (one labeling run, the test's only compile).
 """
 
+import importlib.util
 import io as pyio
 import shutil
 import struct
@@ -32,6 +36,7 @@ from dlojax.spec import Estimate, FrameStatus
 
 T, M = 6, 5
 LABEL = ["--markers", "4", "--spacing", "0.1", "--no-refine", "--chunk", "8"]
+BAGS = (".bag", ".mcap", ".db3") if importlib.util.find_spec("rosbags") else ()
 
 
 def _points():
@@ -69,13 +74,35 @@ def _valid(folder, ext, name="rec"):
     if ext == ".npzc":  # the same, its members compressed
         path = folder / f"{name}.npz"
         np.savez_compressed(path, points=_points(), frame=np.arange(T), units=np.array("m"))
+    elif ext in BAGS:
+        _bag(path, _points())
     else:
         io.write_points(path, _points())
     return path, path.read_bytes()
 
 
+def _bag(path, points):
+    """A ROS bag (ROS 1 ``.bag``, or one ROS 2 storage file) of a PoseArray a frame."""
+    from test_rosbag import pose_bag  # rosbags is there: BAGS is empty without it
+
+    stamps = 10**9 + np.arange(len(points))
+    if path.suffix == ".bag":
+        return pose_bag(path, list(points), stamps=stamps)
+    storage = "mcap" if path.suffix == ".mcap" else "sqlite3"
+    folder = pose_bag(path.with_name(path.stem + "_folder"), list(points), storage, stamps)
+    (folder / f"{folder.name}{path.suffix}").rename(path)
+    shutil.rmtree(folder)
+    return path
+
+
 def _regions(ext, data: bytes):
     """(header, data) byte ranges of a valid file from :func:`_valid`."""
+    if ext in BAGS:  # the span of the frames' coordinates (SQLite fills pages backwards)
+        p = _points()
+        start = min(data.find(f[0].tobytes()) for f in p)
+        end = max(data.find(f[-2].tobytes()) for f in p) + 24
+        assert 0 < start < end
+        return (0, start), (start, end)
     if ext in (".npy", ".npz"):
         start = data.find(_points().tobytes())
         assert start > 0
@@ -174,7 +201,7 @@ def _member_cut(k, compress):
 def _recording_cases():
     cases = {}
     d_probe = _probe_dir()
-    for ext in (".npz", ".npzc", ".npy", ".csv", ".c3d"):
+    for ext in (".npz", ".npzc", ".npy", ".csv", ".c3d", *BAGS):
         _, data = _valid(d_probe, ext)
         for k in _cuts(ext, data):
             header = k < _regions(ext, data)[0][1]
@@ -187,9 +214,9 @@ def _recording_cases():
         for compress in (False, True):
             cases[f"npz-member-cut-at-{k}-{'deflated' if compress else 'stored'}"] = \
                 _member_cut(k, compress)
-    for ext in (".npz", ".npy", ".csv", ".c3d"):
+    for ext in (".npz", ".npy", ".csv", ".c3d", *BAGS):
         cases[f"{ext[1:]}-empty"] = _bytes_case(f"rec{ext}", lambda d: b"")
-        for src in (".npz", ".npy", ".csv", ".c3d"):
+        for src in (".npz", ".npy", ".csv", ".c3d", *BAGS):
             if src != ext:
                 cases[f"{src[1:]}-named-{ext[1:]}"] = _other_format(src, ext)
     cases["random-bytes-named-csv"] = _bytes_case(
@@ -272,7 +299,7 @@ RECORDINGS = _recording_cases()
 def _maybe_cases():
     cases = {}
     d_probe = _probe_dir()
-    for ext in (".npz", ".npzc", ".npy", ".csv", ".c3d"):
+    for ext in (".npz", ".npzc", ".npy", ".csv", ".c3d", *BAGS):
         _, data = _valid(d_probe, ext)
         for region, (lo, hi) in zip(("header", "data"), _regions(ext, data)):
             for seed in range(4):
@@ -368,6 +395,8 @@ def test_read_points_reads_numbers_or_refuses(dirs, case):
         return
     if ext.startswith(".npz"):
         np.testing.assert_array_equal(q, _points())
+    elif ext in BAGS:  # a message's lengths damaged may move poses between frames
+        assert rec.n_frames <= T and rec.stamps.shape == (rec.n_frames,)
     elif ext != ".csv":
         assert q.shape == _points().shape
     else:
