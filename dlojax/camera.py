@@ -495,8 +495,13 @@ class Calibration(NamedTuple):
         start: the linear (DLT) start the fit began from (or the ``init`` given).
         residual_px: float (K,), pixels: each correspondence's reprojection error under
             ``pose``, NaN where it was not used (masked, non-finite, behind the camera).
-        rms_px: float (): root mean square of ``residual_px`` over the correspondences used.
-        loss: float (steps,): the objective (pixels^2 per correspondence) before each step.
+        rms_px: float (): root mean square of ``residual_px`` over the correspondences
+            used, NaN where none has an image.
+        loss: float (steps,): the objective (pixels^2 per correspondence) before each step;
+            +inf at a pose that puts a used point behind the camera.
+        ok: bool (): every used correspondence is in front of the camera under ``pose``
+            (False for a start that put one behind, which the fit cannot leave, or for no
+            correspondence used).
     """
 
     pose: Pose
@@ -504,6 +509,7 @@ class Calibration(NamedTuple):
     residual_px: jax.Array
     rms_px: jax.Array
     loss: jax.Array
+    ok: jax.Array
 
 
 def _dlt(points, xy, weight):
@@ -543,44 +549,78 @@ def _robust(sq, huber_px):
 
 
 def _reprojection_sq(pose, points, pixels, intr):
-    """Squared reprojection errors (K,) pixels^2, NaN where a point has no image."""
-    return jnp.sum((_project_camera_coords(pose.apply(points), intr) - pixels) ** 2, -1)
+    """Squared reprojection errors (K,) pixels^2 and the points in front (K,) bool.
+
+    A point with ``q_z <= 0`` has no image: its error is 0 with a zero gradient (it is
+    projected from a placeholder in front, the double where), and ``front`` says so.
+    """
+    q = pose.apply(points)
+    front = q[:, 2] > 0
+    q = jnp.where(front[:, None], q, jnp.ones_like(q))
+    sq = jnp.sum((_project_camera_coords(q, intr) - pixels) ** 2, -1)
+    return jnp.where(front, sq, 0.0), front
+
+
+def _lbfgs_best(loss, start, steps):
+    """``steps`` steps of optax's L-BFGS on ``loss`` from ``start`` under ``lax.scan``.
+
+    Returns the pose of the lowest loss met (the last one is not always that: near the
+    optimum a float32 loss is flat to its rounding, and L-BFGS's curvature pairs there are
+    noise) and the loss before each step (steps,).
+    """
+    opt = optax.lbfgs()  # static: built here, under the jit, from constants
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    def step(carry, _):
+        pose, state, best, best_value = carry
+        value, grad = value_and_grad(pose, state=state)
+        better = value < best_value
+        best = jax.tree.map(lambda a, b: jnp.where(better, a, b), pose, best)
+        best_value = jnp.where(better, value, best_value)
+        upd, state = opt.update(grad, state, pose, value=value, grad=grad, value_fn=loss)
+        return (optax.apply_updates(pose, upd), state, best, best_value), value
+
+    inf = jnp.asarray(jnp.inf, start.translation.dtype)
+    (pose, _, best, best_value), history = jax.lax.scan(
+        step, (start, opt.init(start), start, inf), None, length=steps)
+    better = loss(pose) < best_value
+    return jax.tree.map(lambda a, b: jnp.where(better, a, b), pose, best), history
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "huber_px", "use_init"))
 def _calibrate(points, pixels, weight, intr, init, *, steps, huber_px, use_init):
     start = init if use_init else _dlt(points, undistort(pixels, intr), weight)
     n = jnp.maximum(jnp.sum(weight), 1.0)
+    used = weight > 0
 
     def loss(pose):  # pure: mean robust squared reprojection error, pixels^2
-        sq = _reprojection_sq(pose, points, pixels, intr)
-        used = (weight > 0) & jnp.isfinite(sq)
-        return jnp.sum(jnp.where(used, _robust(jnp.where(used, sq, 0.0), huber_px), 0.0)) / n
+        # Defined where every used point is in front of the camera, +inf elsewhere (the
+        # zoom line search shortens a step that leaves the domain). Were a point without
+        # an image dropped from the mean, a pose with every point behind the camera would
+        # cost nothing, and one wild step near the optimum could end there.
+        sq, front = _reprojection_sq(pose, points, pixels, intr)
+        cost = jnp.sum(jnp.where(used, weight * _robust(sq, huber_px), 0.0)) / n
+        return jnp.where(jnp.all(front | ~used), cost, jnp.inf)
 
-    opt = optax.lbfgs()  # static: built here, under the jit, from constants
-    value_and_grad = optax.value_and_grad_from_state(loss)
-
-    def step(carry, _):
-        pose, state = carry
-        value, grad = value_and_grad(pose, state=state)
-        upd, state = opt.update(grad, state, pose, value=value, grad=grad, value_fn=loss)
-        return (optax.apply_updates(pose, upd), state), value
-
-    (pose, _), history = jax.lax.scan(step, (start, opt.init(start)), None, length=steps)
-    sq = _reprojection_sq(pose, points, pixels, intr)
-    used = (weight > 0) & jnp.isfinite(sq)
-    residual = jnp.where(used, jnp.sqrt(jnp.where(used, sq, 0.0)), jnp.nan)
-    rms = jnp.sqrt(jnp.sum(jnp.where(used, sq, 0.0)) / jnp.maximum(jnp.sum(used), 1))
-    return Calibration(pose, start, residual, rms, history)
+    pose, history = _lbfgs_best(loss, start, steps)
+    sq, front = _reprojection_sq(pose, points, pixels, intr)
+    seen = used & front & jnp.isfinite(sq)
+    residual = jnp.where(seen, jnp.sqrt(jnp.where(seen, sq, 0.0)), jnp.nan)
+    count = jnp.sum(seen)
+    rms = jnp.where(count > 0, jnp.sqrt(jnp.sum(jnp.where(seen, sq, 0.0)) /
+                                        jnp.maximum(count, 1)), jnp.nan)
+    ok = jnp.all(seen | ~used) & jnp.any(used)
+    return Calibration(pose, start, residual, rms, history, ok)
 
 
 def calibrate(points, pixels, intrinsics: Intrinsics, mask=None, init: Pose | None = None,
               huber_px: float | None = None, steps: int = 40) -> Calibration:
     """The tracker-to-camera transform from corresponding tracked points and pixels.
 
-    Minimises the mean squared reprojection error (or Huber's loss of it) over the pose,
-    the intrinsics held, with optax's L-BFGS (a fixed number of steps under ``lax.scan``,
-    jitted once per shape). The start, unless ``init`` is given, is linear: the pixels
+    Minimises the mean squared reprojection error (or Huber's loss of it) over the poses
+    that keep every used point in front of the camera, the intrinsics held, with optax's
+    L-BFGS (a fixed number of steps under ``lax.scan``, jitted once per shape), and returns
+    the pose of the lowest loss met. The start, unless ``init`` is given, is linear: the pixels
     are undistorted (:func:`undistort`), ``[R | t]`` is solved up to scale by the direct
     linear transform (DLT) and its rotation part replaced by the nearest rotation; with
     noise of a pixel or so it lies within a few pixels of the optimum.
@@ -592,7 +632,8 @@ def calibrate(points, pixels, intrinsics: Intrinsics, mask=None, init: Pose | No
         intrinsics: the camera's :class:`Intrinsics` (known, e.g. from the maker or a
             checkerboard calibration).
         mask: optional bool (K,): correspondences to use (NaN ones are dropped anyway).
-        init: a :class:`Pose` to start from instead of the linear start.
+        init: a :class:`Pose` to start from instead of the linear start; it must put
+            every used point in front of the camera (else ``ok`` is False).
         huber_px: None for least squares; a scale in pixels for Huber's loss, which
             limits what a few wrong correspondences pull (about 2-3 times the pixel noise;
             static).

@@ -230,6 +230,57 @@ def test_calibration_recovers_a_known_transform_within_the_noise():
     assert np.all(cal.loss[:, -1] <= cal.loss[:, 0])
 
 
+def _random_poses(seed, n):
+    """n cameras 1.2-2.2 m from the scene's middle, all around it and from 35 degrees below
+    to 35 above, looking at a point up to 0.15 m from the middle: a list of Pose."""
+    rng = np.random.default_rng(seed)
+    middle = np.array([0.0, 0.0, 0.7])
+    poses = []
+    for _ in range(n):
+        az, el = rng.uniform(0, 2 * np.pi), rng.uniform(-0.6, 0.6)
+        eye = middle + rng.uniform(1.2, 2.2) * np.array(
+            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        poses.append(C.look_at(eye, middle + rng.uniform(-0.15, 0.15, 3)))
+    return poses
+
+
+def test_calibration_over_many_poses_and_seeds_stays_within_the_noise():
+    """Every one of many fits, batched in float32 as the experiments run them, lands
+    within a few standard deviations of the first-order covariance. (A loss that dropped
+    the points without an image let a near-converged L-BFGS step end at a pose with every
+    point behind the camera, at zero cost: a few fits in a hundred.)"""
+    n = 128
+    pose = jax.tree.map(lambda *a: jnp.stack(a), *_random_poses(3, n))
+    keys = jax.random.split(jax.random.PRNGKey(5), n)
+    pts, px, true_pts = jax.vmap(_noisy_correspondences)(keys, pose)
+    cal = jax.vmap(lambda p, x: C.calibrate(p, x, INTR))(pts, px)
+    assert cal.pose.rotvec.dtype == jnp.float32
+    assert np.all(np.asarray(cal.ok)) and np.all(np.isfinite(np.asarray(cal.rms_px)))
+    cov = np.asarray(jax.vmap(lambda p, q: C.calibration_covariance(p, INTR, q, 0.7, 0.25e-3))(
+        true_pts, pose))
+    omega = np.asarray(C.rotvec_from_matrix(cal.pose.matrix() @ jnp.swapaxes(
+        pose.matrix(), -1, -2)))
+    err = np.concatenate([omega, np.asarray(cal.pose.translation - pose.translation)], -1)
+    d2 = np.einsum("bi,bij,bj->b", err, np.linalg.inv(cov), err)  # chi-square, 6 dof
+    # P(chi2_6 > 40) is about 1e-6: no fit is that far off by chance
+    assert np.all(d2 < 40), (np.argmax(d2), d2.max())
+    assert 3.0 < d2.mean() < 10.0  # the covariance is the fits' own spread
+
+
+def test_calibration_from_a_start_behind_the_camera_is_flagged():
+    pose = _pose()
+    pts, px, _ = _noisy_correspondences(jax.random.PRNGKey(5), pose)
+    good = C.calibrate(pts, px, INTR)
+    assert bool(good.ok) and np.isfinite(float(good.loss[-1]))
+    # turned half a turn about the camera's y axis: every point behind the camera
+    flip = C.Pose.from_matrix(jnp.diag(jnp.array([-1.0, 1.0, -1.0])) @ pose.matrix(),
+                              pose.translation * jnp.array([-1.0, 1.0, -1.0]))
+    bad = C.calibrate(pts, px, INTR, init=flip, steps=3)
+    assert not bool(bad.ok) and np.isnan(float(bad.rms_px))
+    assert np.all(np.isinf(np.asarray(bad.loss))) and np.all(np.isnan(bad.residual_px))
+    assert np.all(np.isfinite(np.asarray(bad.pose.rotvec)))
+
+
 def test_huber_calibration_shrugs_off_a_few_wrong_correspondences():
     pose = _pose()
     pts, px, _ = _noisy_correspondences(jax.random.PRNGKey(5), pose, n_bad=4)
