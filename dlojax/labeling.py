@@ -460,7 +460,22 @@ def _walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank
             choice = jnp.min(jnp.where(opts == top[:, None], jnp.arange(m + 1), m + 1), axis=1)
             bc = carry
         else:
-            top, idx = jax.lax.top_k(opts.reshape(-1), k_step)
+            # Pruning ranks a partial chain by its score plus the most its remaining slots
+            # could still gain, one outlier penalty each while detections are left: chains
+            # kept at the same depth stand at different slots, and one that skipped a
+            # seen marker as hidden (one occlusion penalty) would otherwise stay ahead of
+            # the true chain, which took that marker through a short and a long chord,
+            # until the true one's last step, after it had been pruned. The best stopped
+            # chain is always kept: its score is final.
+            left = jnp.sum(valid & ~beam.visited, -1) - 1
+            future = F.outlier_penalty(params) * jnp.minimum(
+                n - 1 - (beam.slot[:, None] + k + mg), left[:, None])
+            rank = jnp.concatenate([ext + jnp.where(beam.alive[:, None], future, 0.0),
+                                    stay], axis=1).reshape(-1)
+            best_stay = jnp.argmax(stay[:, 0]) * (m + 1) + m
+            rank = jnp.where(jnp.arange(rank.shape[0]) == best_stay, jnp.inf, rank)
+            _, idx = jax.lax.top_k(rank, k_step)
+            top = _lookup(opts.reshape(-1), idx)
             parent = idx // (m + 1)
             choice = idx % (m + 1)
             per = per_cand if compact else (k, mg, theta, rho, a1)
@@ -1086,7 +1101,9 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
     A chain is in doubt where it was not found at all (``~ok``); where a detection it left
     out could fill one of its hidden slots (within reach of the seen markers on both sides
     of that slot: a greedy step that skipped a detected marker, e.g. a gap shorter than
-    the spacing); where two seen neighbours lie further apart than their arc allows; or
+    the spacing); where a detection left out lies within a gap of a seen marker of a
+    chain with a hidden slot between seen ones (a skipped slot that shifted the rest of
+    the chain, see :class:`ChainChecks`); where two seen neighbours lie further apart than their arc allows; or
     where it turns by more than :data:`TURN_DOUBT` between consecutive chords (loops,
     crossings). Such a frame is labelled again by a beam over whole chains
     (:data:`WIDE_BEAM`), and the likelier chain is kept.
@@ -1096,7 +1113,7 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
         order: (N,) the chain, row per slot (-1 hidden); labels: (M,); ok: ().
     """
     c = chain_checks(pts, valid, order, labels, spec, params)
-    return ~ok | c.fillable | c.too_long | c.sharp
+    return ~ok | c.fillable | c.too_long | c.sharp | c.left_near
 
 
 def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:

@@ -259,7 +259,19 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, fo
                 idx = np.array([int(np.argmax(opts))])
                 top = opts[idx]
             else:
-                top, idx = _top(opts, k_beam)
+                # pruning ranks by score plus what the chain could still gain (see
+                # dlojax.labeling); the best stopped chain is always kept
+                hs = []
+                for e, c in zip(beam, cands):
+                    left = int((valid & ~e["visited"]).sum()) - 1
+                    ns = e["slot"] + c[2] + c[6].astype(int)
+                    h = p["out"] * np.minimum(n - 1 - ns, left)
+                    hs.append(np.concatenate([np.where(e["alive"], h, 0.0), [0.0]]))
+                rank = opts + np.concatenate(hs)
+                stay = np.arange(len(beam)) * (m + 1) + m
+                rank[stay[np.argmax(opts[stay])]] = np.inf
+                idx = np.argsort(-rank, kind="stable")[:k_beam]
+                top = opts[idx]
             new = []
             for sc, i in zip(top, idx, strict=True):
                 par, j = divmod(int(i), m + 1)
@@ -587,6 +599,17 @@ def _in_doubt(points, lab, arcl, p):
             if nbs and all(_norm(points[row] - at[k]) <= abs(arcl[h] - arcl[k]) * reach
                            for k in nbs):
                 return True
+    # a hidden slot between seen ones, and a detection left out within a gap of a seen
+    # marker that is not the merge of two hidden slots in a row
+    interior = [h for h in range(n) if lab.order[h] < 0 and seen and seen[0] < h < seen[-1]]
+    gap = arcl[-1] / max(n - 1, 1) * reach
+    for row in np.where(valid & (lab.labels < 0))[0] if interior else ():
+        near = any(_norm(points[row] - at[k]) <= gap for k in seen)
+        merge = any(b - a == 3 and all(_norm(points[row] - at[k]) <= arcl[b] - arcl[a]
+                                       for k in (a, b))
+                    for a, b in zip(seen[:-1], seen[1:], strict=True))
+        if near and not merge:
+            return True
     for a, b in zip(seen[:-1], seen[1:], strict=True):  # spans no longer than their arcs allow
         if _norm(at[b] - at[a]) > (arcl[b] - arcl[a]) * reach:
             return True

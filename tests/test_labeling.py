@@ -137,6 +137,26 @@ def test_beam_and_tangent_modes_on_line():
         np.testing.assert_array_equal(r.labels[0], lab, err_msg=str(kw))
 
 
+def test_a_beam_keeps_the_chain_through_a_short_and_a_long_gap():
+    """A straight cable of 16 whose gaps 6 and 7 are 18 % short and long (hand-placed
+    markers): the chain that reads the two as one step over a hidden slot, and leaves the
+    marker between them out, is ahead at every depth until the true chain's last step
+    (one occlusion against a short and a long chord). Beam pruning that weighs what the
+    slots left can still gain keeps the true chain; every marker is labelled at once."""
+    n = 16
+    spec = DLOSpec(n, 1.0 / (n - 1))
+    gaps = np.ones(n - 1)
+    gaps[6], gaps[7] = 0.82, 1.18
+    s = np.concatenate([[0.0], np.cumsum(gaps)]) / (n - 1)
+    rng = np.random.default_rng(11)
+    perm = rng.permutation(n)
+    pts = np.stack([s, 0 * s, 0 * s], 1)[perm] + rng.normal(0, 2.5e-4, (n, 3))
+    for kw in (dict(beam=8, wide_beam=0), dict(beam=4, wide_beam=0), {}):
+        r = label(pts, spec, anchor=np.zeros(3), **kw)
+        np.testing.assert_array_equal(r.labels[0], perm, err_msg=str(kw))
+        assert int(r.status[0]) == FrameStatus.OK
+
+
 def test_input_validation():
     with pytest.raises(ValueError, match="shape"):
         label(np.zeros((4, 2)), SPEC)

@@ -12,6 +12,7 @@ from dlojax.labeling import (
     CONFIDENT,
     _sanitize,
     chain_checks,
+    chain_doubt,
     chain_confidence,
     judged,
     label,
@@ -92,6 +93,21 @@ def test_a_chain_that_fits_badly_is_in_doubt_and_keeps_its_labels():
         np.testing.assert_array_equal(np.asarray(got.order), order)
     ok = judged(jnp.asarray(points), _labeling(points, true), SPEC, PARAMS)
     assert int(ok.status) == FrameStatus.OK and bool(ok.ok)
+    # every chain judged in doubt is also one the greedy walk has searched wide, as the
+    # numpy reference decides it
+    from types import SimpleNamespace
+
+    from dlojax.reference import _in_doubt, _p
+
+    pts, valid, _ = _sanitize(jnp.asarray(points))
+    arcl = np.asarray(SPEC.arclengths, float)
+    for order in (gap, shifted, swapped, true):
+        o = jnp.asarray(order, jnp.int32)
+        labels = labels_from_order(o, M)
+        doubt = chain_doubt(pts, valid, o, labels, jnp.asarray(True), SPEC, PARAMS)
+        assert bool(doubt) == (order is not true)
+        lab = SimpleNamespace(ok=True, order=order, labels=np.asarray(labels))
+        assert _in_doubt(np.asarray(points, float), lab, arcl, _p(PARAMS)) == bool(doubt)
 
 
 def test_a_merge_and_hidden_ends_are_not_doubted():
