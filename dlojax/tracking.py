@@ -631,12 +631,16 @@ def _assemble(pts, order, out, use, cache, end, passes, m, has_anchor):
         if not use.flat[i] and f.ok and not ok.flat[i] and np.array_equal(
                 f.order, order.reshape(-1, order.shape[-1])[i]):
             ok.flat[i], status.flat[i] = True, FrameStatus.OK
-    bad = np.any(~np.isfinite(pts) & ~np.isnan(pts), -1).any(-1)
-    few = np.sum(np.all(np.isfinite(pts), -1), -1) < (1 if has_anchor else 2)
+    # as label flags them: a row neither all finite nor all NaN makes the frame
+    # non-finite, and a frame flagged too few or non-finite names no detection
+    finite = np.all(np.isfinite(pts), -1)
+    bad = np.any(~finite & ~np.all(np.isnan(pts), -1), -1)
+    few = np.sum(finite, -1) < (1 if has_anchor else 2)
     status = np.where(few & ~use, FrameStatus.TOO_FEW, status)
     status = np.where(bad, FrameStatus.NON_FINITE, status).astype(np.int32)
-    ok = ok & ~few
-    ok = ok & ~bad
+    ok = ok & ~few & ~bad
+    flagged = (status == FrameStatus.TOO_FEW) | (status == FrameStatus.NON_FINITE)
+    order = np.where(flagged[..., None], -1, order).astype(np.int32)
     labels = np.asarray(labels_from_order(order, m))
     lab = Labeling(jnp.asarray(order), jnp.asarray(labels), jnp.asarray(score),
                    jnp.asarray(ok), jnp.asarray(status), jnp.asarray(conf))

@@ -248,13 +248,9 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
 
     ``tracked``: a labeling from `track`, which may carry a chain with one seen marker
     or none, anchored or not (the motion says which markers the detections are, and that
-    the others are strays), and which has three known faults, each pinned by an xfail
-    test below and allowed for here until it is fixed: a row with NaN in some
-    coordinates is read as an empty row, not as non-finite
-    (:func:`test_track_flags_a_row_with_a_nan_coordinate_as_label_does`); frames it flags
-    too few or non-finite keep their tracked order
-    (:func:`test_track_clears_the_order_of_the_frames_it_flags`); a frame in doubt can
-    give one detection two slots (:func:`test_track_gives_no_detection_two_slots`)."""
+    the others are strays), and which has a known fault, pinned by an xfail test below
+    and allowed for here until it is fixed: a frame in doubt can give one detection two
+    slots (:func:`test_track_gives_no_detection_two_slots`)."""
     b, m = pts.shape[:2]
     order, labels = np.asarray(lab.order), np.asarray(lab.labels)
     status, ok, conf = np.asarray(lab.status), np.asarray(lab.ok), np.asarray(lab.confidence)
@@ -267,8 +263,6 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
     assert np.all(np.isfinite(conf) & (conf >= 0) & (conf <= 1 + 1e-6)), conf
     finite = np.all(np.isfinite(pts), -1)
     empty = np.all(np.isnan(pts), -1)
-    if tracked:  # KNOWN: a partly NaN row taken for an empty one
-        empty = np.any(np.isnan(pts), -1)
     bad = np.any(~finite & ~empty, -1)
     fewest = 1 if has_anchor else 2
     few = finite.sum(-1) < fewest
@@ -289,8 +283,8 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
             # (a tracked chain may have every marker hidden, its detections strays)
             assert tracked or len(rows_) >= fewest, (i, o)
             assert np.isfinite(score[i]), (i, o, score[i])
-        elif not (tracked and status[i] in (FrameStatus.TOO_FEW, FrameStatus.NON_FINITE)):
-            assert np.all(o == -1), (i, status[i], o)  # KNOWN (tracked): order kept
+        else:
+            assert np.all(o == -1), (i, status[i], o)
 
 
 # --- labels: invariances ---------------------------------------------------------------
@@ -796,11 +790,6 @@ def test_track_gives_no_detection_two_slots():
         assert len(set(seen.tolist())) == len(seen), order[:2]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "track reads a row with NaN in one coordinate as an empty row and reports the frame "
-    "OK, where label (and FrameStatus.NON_FINITE's definition) flag it NON_FINITE: "
-    "tracking._assemble tests ~isfinite & ~isnan per coordinate, i.e. only infinities, "
-    "where labeling._sanitize tests rows that are neither all finite nor all NaN"))
 def test_track_flags_a_row_with_a_nan_coordinate_as_label_does():
     pts = _line2()
     pts[3, 2] = [0.2, np.nan, 0.3]
@@ -810,11 +799,6 @@ def test_track_flags_a_row_with_a_nan_coordinate_as_label_does():
     assert int(tr.labeling.status[3]) == FrameStatus.NON_FINITE
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "track keeps its tracked order and labels in frames it flags TOO_FEW or NON_FINITE "
-    "(tracking._assemble sets their status and ok but not their order), where label gives "
-    "-1 everywhere and only an IN_DOUBT frame keeps its labels: estimate(labeling=...) "
-    "then returns finite markers for a frame flagged NON_FINITE"))
 @pytest.mark.parametrize("fault", ["too_few", "inf"])
 def test_track_clears_the_order_of_the_frames_it_flags(fault):
     pts = _line2()
