@@ -1186,20 +1186,39 @@ CONFIDENT = 0.5
 walked being about as likely, is in doubt."""
 
 
-def judged(points, lab: Labeling, spec, params) -> Labeling:
+def judged(points, lab: Labeling, spec, params, *, anchored: bool = True) -> Labeling:
     """``lab`` (one frame) with status ``IN_DOUBT`` (and ``ok`` False, its labels kept)
     where its chain fits badly (:func:`chain_checks`): a detection left out could fill a
     hidden slot between two seen neighbours, or lies within a gap of a seen marker of a
     chain with a hidden slot between seen ones; two seen neighbours lie further apart
     than their arc allows; or another chain the labeler walked is nearly as likely
-    (confidence under
-    :data:`CONFIDENT`)."""
+    (confidence under :data:`CONFIDENT`).
+
+    ``anchored`` (static): whether slot 0's place was given. Without it, on a cable of
+    equal gaps, a chain that leaves ``h`` slots hidden at its ends fits ``h + 1``
+    placements along the slots equally well (one hidden end marker: is it slot 0 or
+    slot N-1?): its slots are a guess, so the frame is in doubt and its confidence at most
+    ``1 / (h + 1)``. Gaps of their own (``DLOSpec`` with one spacing a gap, e.g. from
+    ``dlojax fit``) tell the placements apart."""
     pts, valid, _ = _sanitize(points)
     c = chain_checks(pts, valid, lab.order, lab.labels, spec, params)
     doubt = lab.ok & (c.gap_fillable | c.left_near | c.too_long
                       | (lab.confidence < CONFIDENT))
+    conf = lab.confidence
+    if not anchored:
+        n = lab.order.shape[-1]
+        seen = lab.order >= 0
+        first = jnp.argmax(seen)
+        last = n - 1 - jnp.argmax(seen[::-1])
+        spare = jnp.where(jnp.any(seen), first + n - 1 - last, 0)
+        gaps = jnp.diff(spec.arclengths)
+        equal = jnp.all(jnp.abs(gaps - gaps[0]) <= 1e-6 * spec.mean_spacing)
+        placed_by_guess = lab.ok & equal & (spare > 0)
+        doubt = doubt | placed_by_guess
+        conf = jnp.where(placed_by_guess, jnp.minimum(conf, 1.0 / (spare + 1.0)), conf)
     status = jnp.where(doubt, FrameStatus.IN_DOUBT, lab.status).astype(jnp.int32)
-    return lab._replace(status=status, ok=status == FrameStatus.OK)
+    return lab._replace(status=status, ok=status == FrameStatus.OK,
+                        confidence=conf.astype(lab.confidence.dtype))
 
 
 def _likelier(a: Labeling, b: Labeling) -> Labeling:
@@ -1228,7 +1247,7 @@ def label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, be
                        tangent=tangent, n_starts=n_starts, tie_margin=tie_margin,
                        early_exit=early_exit, merges=merges, compact=compact,
                        wide_beam=wide, wide_starts=wide_starts)
-    return judged(points, lab, spec, params)
+    return judged(points, lab, spec, params, anchored=anchor is not None)
 
 
 def _label_frame(points, spec: DLOSpec, params: F.FieldParams, anchor=None, *, beam=1,
@@ -1574,7 +1593,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         # under the caller's jit or vmap: one program, the wide search inside it
         lab = _batched_core(pts, a, beam=int(beam), early_exit=bool(early_exit),
                             wide_beam=wide, wide_starts=wide_starts, **kw)
-        return _judge_batch(pts, lab, spec, params)
+        return _judge_batch(pts, lab, spec, params, anchored=has_anchor)
     core = functools.partial(_batched_core, beam=int(beam), early_exit=bool(early_exit),
                              wide_beam=0, **kw)
     b = pts.shape[0]
@@ -1599,7 +1618,7 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
                               has_anchor=has_anchor, beam=wide, **rest)
     elif wide:
         greedy = _widen(pts, a, greedy, wide, dict(kw, n_starts=wide_starts))
-    return _judge_core(pts, greedy, spec, params)
+    return _judge_core(pts, greedy, spec, params, anchored=has_anchor)
 
 
 def _empty_labeling(m: int, n: int, dtype) -> Labeling:
@@ -1671,13 +1690,13 @@ def _wide_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_star
 
 _wide_core = xla.jit(_wide_batch, static_argnames=("beam", "max_skip", "tangent", "n_starts",
                                                    "has_anchor", "tie_margin", "merges"))
-def _judge_batch(points, lab: Labeling, spec, params):
+def _judge_batch(points, lab: Labeling, spec, params, anchored):
     params = F.default_params(spec) if params is None else params
-    return jax.vmap(lambda p, q: judged(p, q, spec, params))(points, lab)
+    return jax.vmap(lambda p, q: judged(p, q, spec, params, anchored=anchored))(points, lab)
 
 
 _doubt_core = xla.jit(_doubt_batch)
-_judge_core = xla.jit(_judge_batch)
+_judge_core = xla.jit(_judge_batch, static_argnames=("anchored",))
 
 
 BATCH_FRAMES = 65536

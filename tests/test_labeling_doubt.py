@@ -161,3 +161,27 @@ def test_the_wide_search_is_wider_from_the_anchor():
     assert WIDE_BEAM_ANCHORED * WIDE_STARTS_ANCHORED > WIDE_BEAM
     with pytest.raises(ValueError, match="wide_beam"):
         label(np.zeros((3, 3)), DLOSpec(3, 0.1), wide_beam=-1)
+
+
+def test_without_an_anchor_a_hidden_end_leaves_the_slots_a_guess():
+    """Equal gaps, no anchor, slot 0 hidden: the seven seen markers fit slots 0-6 as well
+    as 1-7, so the frame is in doubt with confidence at most a half, its labels those
+    of one of the two placements. With the anchor, or with every marker seen, it is ok;
+    given gaps of their own, the placements differ and the rule does not apply."""
+    rng = np.random.default_rng(4)
+    mk = S.arc(N, SPACING, 2.0)
+    points, _, order = S.observe(rng, mk, m_rows=M, hide=(0,))
+    lab = label(points, SPEC)
+    assert int(lab.status[0]) == FrameStatus.IN_DOUBT and float(lab.confidence[0]) <= 0.5
+    rows = order[order >= 0]
+    got = np.asarray(lab.order[0])
+    assert sorted(got[got >= 0].tolist()) == sorted(rows.tolist())
+    assert bool(label(points, SPEC, anchor=mk[0]).ok[0])
+    full, _, _ = S.observe(rng, mk, m_rows=M)
+    assert bool(label(full, SPEC).ok[0])
+    uneven = DLOSpec(N, SPACING * np.linspace(0.9, 1.1, N - 1))
+    doubted = judged(jnp.asarray(points), _labeling(points, order), uneven, PARAMS,
+                     anchored=False)
+    assert int(doubted.status) == FrameStatus.OK
+    same = judged(jnp.asarray(points), _labeling(points, order), SPEC, PARAMS, anchored=False)
+    assert int(same.status) == FrameStatus.IN_DOUBT and float(same.confidence) == 0.5
