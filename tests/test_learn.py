@@ -410,11 +410,12 @@ def test_span_consistent_rejects_the_walks_wrong_labelings_on_loops():
     curve = shapes.loops(jax.random.PRNGKey(3), 32, spacing=float(spec.mean_spacing))
     obs = sensor.observe(jax.random.PRNGKey(4), shapes.markers_on(curve, spec.arclengths),
                          sensor.TrackerModel())
-    # the circle's tangent rule and a narrow wide search (4 chains from each start), which
-    # get enough of these frames wrong to test with (the default wide search with an
-    # anchor labels one more frame right, a labeling the span test rejects: 12 of 13 kept)
+    # the circle's tangent rule and the greedy walk alone, which get enough of these
+    # frames wrong to test with (a wide search of 4 chains from each start, or the
+    # default, labels one more frame right, a labeling the span test rejects: 12 of 13
+    # kept)
     lab = label(obs.points, spec, F.default_params(spec), anchor=curve[:, 0],
-                tangent="circle", wide_beam=4)
+                tangent="circle", wide_beam=0)
     order = jnp.where(lab.labelled[:, None], lab.order, -1)
     right = np.asarray(jnp.all(order == obs.order, axis=1))
     assert 0.1 < right.mean() < 0.9, right.mean()  # both kinds occur on these frames
