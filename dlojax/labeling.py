@@ -1103,10 +1103,10 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
     of that slot: a greedy step that skipped a detected marker, e.g. a gap shorter than
     the spacing); where a detection left out lies within a gap of a seen marker of a
     chain with a hidden slot between seen ones (a skipped slot that shifted the rest of
-    the chain, see :class:`ChainChecks`); where two seen neighbours lie further apart than their arc allows; or
-    where it turns by more than :data:`TURN_DOUBT` between consecutive chords (loops,
-    crossings). Such a frame is labelled again by a beam over whole chains
-    (:data:`WIDE_BEAM`), and the likelier chain is kept.
+    the chain, see :class:`ChainChecks`); where two seen neighbours lie further apart
+    than their arc allows; or where it turns by more than :data:`TURN_DOUBT` between
+    consecutive chords (loops, crossings). Such a frame is labelled again by a beam over
+    whole chains (:data:`WIDE_BEAM`), and the likelier chain is kept.
 
     Args:
         pts, valid: (M, 3) rows (metres) and (M,) which are detections.
