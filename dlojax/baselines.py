@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from dlojax.geometry import safe_norm
-from dlojax.labeling import _check_inputs, _sanitize
+from dlojax.labeling import check_inputs, sanitize
 from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order
 
 __all__ = ["label_none", "label_naive"]
@@ -39,7 +39,7 @@ def _finish(order, m, status):
 def _none_batch(points, n):
     def one(p):
         m = p.shape[0]
-        _, valid, bad = _sanitize(p)
+        _, valid, bad = sanitize(p)
         rank = jnp.cumsum(valid) - 1
         slot = jnp.where(valid & (rank < n), rank, n)
         order = jnp.full((n,), -1, jnp.int32).at[slot].set(jnp.arange(m, dtype=jnp.int32),
@@ -55,7 +55,7 @@ def label_none(points, spec: DLOSpec, params=None, anchor=None) -> Labeling:
     Same arguments and output as :func:`dlojax.labeling.label` (``params`` and
     ``anchor`` are accepted and ignored).
     """
-    pts, _, _, _ = _check_inputs(points, spec, anchor)
+    pts, _, _, _ = check_inputs(points, spec, anchor)
     return _none_batch(pts, spec.n_markers)
 
 
@@ -65,7 +65,7 @@ def _naive_batch(points, anchor, spec, bound, has_anchor):
 
     def one(p, a):
         m = p.shape[0]
-        pts, valid, bad = _sanitize(p)
+        pts, valid, bad = sanitize(p)
         n_valid = jnp.sum(valid)
         if has_anchor:
             d = safe_norm(pts - a)
@@ -106,7 +106,7 @@ def label_naive(points, spec: DLOSpec, params=None, anchor=None, *, bound: float
     Returns:
         :class:`dlojax.spec.Labeling` (score 0 for labelled frames).
     """
-    pts, a, has_anchor, _ = _check_inputs(points, spec, anchor)
+    pts, a, has_anchor, _ = check_inputs(points, spec, anchor)
     if not bound > 0:
         raise ValueError(f"bound must be positive, got {bound}")
     return _naive_batch(pts, a, spec, jnp.asarray(bound, pts.dtype), has_anchor)

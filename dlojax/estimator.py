@@ -42,10 +42,10 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
         batch axis for (M, 3) input.
     """
     # labeling's own module; imported late to keep this light
-    from dlojax.labeling import _check_inputs, label
+    from dlojax.labeling import check_inputs, label
 
     # the labeling's boundary checks, once: (B, M, 3) float points and (B, 3) anchors
-    points, a, has_anchor, single = _check_inputs(points, spec, anchor)
+    points, a, has_anchor, single = check_inputs(points, spec, anchor)
     anchor = a if has_anchor else None
 
     if labeling is not None:

@@ -142,7 +142,7 @@ def start_state(points, order, spec: DLOSpec) -> TrackState:
     """The state after one frame whose chain is known: ``points`` (M, 3) metres, NaN
     rows empty, ``order`` (N,) the row of each slot (-1 hidden). For a recording whose
     first labels come from elsewhere (or, in a test, a deliberately wrong start)."""
-    pts, _, _ = L._sanitize(jnp.asarray(points))
+    pts, _, _ = L.sanitize(jnp.asarray(points))
     st = initial_state(spec.n_markers, pts.dtype)
     return _update(st, pts, jnp.asarray(order, jnp.int32), spec.arclengths.astype(pts.dtype),
                    1.0, spec.mean_spacing.astype(pts.dtype), jnp.ones((spec.n_markers,), pts.dtype))
@@ -264,7 +264,7 @@ class _StepOut(NamedTuple):
 def _step(state: TrackState, frame, spec, params, tparams, opts: TrackOptions):
     # (no anchor: it judges fresh chains, it does not predict; see the module docstring)
     pts_raw, given, use_given = frame
-    pts, valid, _ = L._sanitize(pts_raw)
+    pts, valid, _ = L.sanitize(pts_raw)
     arcl = spec.arclengths.astype(pts.dtype)
     pred = state.position + state.velocity
     spacing = spec.mean_spacing.astype(pts.dtype)
@@ -672,7 +672,7 @@ def track_log_likelihood(points, order, spec: DLOSpec, params: F.FieldParams,
 
     def step(st, f):
         pts_raw, o = f
-        pts, valid, _ = L._sanitize(pts_raw)
+        pts, valid, _ = L.sanitize(pts_raw)
         pred = st.position + st.velocity
         spacing = spec.mean_spacing.astype(pts.dtype)
         core = A.motion_core(st.spread, st.hidden_for, tparams)

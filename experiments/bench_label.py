@@ -29,8 +29,9 @@ import time
 import jax
 import numpy as np
 
-from dlojax import field, labeling, sensor, shapes, xla
-from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label
+from dlojax import field, sensor, shapes, xla
+from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label, label_batch
+from dlojax.labeling import batch as labeling_batch
 from dlojax.parallel import workers
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
@@ -86,13 +87,13 @@ def timed(f, repeat=2):
 
 def _unchunked(f):
     """Time of ``f`` with the batched core walking one (frame, group of starts) at a time."""
-    old = labeling.CHUNK_ENTRIES
-    labeling.CHUNK_ENTRIES = 0  # read when the core is traced: retrace around the call
+    old = labeling_batch.CHUNK_ENTRIES
+    labeling_batch.CHUNK_ENTRIES = 0  # read when the core is traced: retrace around the call
     jax.clear_caches()
     try:
         return timed(f)
     finally:
-        labeling.CHUNK_ENTRIES = old
+        labeling_batch.CHUNK_ENTRIES = old
         jax.clear_caches()
 
 
@@ -104,7 +105,7 @@ def compiled_program(spec, pts, anc, beam=1):
     ``anc`` (B, 3) and the default options: the same function, static arguments and
     compiler options, so its kernels carry the names the running program's do."""
     core = functools.partial(
-        labeling._label_batch, spec=spec, params=None, beam=beam,
+        label_batch, spec=spec, params=None, beam=beam,
         max_skip=field.max_steps(spec.n_markers, None), tangent="circle",
         n_starts=DEFAULT_STARTS, has_anchor=True, tie_margin=1.0)
     return jax.jit(core, compiler_options=xla.compiler_options()).lower(

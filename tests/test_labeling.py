@@ -209,7 +209,7 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     step grows past max_skip."""
     from dlojax.field import default_params
     from dlojax.fit_cli import order_from_labels
-    from dlojax.labeling import _last_skip
+    from dlojax.labeling import last_skip
     from dlojax.reference import label_reference
 
     seen = 1e-3 * np.array([[-0.3, -0.1, -0.2], [-33.8, 42.6, -127.3],
@@ -233,23 +233,23 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     clean = jnp.asarray(np.where(np.isfinite(pts), pts, 0.0))
     walked = np.full(N, -1)
     walked[[0, 1, 4, 5, 6]] = rows  # the walk's reading
-    order, gain = _last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
-                             "circle", N - 1)
+    order, gain = last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
+                            "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), order_from_labels(truth[None], N)[0])
     assert float(gain) > 0.0
     # a merge on the chain (6 points walked, 5 seen): kept
-    order, gain = _last_skip(clean, jnp.asarray(walked), 6, SPEC.arclengths, params,
-                             "circle", N - 1)
+    order, gain = last_skip(clean, jnp.asarray(walked), 6, SPEC.arclengths, params,
+                            "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), walked)
     assert float(gain) == 0.0
     # a step may not grow past max_skip (the walk's 3 slots here): kept
-    order, gain = _last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
-                             "circle", 3)
+    order, gain = last_skip(clean, jnp.asarray(walked), 5, SPEC.arclengths, params,
+                            "circle", 3)
     np.testing.assert_array_equal(np.asarray(order), walked)
     # no free slot after the chain: kept
     full = order_from_labels(truth[None], N)[0]
-    order, gain = _last_skip(clean, jnp.asarray(full), 5, SPEC.arclengths, params,
-                             "circle", N - 1)
+    order, gain = last_skip(clean, jnp.asarray(full), 5, SPEC.arclengths, params,
+                            "circle", N - 1)
     np.testing.assert_array_equal(np.asarray(order), full)
     assert float(gain) == 0.0
 
@@ -269,10 +269,10 @@ def test_baselines_same_api(batch):
 
 
 def test_fast_arccos_matches_numpy():
-    from dlojax.labeling import _fast_arccos
+    from dlojax.labeling import fast_arccos
 
     x = np.linspace(-1.0, 1.0, 20001).astype(np.float32)  # compared at the same inputs
-    got = np.asarray(_fast_arccos(jnp.asarray(x)), np.float64)
+    got = np.asarray(fast_arccos(jnp.asarray(x)), np.float64)
     np.testing.assert_allclose(got, np.arccos(x.astype(np.float64)), atol=1e-6)
 
 

@@ -10,12 +10,12 @@ import pytest
 from dlojax import field as F
 from dlojax.labeling import (
     CONFIDENT,
-    _sanitize,
     chain_checks,
     chain_doubt,
     chain_confidence,
     judged,
     label,
+    sanitize,
 )
 from dlojax.spec import DLOSpec, FrameStatus, Labeling, labels_from_order, status_summary
 
@@ -56,7 +56,7 @@ def test_confidence_counts_each_distinct_chain_once_at_its_best():
 
 
 def _check(points, order):
-    pts, valid, _ = _sanitize(jnp.asarray(points))
+    pts, valid, _ = sanitize(jnp.asarray(points))
     order = jnp.asarray(order, jnp.int32)
     return chain_checks(pts, valid, order, labels_from_order(order, points.shape[0]), SPEC,
                         PARAMS)
@@ -99,7 +99,7 @@ def test_a_chain_that_fits_badly_is_in_doubt_and_keeps_its_labels():
 
     from dlojax.reference import _in_doubt, _p
 
-    pts, valid, _ = _sanitize(jnp.asarray(points))
+    pts, valid, _ = sanitize(jnp.asarray(points))
     arcl = np.asarray(SPEC.arclengths, float)
     for order in (gap, shifted, swapped, true):
         o = jnp.asarray(order, jnp.int32)

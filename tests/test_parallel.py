@@ -112,7 +112,7 @@ def test_label_in_vmapped_chunks_equals_frame_by_frame():
 
 
 def test_long_batch_in_pieces_equals_one_call(monkeypatch):
-    from dlojax import labeling
+    from dlojax.labeling import api as labeling
     n, b = 8, 21
     spec = DLOSpec(n, 1.0 / (n - 1))
     rng = np.random.default_rng(9)

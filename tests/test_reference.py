@@ -71,18 +71,20 @@ def test_walk_back_settles_as_the_full_walk(bent_frames):
 
     from dlojax import labeling as L
     from dlojax.field import default_params
+    from dlojax.labeling.search import walk_group
+    from dlojax.labeling.starts import plan_walks, walk_starts
 
     pts, anchors = bent_frames
-    plan = L._plan(pts.shape[1], 1, L.DEFAULT_STARTS, True)
+    plan = plan_walks(pts.shape[1], 1, L.DEFAULT_STARTS, True)
     kw = dict(spec=SPEC, params=default_params(SPEC), plan=plan, max_skip=8,
               tangent="circle", tie_margin=1.0, merges=False)
 
     def first_and_back(p):
-        q, v, _ = L._sanitize(p)
-        s = L._starts(q, v, SPEC, None, plan)
-        c = L._walk_group(q, v, s, jnp.int32(0), None, **kw)
-        back = L._walk_group(q, v, s, jnp.int32(0), None, back_from=c.far, target=c.chosen,
-                             **kw)
+        q, v, _ = L.sanitize(p)
+        s = walk_starts(q, v, SPEC, None, plan)
+        c = walk_group(q, v, s, jnp.int32(0), None, **kw)
+        back = walk_group(q, v, s, jnp.int32(0), None, back_from=c.far, target=c.chosen,
+                          **kw)
         return c.sure, c.far, back.sure
 
     sure, far, back = (np.asarray(x) for x in jax.jit(jax.vmap(first_and_back))(pts))
