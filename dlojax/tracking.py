@@ -641,6 +641,16 @@ def _assemble(pts, order, out, use, cache, end, passes, m, has_anchor):
     ok = ok & ~few & ~bad
     flagged = (status == FrameStatus.TOO_FEW) | (status == FrameStatus.NON_FINITE)
     order = np.where(flagged[..., None], -1, order).astype(np.int32)
+    # A detection is one marker: where a chain in doubt still gives a row two slots (the
+    # association resolves a bounded number of clashes), the first slot keeps it, as the
+    # labels read it, and the others are hidden; the frame stays not ok.
+    n = order.shape[-1]
+    earlier = np.tril(np.ones((n, n), bool), -1)  # [j, i]: slot i comes before slot j
+    twice = np.any((order[..., :, None] == order[..., None, :]) & earlier, -1) & (order >= 0)
+    order = np.where(twice, -1, order).astype(np.int32)
+    clashed = np.any(twice, -1)
+    status = np.where(clashed & ok, FrameStatus.IN_DOUBT, status).astype(np.int32)
+    ok = ok & ~clashed
     labels = np.asarray(labels_from_order(order, m))
     lab = Labeling(jnp.asarray(order), jnp.asarray(labels), jnp.asarray(score),
                    jnp.asarray(ok), jnp.asarray(status), jnp.asarray(conf))

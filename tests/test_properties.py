@@ -248,9 +248,7 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
 
     ``tracked``: a labeling from `track`, which may carry a chain with one seen marker
     or none, anchored or not (the motion says which markers the detections are, and that
-    the others are strays), and which has a known fault, pinned by an xfail test below
-    and allowed for here until it is fixed: a frame in doubt can give one detection two
-    slots (:func:`test_track_gives_no_detection_two_slots`)."""
+    the others are strays)."""
     b, m = pts.shape[:2]
     order, labels = np.asarray(lab.order), np.asarray(lab.labels)
     status, ok, conf = np.asarray(lab.status), np.asarray(lab.ok), np.asarray(lab.confidence)
@@ -273,8 +271,7 @@ def check_labeling(lab, pts, n, has_anchor, tracked=False):
         o = order[i]
         rows_ = o[o >= 0]
         assert np.all((o >= -1) & (o < m)), (i, o)
-        if not (tracked and status[i] == FrameStatus.IN_DOUBT):  # KNOWN (tracked)
-            assert len(set(rows_.tolist())) == len(rows_), (i, o)  # no detection twice
+        assert len(set(rows_.tolist())) == len(rows_), (i, o)  # no detection twice
         assert np.all(finite[i, rows_]), (i, o)  # only detections are slotted
         want = np.full(m, -1)
         want[rows_] = np.flatnonzero(o >= 0)
@@ -764,16 +761,12 @@ def test_strays_in_the_first_rows_do_not_hide_the_cable():
                                                                   lab.order[1])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "track gives one detection two slots in a frame it flags IN_DOUBT (labels kept): "
-    "association.exclusive_path resolves at most `rounds` = 2 clashes, the tracked chain "
-    "with the clash left fails its check, and where the fresh chain is not taken (not "
-    "likelier, or max_passes reached) _assemble keeps it; labels_from_order then drops "
-    "one of the two slots. Found in the long profile on a natural recording (N = 35, "
-    "no anchor, 45 frames, an exact duplicate detection the frame before, 12 passes)"))
 def test_track_gives_no_detection_two_slots():
     """A state whose five slots lie alternately at two points a spacing apart (a
-    cable folded on itself), then frames that see just those two points."""
+    cable folded on itself), then frames that see just those two points: more clashes
+    than the association resolves, and still no detection in two slots, and no such
+    frame ok. (Found in the long profile on a natural recording: N = 35, no anchor, 45
+    frames, an exact duplicate detection the frame before.)"""
     from dlojax.tracking import start_state
 
     spec = DLOSpec(5, 0.05)
@@ -788,6 +781,8 @@ def test_track_gives_no_detection_two_slots():
     for o in order:
         seen = o[o >= 0]
         assert len(set(seen.tolist())) == len(seen), order[:2]
+    check_labeling(jax.tree_util.tree_map(np.asarray, tr.labeling), pts, 5, False,
+                   tracked=True)
 
 
 def test_track_flags_a_row_with_a_nan_coordinate_as_label_does():
