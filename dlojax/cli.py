@@ -404,12 +404,11 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
     from dlojax.chunked import bucket_rows, estimate_chunks, track_chunks
     from dlojax.compile_cache import compile_cache_dir
     from dlojax.diagnose import SlotJumpCheck, FixedEndCheck, MarkerCountCheck, SpacingCheck
+    from dlojax.labeling import LabelOptions
     from dlojax.progress import Progress
     from dlojax.spec import FrameStatus, status_summary
 
-    estimate = _estimator()
-    if args.tangent != DEFAULT_TANGENT:
-        estimate = functools.partial(estimate, tangent=args.tangent)
+    estimate = functools.partial(_estimator(), options=LabelOptions(tangent=args.tangent))
     t = rec.n_frames
     vectors = io.WEIGHT_KEYS if args.density is not None else ("centre_of_mass",)
     writer = io.open_estimate_writer(

@@ -19,7 +19,7 @@ __all__ = ["estimate"]
 
 def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128,
              refine: bool = True, refine_params: RefineParams | None = None,
-             labeling: Labeling | None = None, **label_kw) -> Estimate:
+             labeling: Labeling | None = None, options=None, tie_margin=1.0) -> Estimate:
     """Shape of the cable in every frame from its unordered detections.
 
     Args:
@@ -33,7 +33,9 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
         refine_params: :class:`~dlojax.refine.RefineParams` (defaults if ``None``).
         labeling: a :class:`~dlojax.spec.Labeling` of these frames (e.g. from
             :func:`dlojax.tracking.track`) to reconstruct instead of labeling them.
-        **label_kw: passed on to :func:`dlojax.labeling.label` (``beam``, ...).
+        options: a :class:`dlojax.labeling.LabelOptions` for :func:`dlojax.labeling.label`
+            (None: its defaults).
+        tie_margin: nats, as :func:`dlojax.labeling.label`'s.
 
     Returns:
         :class:`~dlojax.spec.Estimate`: order (B, N), labels (B, M), markers (B, N, 3),
@@ -42,7 +44,9 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
         batch axis for (M, 3) input.
     """
     # labeling's own module; imported late to keep this light
-    from dlojax.labeling import check_inputs, label
+    from dlojax.labeling import DEFAULT_OPTIONS, check_inputs, label
+
+    options = DEFAULT_OPTIONS if options is None else options
 
     # the labeling's boundary checks, once: (B, M, 3) float points and (B, 3) anchors
     points, a, has_anchor, single = check_inputs(points, spec, anchor)
@@ -57,7 +61,8 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
                              f"{spec.n_markers}), got {labeling.order.shape}")
 
     def run(pts, anc, given=None):
-        lab = label(pts, spec, params, anc, **label_kw) if given is None else given
+        lab = (label(pts, spec, params, anc, options=options, tie_margin=tie_margin)
+               if given is None else given)
         markers, curve, recon = reconstruct(pts, lab.order, spec, samples=samples,
                                             refine=refine, refine_params=refine_params)
         ok = lab.ok & recon.ok

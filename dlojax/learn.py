@@ -844,12 +844,14 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
         gaps: read every gap's arc length from the recording, see above.
         hold: parameters every round keeps at their start (see :data:`EM_HOLD`; names
             of :data:`HOLD_GROUPS`), ``()`` to fit them all.
-        label_kwargs: extra keyword arguments of ``label`` (e.g. ``beam``, ``anchor``).
+        label_kwargs: extra keyword arguments of ``label`` (e.g. ``anchor``, ``options``:
+            a :class:`dlojax.labeling.LabelOptions`, whose ``max_skip``, where None, is
+            ``max_skip``).
 
     Returns:
         :class:`EMResult`.
     """
-    from dlojax.labeling import label
+    from dlojax.labeling import DEFAULT_OPTIONS, label
 
     pts = jnp.asarray(points)
     if pts.ndim != 3 or pts.shape[-1] != 3:
@@ -862,7 +864,9 @@ def fit_em(points, spec: DLOSpec, params: F.FieldParams | None = None, *, rounds
     if params is None:
         params = F.default_params(spec)
     kw = dict(label_kwargs or {})
-    kw.setdefault("max_skip", max_skip)
+    opts = kw.get("options", DEFAULT_OPTIONS)
+    # the refit's max_skip where the labeling's options leave it open
+    kw["options"] = opts if opts.max_skip is not None else opts.replace(max_skip=max_skip)
     history = []
     prev_order = None
     older_order = None  # the orders two rounds back

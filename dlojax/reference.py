@@ -621,16 +621,19 @@ def _in_doubt(points, lab, arcl, p):
     return False
 
 
-def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, max_skip=None,
-                    tangent=DEFAULT_TANGENT, n_starts=8, tie_margin=1.0,
-                    early_exit=True, merges=True, wide_beam=None) -> Labeling:
-    """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments).
+def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, options=None,
+                    tie_margin=1.0) -> Labeling:
+    """Numpy, per-frame version of :func:`dlojax.labeling.label` (same arguments;
+    ``options`` None: the defaults).
 
     Returns a :class:`dlojax.spec.Labeling` of numpy arrays with a leading batch axis.
     """
     from dlojax.field import default_params
-    from dlojax.labeling import wide_search
+    from dlojax.labeling import DEFAULT_OPTIONS
 
+    o = DEFAULT_OPTIONS if options is None else options
+    beam, tangent, n_starts, early_exit, merges = (o.beam, o.tangent, o.n_starts,
+                                                   o.early_exit, o.merges)
     pts = np.asarray(points, float)
     if pts.ndim == 2:
         pts = pts[None]
@@ -642,16 +645,16 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     p = _p(params)
     arcl = np.asarray(spec.arclengths, float)
     spacing = float(spec.mean_spacing)
-    max_skip = spec.n_markers - 1 if max_skip is None else int(max_skip)
+    max_skip = spec.n_markers - 1 if o.max_skip is None else o.max_skip
     anchors = None if anchor is None else np.broadcast_to(np.asarray(anchor, float), (b, 3))
     # which beam and starts the wide search walks is the labeler's rule, not its algorithm
-    wide_beam, wide_starts = wide_search(wide_beam, n_starts, anchors is not None)
+    wide_beam, wide_starts = o.wide(anchors is not None)
     res = []
     for i in range(b):
         a = None if anchors is None else anchors[i]
         lab = _frame(pts[i], arcl, p, a, beam, max_skip, tangent, n_starts, tie_margin,
                      spacing, early_exit, merges)
-        if beam == 1 and wide_beam and _in_doubt(pts[i], lab, arcl, p):
+        if wide_beam and _in_doubt(pts[i], lab, arcl, p):
             wide = _frame(pts[i], arcl, p, a, wide_beam, max_skip, tangent, wide_starts,
                           tie_margin, spacing, False, merges)
             lab = wide if wide.score > lab.score else lab
@@ -668,8 +671,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, beam=1, 
     )
 
 
-def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, max_skip=None,
-                tangent=DEFAULT_TANGENT):
+def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, options=None):
     """The labeler's own score of a given chain, one frame: :func:`label_reference`'s
     walk restricted at each step to the chain's next detection, from either end of it
     (the likelier kept), without merges, its anchor fit, last skip and outliers scored as
@@ -678,6 +680,8 @@ def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, max_s
 
     Args:
         points: (M, 3) metres, NaN rows empty; order: (N,) row of each slot, -1 hidden.
+        options: a :class:`dlojax.labeling.LabelOptions`, of which the walk reads
+            ``max_skip`` and ``tangent`` (None: the defaults).
 
     Returns:
         ``(score, placed)``: nats (``-inf`` where the walk cannot follow the chain), and
@@ -685,7 +689,9 @@ def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, max_s
         where the walk reads a step over other slot counts (a gap read as two).
     """
     from dlojax.field import default_params
+    from dlojax.labeling import DEFAULT_OPTIONS
 
+    o = DEFAULT_OPTIONS if options is None else options
     pts = np.asarray(points, float)
     rows = [int(r) for r in np.asarray(order) if r >= 0]
     n = spec.n_markers
@@ -693,8 +699,8 @@ def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, max_s
         raise ValueError("chain_score takes one frame (M, 3) and an order (N,) with a row")
     p = _p(default_params(spec) if params is None else params)
     arcl = np.asarray(spec.arclengths, float)
-    ms = n - 1 if max_skip is None else int(max_skip)
+    ms = n - 1 if o.max_skip is None else o.max_skip
     a = None if anchor is None else np.asarray(anchor, float)
-    lab = _frame(pts, arcl, p, a, 1, ms, tangent, None, 1.0, float(spec.mean_spacing),
+    lab = _frame(pts, arcl, p, a, 1, ms, o.tangent, None, 1.0, float(spec.mean_spacing),
                  False, False, force=rows)
     return float(lab.score), np.asarray(lab.order)

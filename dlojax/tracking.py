@@ -415,7 +415,8 @@ def _fresh(pts, anc, idx, spec, params, opts, cache):
     flat = pts.reshape((-1,) + pts.shape[2:])
     for part, sel in _pieces(todo):
         a = None if anc is None else anc.reshape(-1, 3)[sel]
-        lab = L.label(flat[sel], spec, params, anchor=a, wide_beam=opts.wide_beam)
+        lab = L.label(flat[sel], spec, params, anchor=a,
+                      options=L.LabelOptions(wide_beam=opts.wide_beam))
         lab = jax.tree_util.tree_map(np.asarray, lab)
         for j, i in enumerate(part):
             cache[int(i)] = jax.tree_util.tree_map(lambda x: x[j], lab)

@@ -91,12 +91,13 @@ def naive_labeling(points, spec, anchor):
     return np.asarray(label_naive(points, spec, anchor=anchor).order)
 
 
-def pclg(points, spec, anchor, samples=128, **label_kw):
-    """PCLG labeling and reconstruction. Returns (order, markers, curve, ok)."""
-    from dlojax.labeling import label
+def pclg(points, spec, anchor, samples=128, options=None):
+    """PCLG labeling (``options``: a LabelOptions, None for the defaults) and
+    reconstruction. Returns (order, markers, curve, ok)."""
+    from dlojax.labeling import DEFAULT_OPTIONS, label
     from dlojax.reconstruction import reconstruct
 
-    lab = label(points, spec, anchor=anchor, **label_kw)
+    lab = label(points, spec, anchor=anchor, options=options or DEFAULT_OPTIONS)
     markers, curve, diag = reconstruct(points, lab.order, spec, samples=samples)
     return np.asarray(lab.order), markers, curve, np.asarray(lab.ok) & np.asarray(diag.ok)
 

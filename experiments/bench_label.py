@@ -29,8 +29,8 @@ import time
 import jax
 import numpy as np
 
-from dlojax import field, sensor, shapes, xla
-from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, label, label_batch
+from dlojax import sensor, shapes, xla
+from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, LabelOptions, label, label_batch
 from dlojax.labeling import batch as labeling_batch
 from dlojax.parallel import workers
 from dlojax.reference import label_reference
@@ -105,9 +105,8 @@ def compiled_program(spec, pts, anc, beam=1):
     ``anc`` (B, 3) and the default options: the same function, static arguments and
     compiler options, so its kernels carry the names the running program's do."""
     core = functools.partial(
-        label_batch, spec=spec, params=None, beam=beam,
-        max_skip=field.max_steps(spec.n_markers, None), tangent="circle",
-        n_starts=DEFAULT_STARTS, has_anchor=True, tie_margin=1.0)
+        label_batch, spec=spec, params=None, has_anchor=True, tie_margin=1.0,
+        options=LabelOptions(beam=beam, tangent="circle", wide_beam=4))
     return jax.jit(core, compiler_options=xla.compiler_options()).lower(
         pts, anc).compile().as_text()
 
@@ -182,12 +181,13 @@ def main():
     for n in (8, 16, 32):
         spec, pts, anc = data(n, max(sizes))
         nref = args.ref_frames
-        t_ref = timed(lambda: label_reference(pts[:nref], spec, anchor=anc[:nref], beam=k))
+        opts = LabelOptions(beam=k)
+        t_ref = timed(lambda: label_reference(pts[:nref], spec, anchor=anc[:nref], options=opts))
         ref_fps = nref / t_ref
         for b in sizes:
             def run(b=b, merges=True):
-                label(pts[:b], spec, anchor=anc[:b], beam=k,
-                      merges=merges).labels.block_until_ready()
+                label(pts[:b], spec, anchor=anc[:b], options=opts.replace(merges=merges)
+                      ).labels.block_until_ready()
             # side by side, alternating, so that a change of load hits both alike
             t, t_plain = np.inf, np.inf
             for _ in range(2):
@@ -198,18 +198,18 @@ def main():
             out.append(row)
             print(row, flush=True)
         t0 = time.perf_counter()
-        label(pts[:1], spec, anchor=anc[0], beam=k).labels.block_until_ready()
+        label(pts[:1], spec, anchor=anc[0], options=opts).labels.block_until_ready()
         comp = time.perf_counter() - t0  # cached from above: ~ one call
         jax.clear_caches()
         t0 = time.perf_counter()
-        label(pts[:1], spec, anchor=anc[0], beam=k).labels.block_until_ready()
+        label(pts[:1], spec, anchor=anc[0], options=opts).labels.block_until_ready()
         comp = time.perf_counter() - t0
         # a second of a 1 kHz tracker: 1 000 frames, each its own call, so that the 99th
         # percentile is the 10th slowest (of 200 it was the 2nd, one hiccup of the machine)
         ts = []
         for i in range(LATENCY_FRAMES):
             t0 = time.perf_counter()
-            label(pts[i:i + 1], spec, anchor=anc[i], beam=k).labels.block_until_ready()
+            label(pts[i:i + 1], spec, anchor=anc[i], options=opts).labels.block_until_ready()
             ts.append(time.perf_counter() - t0)
         ts = 1e3 * np.array(ts)
         per_step, outside = kernels(spec, pts, anc, k)
@@ -225,8 +225,8 @@ def main():
                  (1, DEFAULT_STARTS, None, "circle", False))
         for kk, ns, threads, tan, ee in cases:
             def run2(kk=kk, ns=ns, tan=tan, ee=ee):
-                label(pts[:bb], spec, anchor=anc[:bb], beam=kk, n_starts=ns,
-                      tangent=tan, early_exit=ee).labels.block_until_ready()
+                label(pts[:bb], spec, anchor=anc[:bb], options=LabelOptions(
+                    beam=kk, n_starts=ns, tangent=tan, early_exit=ee)).labels.block_until_ready()
             with _threads(threads):
                 cells.append(f"{bb / timed(run2):,.0f}")
         t = _unchunked(lambda: label(pts[:bb], spec, anchor=anc[:bb]).labels.block_until_ready())
@@ -236,7 +236,8 @@ def main():
         for scen in HARD:
             _, obs, anchor = frames(jax.random.PRNGKey(n), n, scen, bb)
             hp, ha = np.asarray(obs.points), np.asarray(anchor)
-            fps = [bb / timed(lambda ee=ee: label(hp, spec, anchor=ha, early_exit=ee)
+            fps = [bb / timed(lambda ee=ee: label(hp, spec, anchor=ha,
+                                                  options=LabelOptions(early_exit=ee))
                               .labels.block_until_ready()) for ee in (True, False)]
             hard.append(f"| {n} | {scen} | {fps[0]:,.0f} | {fps[1]:,.0f} | "
                         f"{fps[0] / fps[1]:.2f} |")

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from dlojax import families, labeling, sensor
+from dlojax.labeling import LabelOptions
 from dlojax.field import default_params
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
@@ -76,12 +77,12 @@ def main(argv=None):
         spec, pts, true, anchor = scene(jax.random.PRNGKey(500 + 10 * si + n), n, name, b)
         runs = {}
         for wb in (None, 0):
-            runs[wb] = labeling.label(pts, spec, anchor=anchor, wide_beam=wb)
+            runs[wb] = labeling.label(pts, spec, anchor=anchor, options=LabelOptions(wide_beam=wb))
         t = {wb: np.inf for wb in runs}
         for _ in range(args.repeats):
             for wb in runs:
-                t[wb] = min(t[wb], seconds(lambda wb=wb, p=pts, s=spec, a=anchor:
-                                           labeling.label(p, s, anchor=a, wide_beam=wb)))
+                t[wb] = min(t[wb], seconds(lambda wb=wb, p=pts, s=spec, a=anchor: labeling.label(
+                    p, s, anchor=a, options=LabelOptions(wide_beam=wb))))
         ex = {wb: 100 * float(np.mean(np.asarray(label_accuracy(r.labels, true).frame_exact)))
               for wb, r in runs.items()}
         doubt = 100 * float(np.mean(in_doubt(pts, runs[0], spec)))

@@ -34,7 +34,7 @@ import numpy as np
 
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
-from dlojax.labeling import DEFAULT_STARTS, DEFAULT_TANGENT, TANGENTS, label
+from dlojax.labeling import DEFAULT_STARTS, DEFAULT_TANGENT, TANGENTS, LabelOptions, label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
 
@@ -128,9 +128,9 @@ def main():
         for n in (8, 16, 32):
             key = jax.random.PRNGKey(1000 * args.seed + 10 * si + n)
             spec, obs, anchor = frames(key, n, scen, args.frames)
-            pe = frame_exact(label(obs.points, spec, anchor=anchor, beam=args.beam,
-                                   n_starts=args.starts, tangent=args.tangent,
-                                   merges=not args.no_merges, max_skip=args.max_skip), obs)
+            opts = LabelOptions(beam=args.beam, n_starts=args.starts, tangent=args.tangent,
+                                merges=not args.no_merges, max_skip=args.max_skip)
+            pe = frame_exact(label(obs.points, spec, anchor=anchor, options=opts), obs)
             qe = frame_exact(label_naive(obs.points, spec, anchor=anchor), obs)
             p, q = 100.0 * float(np.mean(pe)), 100.0 * float(np.mean(qe))
             if scen.startswith("hidden"):
@@ -170,9 +170,10 @@ def k_sweep(args):
     for k in (1, 2, 4, 8):
         accs, ts = [], []
         for spec, obs, anchor in data:
-            label(obs.points, spec, anchor=anchor, beam=k).labels.block_until_ready()
+            opts = LabelOptions(beam=k)
+            label(obs.points, spec, anchor=anchor, options=opts).labels.block_until_ready()
             t = time.perf_counter()
-            res = label(obs.points, spec, anchor=anchor, beam=k)
+            res = label(obs.points, spec, anchor=anchor, options=opts)
             res.labels.block_until_ready()
             ts.append((time.perf_counter() - t) / args.frames)
             accs.append(exact(res, obs))

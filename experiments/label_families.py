@@ -36,7 +36,7 @@ import numpy as np
 from dlojax import families as F
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
-from dlojax.labeling import label
+from dlojax.labeling import LabelOptions, label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
 from experiments._common import command_line
@@ -154,8 +154,11 @@ def exact_either_end(labels, true, n):
 def run_cell(fam, n, frames, wide, key, label_kw):
     points, true, anchor, close = cell_frames(fam, n, frames, wide, key)
     spec = DLOSpec(n, 1.0 / (n - 1))
-    with_anchor = exact(label(points, spec, anchor=anchor, **label_kw).labels, true)
-    without = exact_either_end(label(points, spec, **label_kw).labels, true, n)
+    kw = dict(label_kw)
+    tie = dict(tie_margin=kw.pop("tie_margin")) if "tie_margin" in kw else {}
+    opts = LabelOptions(**kw)
+    with_anchor = exact(label(points, spec, anchor=anchor, options=opts, **tie).labels, true)
+    without = exact_either_end(label(points, spec, options=opts, **tie).labels, true, n)
     naive = exact(label_naive(points, spec, anchor=anchor).labels, true)
     return with_anchor, without, naive, close
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
-from dlojax.labeling import label
+from dlojax.labeling import LabelOptions, label
 from dlojax.metrics import label_accuracy
 from dlojax.spec import DLOSpec
 
@@ -70,9 +70,10 @@ def main():
             acc = [100 * float(np.mean(np.asarray(
                 label_accuracy(f(ob.points, spec, anchor=mk[:, 0]).labels,
                                ob.labels).frame_exact)))
-                   for f in (lambda *a, **k: label(*a, beam=args.beam, **k),
-                             lambda *a, **k: label(*a, beam=args.beam, tangent="either",
+                   for f in (lambda *a, **k: label(*a, options=LabelOptions(beam=args.beam),
                                                    **k),
+                             lambda *a, **k: label(*a, options=LabelOptions(
+                                 beam=args.beam, tangent="either"), **k),
                              label_naive)]
             lines.append(f"| {n} | {fam} | {shape} | {lo:.2f}-{hi:.2f} | {acc[0]:.1f} | "
                          f"{acc[1]:.1f} | {acc[2]:.1f} |")

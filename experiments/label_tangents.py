@@ -14,7 +14,7 @@ import os
 
 import jax
 
-from dlojax.labeling import label
+from dlojax.labeling import LabelOptions, label
 
 try:
     from experiments.label_accuracy import exact, frames
@@ -39,7 +39,8 @@ def main():
             for i, s in enumerate(SCEN)]
     for tan in ("reflect", "circle", "chord"):
         for k in (1, 4):
-            accs = [exact(label(o.points, spec, anchor=a, beam=k, tangent=tan), o)
+            opts = LabelOptions(beam=k, tangent=tan)
+            accs = [exact(label(o.points, spec, anchor=a, options=opts), o)
                     for spec, o, a in data]
             lines.append(f"| {tan} | {k} | " + " | ".join(f"{x:.1f}" for x in accs) + " |")
             print(lines[-1], flush=True)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dlojax.baselines import label_naive, label_none
-from dlojax.labeling import label, trace_count
+from dlojax.labeling import LabelOptions, label, trace_count
 from dlojax.spec import DLOSpec, FrameStatus
 
 N = 8
@@ -133,7 +133,7 @@ def test_beam_and_tangent_modes_on_line():
     pts, lab, _ = S.observe(rng, S.arc(N, SPACING, 2.0), m_rows=M)
     for kw in (dict(beam=1, tangent="reflect"), dict(beam=2, tangent="chord"),
                dict(beam=1, n_starts=3)):
-        r = label(pts, SPEC, anchor=np.zeros(3), **kw)
+        r = label(pts, SPEC, anchor=np.zeros(3), options=LabelOptions(**kw))
         np.testing.assert_array_equal(r.labels[0], lab, err_msg=str(kw))
 
 
@@ -152,7 +152,7 @@ def test_a_beam_keeps_the_chain_through_a_short_and_a_long_gap():
     perm = rng.permutation(n)
     pts = np.stack([s, 0 * s, 0 * s], 1)[perm] + rng.normal(0, 2.5e-4, (n, 3))
     for kw in (dict(beam=8, wide_beam=0), dict(beam=4, wide_beam=0), {}):
-        r = label(pts, spec, anchor=np.zeros(3), **kw)
+        r = label(pts, spec, anchor=np.zeros(3), options=LabelOptions(**kw))
         np.testing.assert_array_equal(r.labels[0], perm, err_msg=str(kw))
         assert int(r.status[0]) == FrameStatus.OK
 
@@ -169,11 +169,11 @@ def test_input_validation():
     with pytest.raises(ValueError, match="float"):
         label(np.zeros((4, 3), bool), SPEC)
     with pytest.raises(ValueError, match="tangent"):
-        label(np.zeros((4, 3)), SPEC, tangent="spline")
+        label(np.zeros((4, 3)), SPEC, options=LabelOptions(tangent="spline"))
     with pytest.raises(ValueError, match="beam"):
-        label(np.zeros((4, 3)), SPEC, beam=0)
+        label(np.zeros((4, 3)), SPEC, options=LabelOptions(beam=0))
     with pytest.raises(ValueError, match="max_skip"):
-        label(np.zeros((4, 3)), SPEC, max_skip=0)
+        label(np.zeros((4, 3)), SPEC, options=LabelOptions(max_skip=0))
 
 
 def test_a_burst_longer_than_any_fixed_skip_is_bridged():
@@ -195,7 +195,7 @@ def test_a_burst_longer_than_any_fixed_skip_is_bridged():
     np.testing.assert_array_equal(np.asarray(res.labels), truth)
     ref = label_reference(pts, spec, anchor=anchors)
     np.testing.assert_array_equal(ref.labels, truth)
-    short = label(pts, spec, anchor=anchors, max_skip=8)
+    short = label(pts, spec, anchor=anchors, options=LabelOptions(max_skip=8))
     assert not np.any(np.all(np.asarray(short.labels) == truth, axis=1))
 
 
@@ -224,10 +224,12 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     res = label(pts, SPEC, anchor=anchor)
     np.testing.assert_array_equal(np.asarray(res.labels)[0], truth)
     np.testing.assert_array_equal(label_reference(pts, SPEC, anchor=anchor).labels[0], truth)
-    short = label(pts, SPEC, anchor=anchor, max_skip=3)  # the skip of 4 is not allowed
+    # the skip of 4 is not allowed
+    short = label(pts, SPEC, anchor=anchor, options=LabelOptions(max_skip=3))
     np.testing.assert_array_equal(np.asarray(short.labels)[0][rows], [0, 1, 4, 5, 6])
     np.testing.assert_array_equal(
-        label_reference(pts, SPEC, anchor=anchor, max_skip=3).labels[0][rows], [0, 1, 4, 5, 6])
+        label_reference(pts, SPEC, anchor=anchor,
+                        options=LabelOptions(max_skip=3)).labels[0][rows], [0, 1, 4, 5, 6])
 
     params = default_params(SPEC)
     clean = jnp.asarray(np.where(np.isfinite(pts), pts, 0.0))

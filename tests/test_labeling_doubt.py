@@ -10,6 +10,7 @@ import pytest
 from dlojax import field as F
 from dlojax.labeling import (
     CONFIDENT,
+    LabelOptions,
     chain_checks,
     chain_doubt,
     chain_confidence,
@@ -160,7 +161,7 @@ def test_the_wide_search_is_wider_from_the_anchor():
     assert wide_search(0, 8, True) == (0, 8)
     assert WIDE_BEAM_ANCHORED * WIDE_STARTS_ANCHORED > WIDE_BEAM
     with pytest.raises(ValueError, match="wide_beam"):
-        label(np.zeros((3, 3)), DLOSpec(3, 0.1), wide_beam=-1)
+        label(np.zeros((3, 3)), DLOSpec(3, 0.1), options=LabelOptions(wide_beam=-1))
 
 
 def test_without_an_anchor_a_hidden_end_leaves_the_slots_a_guess():

@@ -23,7 +23,7 @@ from dlojax import field as F
 from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
 from dlojax.families import loops
-from dlojax.labeling import label
+from dlojax.labeling import LabelOptions, label
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
 
@@ -71,10 +71,11 @@ def serpentines():
 
 def test_serpentines_either_tangent(serpentines):
     pts, labels, anchors = serpentines
-    res = label(pts, SPEC, anchor=anchors, tangent="either")
+    res = label(pts, SPEC, anchor=anchors, options=LabelOptions(tangent="either"))
     assert np.all(np.asarray(res.labels) == labels)
     sel = [7, 17]
-    ref = label_reference(pts[sel], SPEC, anchor=anchors[sel], tangent="either")
+    ref = label_reference(pts[sel], SPEC, anchor=anchors[sel],
+                          options=LabelOptions(tangent="either"))
     np.testing.assert_array_equal(np.asarray(res.order)[sel], ref.order)
 
 

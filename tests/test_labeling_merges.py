@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import dlojax.field as F
-from dlojax.labeling import label
+from dlojax.labeling import LabelOptions, label
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
 
@@ -51,15 +51,16 @@ def test_merged_detection_left_out_and_both_slots_hidden(frames):
     # detection as a marker as well (the merges cell of experiments/label_accuracy.py).
     pts, labels, anchors = frames
     params = F.default_params(SPEC)._replace(tail_logit=np.float32(-40.0))
-    res = label(pts, SPEC, params, anchor=anchors, wide_beam=0, tangent="circle")
+    res = label(pts, SPEC, params, anchor=anchors,
+                options=LabelOptions(wide_beam=0, tangent="circle"))
     assert np.all(np.asarray(res.labelled))  # a chain each (a frame may be in doubt)
     np.testing.assert_array_equal(np.asarray(res.labels), labels)
     order = np.asarray(res.order)
     for i, pair in enumerate(PAIRS * 2):
         assert np.all(order[i, list(pair)] == -1)
     # without the merge reading the walk takes the mean for a marker in some of them
-    plain = label(pts, SPEC, params, anchor=anchors, merges=False, wide_beam=0,
-                  tangent="circle")
+    plain = label(pts, SPEC, params, anchor=anchors,
+                  options=LabelOptions(merges=False, wide_beam=0, tangent="circle"))
     wrong = ~np.all(np.asarray(plain.labels) == labels, axis=1)
     assert wrong.sum() >= 2
 
@@ -69,8 +70,9 @@ def test_merges_agree_with_reference(frames, kw):
     pts, _, anchors = frames
     kw = dict(kw)
     a = None if kw.pop("anchor", True) is False else anchors
-    S.assert_same_labeling(label(pts, SPEC, anchor=a, **kw),
-                           label_reference(pts, SPEC, anchor=a, **kw))
+    o = LabelOptions(**kw)
+    S.assert_same_labeling(label(pts, SPEC, anchor=a, options=o),
+                           label_reference(pts, SPEC, anchor=a, options=o))
 
 
 def test_merge_reading_of_one_candidate():

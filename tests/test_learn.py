@@ -403,7 +403,7 @@ def test_span_consistent_rejects_the_walks_wrong_labelings_on_loops():
     """On looped cables (side-by-side parts closer than a spacing) the labelings the walk
     gets wrong, checked against the true order, do not reconstruct a cable of the known
     spacing; the right ones do."""
-    from dlojax.labeling import label
+    from dlojax.labeling import LabelOptions, label
 
     n = 16
     spec = DLOSpec(n, 1.0 / (n - 1))
@@ -415,7 +415,7 @@ def test_span_consistent_rejects_the_walks_wrong_labelings_on_loops():
     # default, labels one more frame right, a labeling the span test rejects: 12 of 13
     # kept)
     lab = label(obs.points, spec, F.default_params(spec), anchor=curve[:, 0],
-                tangent="circle", wide_beam=0)
+                options=LabelOptions(tangent="circle", wide_beam=0))
     order = jnp.where(lab.labelled[:, None], lab.order, -1)
     right = np.asarray(jnp.all(order == obs.order, axis=1))
     assert 0.1 < right.mean() < 0.9, right.mean()  # both kinds occur on these frames

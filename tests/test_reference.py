@@ -4,7 +4,7 @@ import _synth as S
 import numpy as np
 import pytest
 
-from dlojax.labeling import label
+from dlojax.labeling import LabelOptions, label
 from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
 
@@ -36,8 +36,9 @@ def test_agrees_with_numpy_reference(frames, kw):
     pts, anchors = frames
     kw = dict(kw)
     a = None if kw.pop("anchor", True) is False else anchors
-    S.assert_same_labeling(label(pts, SPEC, anchor=a, **kw),
-                           label_reference(pts, SPEC, anchor=a, **kw))
+    o = LabelOptions(**kw)
+    S.assert_same_labeling(label(pts, SPEC, anchor=a, options=o),
+                           label_reference(pts, SPEC, anchor=a, options=o))
 
 
 def test_early_exit_changes_no_label(frames):
@@ -46,7 +47,7 @@ def test_early_exit_changes_no_label(frames):
     pts, anchors = frames
     for a in (anchors, None):
         quick = label(pts, SPEC, anchor=a)
-        full = label(pts, SPEC, anchor=a, early_exit=False)
+        full = label(pts, SPEC, anchor=a, options=LabelOptions(early_exit=False))
         np.testing.assert_array_equal(np.asarray(quick.labels), np.asarray(full.labels))
         np.testing.assert_allclose(np.asarray(quick.score), np.asarray(full.score), rtol=1e-6)
 
@@ -91,7 +92,7 @@ def test_walk_back_settles_as_the_full_walk(bent_frames):
     settled_back = ~sure & (far >= 0) & back
     assert settled_back.sum() >= 2 and (~sure & (far >= 0) & ~back).any()
     quick = label(pts, SPEC)
-    full = label(pts, SPEC, early_exit=False)
+    full = label(pts, SPEC, options=LabelOptions(early_exit=False))
     np.testing.assert_array_equal(np.asarray(quick.labels), np.asarray(full.labels))
     S.assert_same_labeling(quick, label_reference(pts, SPEC), score_atol=1e-2)
 
@@ -103,7 +104,8 @@ def test_chain_score_scores_the_chosen_chain_as_the_labeler_does(frames):
     from dlojax.reference import chain_score
 
     pts, anchors = frames
-    ref = label_reference(pts, SPEC, anchor=anchors, merges=False, wide_beam=0)
+    ref = label_reference(pts, SPEC, anchor=anchors,
+                          options=LabelOptions(merges=False, wide_beam=0))
     checked = 0
     for f in np.flatnonzero(ref.ok):
         order = ref.order[f]

@@ -19,8 +19,8 @@ theta^2) is taken. Detections off the chain get label -1; hidden markers get ord
 
 The pieces, one module each:
 
-- :mod:`~dlojax.labeling.options`: the static choices (beam, tangent rule, starts,
-  early exit, merges, wide search) and their defaults;
+- :mod:`~dlojax.labeling.options`: :class:`LabelOptions`, the static choices (beam,
+  tangent rule, starts, early exit, merges, wide search) and their defaults;
 - :mod:`~dlojax.labeling.walk`: one start's walk, its state, first step and step;
   :mod:`~dlojax.labeling.scorer`: the candidate scorer a step calls (gains, skips,
   merges under the tangent rules); :mod:`~dlojax.labeling.carry`: the walk's carry;
@@ -46,17 +46,18 @@ from dlojax.labeling.batch import chunk_frames, label_batch, trace_count
 from dlojax.labeling.doubt import (CONFIDENT, TURN_DOUBT, ChainChecks, chain_checks,
                                    chain_doubt, frame_in_doubt, judged)
 from dlojax.labeling.frame import label_frame
-from dlojax.labeling.options import (DEFAULT_STARTS, DEFAULT_TANGENT, EARLY_STARTS,
-                                     FIRST_STEPS, TANGENTS, WIDE_BEAM, WIDE_BEAM_ANCHORED,
-                                     WIDE_STARTS_ANCHORED, wide_search)
+from dlojax.labeling.options import (DEFAULT_OPTIONS, DEFAULT_STARTS, DEFAULT_TANGENT,
+                                     EARLY_STARTS, FIRST_STEPS, TANGENTS, WIDE_BEAM,
+                                     WIDE_BEAM_ANCHORED, WIDE_STARTS_ANCHORED, LabelOptions,
+                                     wide_search)
 from dlojax.labeling.placement import last_skip
 from dlojax.labeling.search import chain_confidence
 from dlojax.labeling.starts import END_NEIGHBOURS, end_scores
 
 __all__ = [
-    "CONFIDENT", "DEFAULT_STARTS", "DEFAULT_TANGENT", "EARLY_STARTS", "END_NEIGHBOURS",
-    "FIRST_STEPS", "TANGENTS", "TURN_DOUBT", "WIDE_BEAM", "WIDE_BEAM_ANCHORED",
-    "WIDE_STARTS_ANCHORED", "ChainChecks",
+    "CONFIDENT", "DEFAULT_OPTIONS", "DEFAULT_STARTS", "DEFAULT_TANGENT", "EARLY_STARTS",
+    "END_NEIGHBOURS", "FIRST_STEPS", "TANGENTS", "TURN_DOUBT", "WIDE_BEAM",
+    "WIDE_BEAM_ANCHORED", "WIDE_STARTS_ANCHORED", "ChainChecks", "LabelOptions",
     "chain_checks", "chain_confidence", "chain_doubt", "check_inputs", "chunk_frames",
     "end_scores", "fast_arccos", "frame_in_doubt", "judged", "label", "label_batch",
     "label_frame", "last_skip", "sanitize", "trace_count", "wide_search",

@@ -12,7 +12,8 @@ from dlojax import field as F
 from dlojax import xla
 from dlojax.labeling.batch import batched_core, search_wide
 from dlojax.labeling.doubt import judged
-from dlojax.labeling.options import DEFAULT_STARTS, DEFAULT_TANGENT, TANGENTS, wide_search
+from dlojax.labeling.frame import wide_options
+from dlojax.labeling.options import DEFAULT_OPTIONS, LabelOptions
 from dlojax.labeling.wide import widen
 from dlojax.parallel import concrete, map_slices
 from dlojax.spec import DLOSpec, Labeling
@@ -64,10 +65,7 @@ def check_inputs(points, spec, anchor):
 
 
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
-          beam: int = 1, max_skip: int | None = None, tangent: str = DEFAULT_TANGENT,
-          n_starts: int | None = DEFAULT_STARTS, tie_margin: float = 1.0,
-          early_exit: bool = True, merges: bool = True,
-          wide_beam: int | None = None) -> Labeling:
+          options: LabelOptions = DEFAULT_OPTIONS, tie_margin=1.0) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
 
     Args:
@@ -76,43 +74,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         params: :class:`dlojax.field.FieldParams`; default
             ``dlojax.field.default_params(spec)``.
         anchor: None, (3,) or (B, 3) metres: where slot 0 sits (e.g. the clamp).
-        beam: K, partial chains kept per start and step (1 = the paper's greedy walk).
-        max_skip: largest step in slots; a step skips up to ``max_skip - 1`` hidden markers.
-            None (default): any step along the cable, so a burst of any length is
-            bridged (a limit of 8 slots broke the chain or shifted its far part in some
-            frames of simulated 32-marker cables, where a hand-sized occlusion hides 8 or
-            more markers in a row).
-        tangent: ``"either"`` (the default, :data:`DEFAULT_TANGENT`: each candidate
-            judged by the best of the two that follow and a kink at the current marker,
-            :func:`dlojax.field.kink_gain`: the curvature continues, or it changes
-            there), ``"circle"`` (circle through the last three
-            points: about half the time, and loses loops whose curvature changes at the
-            markers), ``"chord"`` (cone of the last chord) or ``"reflect"`` (the paper's
-            reflection rule).
-        n_starts: walks from that many of the most end-like detections (see
-            :func:`end_scores`; with an anchor the detection nearest it is always one);
-            None walks from every detection. The default, :data:`DEFAULT_STARTS`.
-        tie_margin: nats within which the least-bending chain wins.
-        merges: walk the two most end-like starts again reading each candidate also as a
-            line-of-sight merge of two neighbouring markers (see the module docstring);
-            False for a tracker that never merges (faster: the merge walks are
-            skipped).
-        early_exit: walk first from the :data:`EARLY_STARTS` most end-like starts
-            (greedy walks, ``beam=1``, their best first steps); when each finds the same
-            chain, one with no marker hidden, it was found from both of its ends and the
-            other starts are skipped (a clean frame then costs 2 walks instead of 20);
-            where the two disagree, a walk back from the far end of the better chain can
-            still settle it. Otherwise every start is walked, in groups, and the choice is
-            as with False (which walks them all at once: faster on frames with hidden
-            markers or loops).
-        wide_beam: where the walk is greedy (``beam=1``), each frame whose chain is in
-            doubt (:func:`chain_doubt`: a detection left out that could fill a hidden
-            slot, a span longer than its arc, a sharp turn, no chain) is labelled again
-            by a beam of this many chains a start over whole chains, and the likelier
-            chain is kept; 0 turns it off. None (default): with an anchor,
-            :data:`WIDE_BEAM_ANCHORED` chains from the :data:`WIDE_STARTS_ANCHORED` most
-            end-like detections, without one :data:`WIDE_BEAM` from each of the
-            ``n_starts`` (see :func:`wide_search`).
+        options: :class:`LabelOptions`, the walk's structural choices (beam, tangent
+            rule, starts, early exit, merges, wide search); each set compiles its own
+            program.
+        tie_margin: nats within which the least-bending chain wins (a Python number,
+            static: each margin compiles its own program).
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
@@ -131,55 +97,50 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         >>> label(pts, spec, anchor=[0, 0, 0]).order.tolist()
         [[1, 3, 0, 2]]
     """
+    if not isinstance(options, LabelOptions):
+        raise ValueError(f"options must be a LabelOptions, got {type(options).__name__}")
     pts, a, has_anchor, _ = check_inputs(points, spec, anchor)
-    if tangent not in TANGENTS:
-        raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
-    if int(beam) < 1:
-        raise ValueError(f"beam must be >= 1, got {beam}")
-    if wide_beam is not None and int(wide_beam) < 0:
-        raise ValueError(f"wide_beam must be >= 0 or None, got {wide_beam}")
-    if max_skip is not None and int(max_skip) < 1:
-        raise ValueError(f"max_skip must be >= 1 or None, got {max_skip}")
-    if n_starts is not None and int(n_starts) < 1:
-        raise ValueError(f"n_starts must be >= 1 or None, got {n_starts}")
     if pts.shape[0] == 0:  # an empty batch: nothing to walk (the walk's queue needs a frame)
         return _empty_labeling(pts.shape[1], spec.n_markers, pts.dtype)
-    kw = dict(spec=spec, params=params, max_skip=F.max_steps(spec.n_markers, max_skip),
-              tangent=tangent, n_starts=None if n_starts is None else int(n_starts),
-              has_anchor=has_anchor, tie_margin=float(tie_margin), merges=bool(merges))
-    wide, wide_starts = wide_search(wide_beam, kw["n_starts"], has_anchor)
-    wide = wide if int(beam) == 1 else 0
+    # static: a traced margin moved scores by a few float32 ulps between batch sizes
+    tie = float(tie_margin)
+    kw = dict(spec=spec, params=params, tie_margin=tie, has_anchor=has_anchor)
     if not (concrete(pts) and concrete(a) and all(map(concrete, jax.tree_util.tree_leaves(
             (spec, params))))):
         # under the caller's jit or vmap: one program, the wide search inside it
-        lab = batched_core(pts, a, beam=int(beam), early_exit=bool(early_exit),
-                           wide_beam=wide, wide_starts=wide_starts, **kw)
+        lab = batched_core(pts, a, options=options, **kw)
         return _judge_batch(pts, lab, spec, params, anchored=has_anchor)
-    core = functools.partial(batched_core, beam=int(beam), early_exit=bool(early_exit),
-                             wide_beam=0, **kw)
-    b = pts.shape[0]
-    if b <= BATCH_FRAMES:
-        greedy = map_slices(core, pts, a)
-    else:
-        # A long batch in pieces of BATCH_FRAMES (the last filled up with copies of its
-        # final frame, so that every piece has one compiled shape): the core keeps every
-        # chain it walked for each frame until the frame's choice is made.
-        parts = []
-        for lo in range(0, b, BATCH_FRAMES):
-            idx = np.minimum(np.arange(lo, lo + BATCH_FRAMES), b - 1)
-            parts.append(map_slices(core, pts[idx], a[idx]))
-        greedy = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:b], *parts)
+    greedy = _label_greedy(pts, a, options.replace(wide_beam=0), kw)
+    wide, wide_starts = options.wide(has_anchor)
     if wide and not concrete(greedy.order):
         # concrete inputs, traced by the caller's jit all the same (constants of a trace):
         # the wide search inside the trace
-        rest = {k: v for k, v in kw.items() if k not in ("spec", "params", "has_anchor")}
         p = F.default_params(spec) if params is None else params
-        rest["n_starts"] = wide_starts
-        greedy = search_wide(jnp.asarray(pts), jnp.asarray(a), greedy, spec, p,
-                             has_anchor=has_anchor, beam=wide, **rest)
+        greedy = search_wide(jnp.asarray(pts), jnp.asarray(a), greedy, spec, p, tie,
+                             has_anchor=has_anchor,
+                             options=wide_options(options, wide, wide_starts))
     elif wide:
-        greedy = widen(pts, a, greedy, wide, dict(kw, n_starts=wide_starts), BATCH_FRAMES)
+        greedy = widen(pts, a, greedy, spec, params, tie,
+                       wide_options(options, wide, wide_starts), has_anchor=has_anchor,
+                       most=BATCH_FRAMES)
     return _judge_core(pts, greedy, spec, params, anchored=has_anchor)
+
+
+def _label_greedy(pts, a, options: LabelOptions, kw) -> Labeling:
+    """The batched core on concrete frames ``pts`` (B, M, 3), anchors ``a`` (B, 3), cut
+    over the cores; a batch longer than :data:`BATCH_FRAMES` in pieces of that many (the
+    last filled up with copies of its final frame, so that every piece has one compiled
+    shape): the core keeps every chain it walked for each frame until the frame's choice
+    is made."""
+    core = functools.partial(batched_core, options=options, **kw)
+    b = pts.shape[0]
+    if b <= BATCH_FRAMES:
+        return map_slices(core, pts, a)
+    parts = []
+    for lo in range(0, b, BATCH_FRAMES):
+        idx = np.minimum(np.arange(lo, lo + BATCH_FRAMES), b - 1)
+        parts.append(map_slices(core, pts[idx], a[idx]))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:b], *parts)
 
 
 def _empty_labeling(m: int, n: int, dtype) -> Labeling:

@@ -16,8 +16,8 @@ from dlojax import field as F
 from dlojax import xla
 from dlojax.labeling.arrays import sanitize
 from dlojax.labeling.doubt import frame_in_doubt, likelier
-from dlojax.labeling.frame import label_unjudged
-from dlojax.labeling.options import DEFAULT_STARTS, WIDE_BEAM
+from dlojax.labeling.frame import label_unjudged, wide_options
+from dlojax.labeling.options import LabelOptions
 from dlojax.labeling.search import early_exit_next, finish_frame, unwalked, walk_group
 from dlojax.labeling.starts import plan_walks, walk_starts
 from dlojax.spec import Labeling
@@ -26,26 +26,29 @@ from dlojax.spec import Labeling
 _TRACES = {"n": 0}
 
 
-def label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
-                has_anchor, tie_margin, early_exit=True, merges=True, wide_beam=WIDE_BEAM,
-                wide_starts=DEFAULT_STARTS):
+def label_batch(points, anchor, spec, params, *, options: LabelOptions, has_anchor,
+                tie_margin=1.0) -> Labeling:
+    """Label every frame of ``points`` (B, M, 3) metres (NaN rows empty), unjudged.
+
+    ``anchor`` (B, 3) metres, read where ``has_anchor`` (static); ``params`` None for
+    the defaults of ``spec``; ``options`` and ``tie_margin`` (nats; both static) as
+    :func:`dlojax.labeling.label`'s. The wide search (:meth:`LabelOptions.wide`) runs
+    inside, on the frames in doubt. Returns a :class:`dlojax.spec.Labeling` (B, ...).
+    """
     _TRACES["n"] += 1
     if params is None:
         # Built here rather than eagerly per call: a dozen small ops cost more than a
         # frame of labeling.
         params = F.default_params(spec)
-    b, m = points.shape[0], points.shape[1]
-    n = spec.n_markers
-    if b == 1:  # no loop around a single frame (latency)
+    if points.shape[0] == 1:  # no loop around a single frame (latency)
         one = label_unjudged(points[0], spec, params, anchor[0] if has_anchor else None,
-                             beam=beam, max_skip=max_skip, tangent=tangent, n_starts=n_starts,
-                             tie_margin=tie_margin, early_exit=early_exit, merges=merges,
-                             compact=True, wide_beam=wide_beam, wide_starts=wide_starts)
+                             options, tie_margin, compact=True)
         return jax.tree_util.tree_map(lambda x: x[None], one)
-
-    plan = plan_walks(m, beam, n_starts, early_exit, merges)
-    kw = dict(spec=spec, params=params, plan=plan, max_skip=max_skip, tangent=tangent,
-              tie_margin=tie_margin, merges=merges)
+    plan = plan_walks(points.shape[1], options.beam, options.n_starts, options.early_exit,
+                      options.merges)
+    max_skip = F.max_steps(spec.n_markers, options.max_skip)
+    kw = dict(spec=spec, params=params, plan=plan, max_skip=max_skip, tangent=options.tangent,
+              tie_margin=tie_margin, merges=options.merges)
 
     def walk(p, a, g, back, target):
         pts, valid, _ = sanitize(p)
@@ -53,12 +56,33 @@ def label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_star
         return walk_group(pts, valid, walk_starts(pts, valid, spec, a, plan), g, a,
                           back_from=back, target=target, **kw)
 
-    # A queue of (frame, group) walks, taken c at a time and vmapped: first group 0 of
-    # every frame; a frame its first group leaves in doubt (early exit) queues the walk
-    # back from its choice's far end (group -1) where there is one, and a frame still in
-    # doubt its other groups at the tail. Every chunk is full of walks that are needed
-    # (none waits for a doubtful frame of its chunk), and each frame gets the labels it
-    # gets alone.
+    per_frame = _walk_queue(walk, points, anchor, plan, spec.n_markers)
+
+    def finish(p, ch):
+        pts, valid, bad = sanitize(p)
+        return finish_frame(pts, valid, bad, ch, spec, params, tie_margin, has_anchor,
+                            options.tangent, max_skip)
+
+    greedy = jax.vmap(finish)(points, per_frame)
+    wide, wide_starts = options.wide(has_anchor)
+    if not wide:
+        return greedy
+    return search_wide(points, anchor, greedy, spec, params, tie_margin, has_anchor=has_anchor,
+                       options=wide_options(options, wide, wide_starts))
+
+
+def _walk_queue(walk, points, anchor, plan, n):
+    """The chains (B, groups * W, ...) of every frame's groups of walks, walked from a
+    queue of (frame, group) walks; ``walk(p, a, g, back_from, target)`` walks group g of
+    one frame (:func:`dlojax.labeling.search.walk_group`).
+
+    The queue is taken c at a time and vmapped: first group 0 of every frame; a frame
+    its first group leaves in doubt (early exit) queues the walk back from its choice's
+    far end (group -1) where there is one, and a frame still in doubt its other groups
+    at the tail. Every chunk is full of walks that are needed (none waits for a doubtful
+    frame of its chunk), and each frame gets the labels it gets alone.
+    """
+    b, m = points.shape[0], points.shape[1]
     gs = plan.groups
     c = chunk_frames(m, plan.width, b)
     rows = b * gs  # row f * gs + g of the results: group g of frame f; one more for waste
@@ -66,10 +90,6 @@ def label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_star
     queue_f = jnp.concatenate([jnp.arange(b, dtype=jnp.int32),
                                jnp.zeros((size - b,), jnp.int32)])
     queue_g = jnp.zeros((size,), jnp.int32)
-
-    def queued(q, doubt, at, value):
-        """``q`` with ``value`` at places ``at`` of the frames in doubt."""
-        return q.at[jnp.where(doubt, at, q.shape[0])].set(value, mode="drop")
 
     def take(state):
         head, tail, qf, qg, far, target, done = state
@@ -83,59 +103,62 @@ def label_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_star
         row = jnp.where(live & ~is_back, f * gs + g, rows)
         done = jax.tree_util.tree_map(lambda acc, x: acc.at[row].set(x), done, got.walks())
         if gs > 1:
-            first = live & (g == 0)
-            go_back, doubt = early_exit_next(got, first, live & is_back)
-            if plan.early:
-                at = jnp.where(first, f, b)
-                far = far.at[at].set(got.far, mode="drop")
-                target = target.at[at].set(got.chosen, mode="drop")
-                at = tail + jnp.cumsum(go_back) - 1
-                qf, qg = queued(qf, go_back, at, f), queued(qg, go_back, at, -1)
-                tail = tail + jnp.sum(go_back, dtype=jnp.int32)
-            at = tail + (jnp.cumsum(doubt) - 1) * (gs - 1)
-            for j in range(1, gs):
-                qf, qg = queued(qf, doubt, at + j - 1, f), queued(qg, doubt, at + j - 1, j)
-            tail = tail + (gs - 1) * jnp.sum(doubt, dtype=jnp.int32)
+            tail, qf, qg, far, target = _requeue(plan, b, got, f, g, live, is_back,
+                                                 (tail, qf, qg, far, target))
         return head + c, tail, qf, qg, far, target, done
 
     init = (jnp.asarray(0, jnp.int32), jnp.asarray(b, jnp.int32), queue_f, queue_g,
             jnp.full((b,), -1, jnp.int32), jnp.full((b, n), -1, jnp.int32),
             unwalked(rows + 1, plan, n, points.dtype))
     done = jax.lax.while_loop(lambda s: s[0] < s[1], take, init)[6]
-    per_frame = jax.tree_util.tree_map(lambda x: x[:rows].reshape((b, -1) + x.shape[2:]),
-                                       done)
-
-    def finish(p, ch):
-        pts, valid, bad = sanitize(p)
-        return finish_frame(pts, valid, bad, ch, spec, params, tie_margin, has_anchor, tangent,
-                            max_skip)
-
-    greedy = jax.vmap(finish)(points, per_frame)
-    if beam != 1 or not wide_beam:
-        return greedy
-    return search_wide(points, anchor, greedy, spec, params, has_anchor=has_anchor,
-                       beam=wide_beam, max_skip=max_skip, tangent=tangent,
-                       n_starts=wide_starts, tie_margin=tie_margin, merges=merges)
+    return jax.tree_util.tree_map(lambda x: x[:rows].reshape((b, -1) + x.shape[2:]), done)
 
 
-def search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, beam,
-                **kw) -> Labeling:
-    """``greedy`` with each frame whose chain is in doubt (:func:`chain_doubt`) labelled
-    again by a beam of ``beam`` chains a start, the likelier chain kept: the frames in
-    doubt are gathered to the front and walked a chunk at a time (a ``while_loop``
-    that runs no pass where no frame is in doubt)."""
+def _queued(q, doubt, at, value):
+    """``q`` with ``value`` at places ``at`` of the frames in doubt."""
+    return q.at[jnp.where(doubt, at, q.shape[0])].set(value, mode="drop")
+
+
+def _requeue(plan, b, got, f, g, live, is_back, state):
+    """The queue after a chunk's walks ``got`` of frames ``f``, groups ``g`` (c,): the
+    early exit's next walks queued at the tail. ``state``: (tail, frames, groups, far
+    ends, targets) of the queue."""
+    tail, qf, qg, far, target = state
+    gs = plan.groups
+    first = live & (g == 0)
+    go_back, doubt = early_exit_next(got, first, live & is_back)
+    if plan.early:
+        at = jnp.where(first, f, b)
+        far = far.at[at].set(got.far, mode="drop")
+        target = target.at[at].set(got.chosen, mode="drop")
+        at = tail + jnp.cumsum(go_back) - 1
+        qf, qg = _queued(qf, go_back, at, f), _queued(qg, go_back, at, -1)
+        tail = tail + jnp.sum(go_back, dtype=jnp.int32)
+    at = tail + (jnp.cumsum(doubt) - 1) * (gs - 1)
+    for j in range(1, gs):
+        qf, qg = _queued(qf, doubt, at + j - 1, f), _queued(qg, doubt, at + j - 1, j)
+    tail = tail + (gs - 1) * jnp.sum(doubt, dtype=jnp.int32)
+    return tail, qf, qg, far, target
+
+
+def search_wide(points, anchor, greedy: Labeling, spec, params, tie_margin, *, has_anchor,
+                options: LabelOptions) -> Labeling:
+    """``greedy`` with each frame whose chain is in doubt
+    (:func:`dlojax.labeling.chain_doubt`) labelled again under ``options`` (the wide
+    search's, :func:`dlojax.labeling.frame.wide_options`), the likelier chain kept: the
+    frames in doubt are gathered to the front and walked a chunk at a time (a
+    ``while_loop`` that runs no pass where no frame is in doubt)."""
     b, m = points.shape[0], points.shape[1]
 
     doubt = jax.vmap(lambda p, lab: frame_in_doubt(p, lab, spec, params))(points, greedy)
     count = jnp.sum(doubt, dtype=jnp.int32)
-    plan = plan_walks(m, beam, kw["n_starts"], False, kw["merges"])
+    plan = plan_walks(m, options.beam, options.n_starts, False, options.merges)
     c = chunk_frames(m, plan.width * plan.groups, b)
     queue = jnp.concatenate([jnp.nonzero(doubt, size=b, fill_value=b)[0].astype(jnp.int32),
                              jnp.full((c,), b, jnp.int32)])
 
     def walk(p, a):
-        return label_unjudged(p, spec, params, a if has_anchor else None, beam=beam,
-                              early_exit=False, wide_beam=0, **kw)
+        return label_unjudged(p, spec, params, a if has_anchor else None, options, tie_margin)
 
     def take(state):
         head, out = state
@@ -150,9 +173,7 @@ def search_wide(points, anchor, greedy: Labeling, spec, params, *, has_anchor, b
                               (jnp.asarray(0, jnp.int32), greedy))[1]
 
 
-_STATIC = ("beam", "max_skip", "tangent", "n_starts", "has_anchor", "tie_margin",
-           "early_exit", "merges", "wide_beam", "wide_starts")
-batched_core = xla.jit(label_batch, static_argnames=_STATIC)
+batched_core = xla.jit(label_batch, static_argnames=("options", "has_anchor", "tie_margin"))
 
 
 CHUNK_ENTRIES = 16384

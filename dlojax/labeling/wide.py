@@ -21,20 +21,22 @@ from dlojax import xla
 from dlojax.labeling.batch import chunk_frames
 from dlojax.labeling.doubt import frame_in_doubt
 from dlojax.labeling.frame import label_unjudged
+from dlojax.labeling.options import LabelOptions
 from dlojax.labeling.starts import plan_walks
 from dlojax.parallel import map_slices
 from dlojax.spec import Labeling
 
 
-def widen(pts, a, greedy: Labeling, wide, kw, most) -> Labeling:
+def widen(pts, a, greedy: Labeling, spec, params, tie_margin, options: LabelOptions, *,
+          has_anchor, most) -> Labeling:
     """``greedy`` (concrete) with its frames in doubt searched wide, by a program
     compiled apart, so that a batch without a frame in doubt never compiles it. The
     frames in doubt go as one batch padded to a power of two (at least
     :data:`WIDE_MIN_BATCH`, at most ``most`` frames): few shapes, few compiles.
 
     ``pts`` (B, M, 3) and ``a`` (B, 3) metres as :func:`dlojax.labeling.label` checked
-    them; ``wide``: K of the search; ``kw``: the keywords of the wide core."""
-    doubt = np.asarray(doubt_core(pts, greedy, kw["spec"], kw["params"]))
+    them; ``options``: the wide search's (:func:`dlojax.labeling.frame.wide_options`)."""
+    doubt = np.asarray(doubt_core(pts, greedy, spec, params))
     idx = np.flatnonzero(doubt)
     if idx.size == 0:
         return greedy
@@ -44,7 +46,8 @@ def widen(pts, a, greedy: Labeling, wide, kw, most) -> Labeling:
 
     # (never more than the batch's own power of two: a single frame walks alone)
     size = min(max(pow2(idx.size), WIDE_MIN_BATCH), pow2(pts.shape[0]), most)
-    core = functools.partial(wide_core, beam=wide, **kw)
+    core = functools.partial(wide_core, spec=spec, params=params, tie_margin=tie_margin,
+                             options=options, has_anchor=has_anchor)
     pts, a = np.asarray(pts), np.asarray(a)
     got = []
     for lo in range(0, idx.size, size):
@@ -69,27 +72,25 @@ def _doubt_batch(points, lab: Labeling, spec, params):
     return jax.vmap(lambda p, q: frame_in_doubt(p, q, spec, params))(points, lab)
 
 
-def _wide_batch(points, anchor, spec, params, *, beam, max_skip, tangent, n_starts,
-                has_anchor, tie_margin, merges):
-    """Every frame of ``points`` (b, M, 3) labelled by a beam of ``beam`` chains a start,
-    vmapped over chunks of :func:`chunk_frames` frames, the chunks one after another."""
+def _wide_batch(points, anchor, spec, params, tie_margin, *, options: LabelOptions,
+                has_anchor):
+    """Every frame of ``points`` (b, M, 3) labelled under ``options`` (unjudged), vmapped
+    over chunks of :func:`chunk_frames` frames, the chunks one after another."""
     params = F.default_params(spec) if params is None else params
     b, m = points.shape[0], points.shape[1]
-    plan = plan_walks(m, beam, n_starts, False, merges)
+    plan = plan_walks(m, options.beam, options.n_starts, False, options.merges)
     c = chunk_frames(m, plan.width * plan.groups, b)
     k = -(-b // c)
     idx = jnp.minimum(jnp.arange(k * c), b - 1).reshape(k, c)
 
     def chunk(i):
         return jax.vmap(lambda p, q: label_unjudged(
-            p, spec, params, q if has_anchor else None, beam=beam, max_skip=max_skip,
-            tangent=tangent, n_starts=n_starts, tie_margin=tie_margin, early_exit=False,
-            merges=merges, wide_beam=0))(points[i], anchor[i])
+            p, spec, params, q if has_anchor else None, options, tie_margin))(
+                points[i], anchor[i])
 
     out = jax.lax.map(chunk, idx)
     return jax.tree_util.tree_map(lambda x: x.reshape((k * c,) + x.shape[2:])[:b], out)
 
 
-wide_core = xla.jit(_wide_batch, static_argnames=("beam", "max_skip", "tangent", "n_starts",
-                                                  "has_anchor", "tie_margin", "merges"))
+wide_core = xla.jit(_wide_batch, static_argnames=("options", "has_anchor", "tie_margin"))
 doubt_core = xla.jit(_doubt_batch)
