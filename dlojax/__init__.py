@@ -36,7 +36,6 @@ _SOURCES = {
     "span_consistent": "learn",
     "centre_of_mass": "load",
     "Reconstruction": "reconstruction", "reconstruct": "reconstruction",
-    "label_reference": "reference",
     "RefineParams": "refine", "RefineResult": "refine",
     "Observation": "sensor", "TrackerModel": "sensor", "observe": "sensor",
     "DLOSpec": "spec", "Estimate": "spec", "FrameStatus": "spec", "Labeling": "spec",
@@ -76,7 +75,6 @@ if TYPE_CHECKING:  # what a type checker and an editor see
                               save_params, span_consistent)
     from dlojax.load import centre_of_mass
     from dlojax.reconstruction import Reconstruction, reconstruct
-    from dlojax.reference import label_reference
     from dlojax.refine import RefineParams, RefineResult
     from dlojax.sensor import Observation, TrackerModel, observe
     from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling, status_summary

@@ -2,7 +2,7 @@
 
 Frames per second of :func:`dlojax.labeling.label` at B = 1, 1 000 and 10 000 for
 N = 8, 16, 32 with M = N + 2 rows (smooth 1 m cables, 0.25 mm noise), beside the numpy
-reference (:mod:`dlojax.reference`, same algorithm, timed on a few frames) and the ratio,
+reference (:mod:`dlojax.testing.reference`, same algorithm, timed on a few frames) and the ratio,
 and without the line-of-sight merge reading (``merges=False``, timed alternately with the
 default); the latency of one jitted frame (median, 99th percentile), the compile time and
 the kernels XLA runs for it (a walk step's, and the rest of a frame that its first group
@@ -33,8 +33,8 @@ from dlojax import sensor, shapes, xla
 from dlojax.labeling import DEFAULT_STARTS, EARLY_STARTS, LabelOptions, label, label_batch
 from dlojax.labeling import batch as labeling_batch
 from dlojax.parallel import workers
-from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from dlojax.testing.reference import label_reference
 from experiments._machine import cpu
 from experiments.label_accuracy import frames
 

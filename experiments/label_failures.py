@@ -5,7 +5,7 @@ For each scenario family of experiments/label_families.py (develop ranges, 1 m n
 cables, the labeler given N and the nominal spacing, the anchor given), ``--frames``
 frames are labelled by :func:`dlojax.labeling.label` with its defaults, and every frame
 it labels wrong is scored twice by the labeler's own score
-(:func:`dlojax.reference.chain_score`: the walk restricted to one given chain, from
+(:func:`dlojax.testing.reference.chain_score`: the walk restricted to one given chain, from
 either end): the chain it chose, and the true chain. A wrong frame is then
 
 - a search failure where the true chain scores higher: a wider or other search could
@@ -34,8 +34,8 @@ import numpy as np
 
 from dlojax import field
 from dlojax.labeling import label
-from dlojax.reference import chain_score
 from dlojax.spec import DLOSpec
+from dlojax.testing.reference import chain_score
 from experiments._common import command_line
 from experiments.label_families import FAMILIES, cell_frames, cells, chosen_cells, exact
 
@@ -95,7 +95,7 @@ def main(argv=None):
              f"Made by `{command}`: {args.frames} frames a cell of the develop ranges, "
              "`label` with its defaults and the anchor. Each wrong frame's chosen chain and "
              "true chain are scored by the labeler's own score "
-             "(`dlojax.reference.chain_score`). Search: the true chain scores higher. "
+             "(`dlojax.testing.reference.chain_score`). Search: the true chain scores higher. "
              "Score: the chosen one scores at least as high. Read otherwise: following the "
              "true chain's detections, the walk puts them in other slots (a gap read as "
              "two, or a stop before the end). Not followed: the chosen chain has a merge. "

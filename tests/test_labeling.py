@@ -180,7 +180,7 @@ def test_a_burst_longer_than_any_fixed_skip_is_bridged():
     """Nine markers hidden in a row (slots 6-14 of 20): the default walk takes the step
     over them, on a planar arc and a helix, as the numpy reference does; a walk limited
     to steps of 8 slots cannot, and labels the far part wrong or not at all."""
-    from dlojax.reference import label_reference
+    from dlojax.testing.reference import label_reference
 
     n, m = 20, 22
     spec = DLOSpec(n, 1.0 / (n - 1))
@@ -210,7 +210,7 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     from dlojax.field import default_params
     from dlojax.fit_cli import order_from_labels
     from dlojax.labeling import last_skip
-    from dlojax.reference import label_reference
+    from dlojax.testing.reference import label_reference
 
     seen = 1e-3 * np.array([[-0.3, -0.1, -0.2], [-33.8, 42.6, -127.3],
                             [-45.9, 227.5, 193.3], [-35.6, 116.4, 281.7],

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from dlojax.labeling import label
-from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from dlojax.testing.reference import label_reference
 
 N, M = 8, 11
 SPACING = 1.0 / (N - 1)

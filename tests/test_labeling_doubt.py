@@ -98,7 +98,7 @@ def test_a_chain_that_fits_badly_is_in_doubt_and_keeps_its_labels():
     # numpy reference decides it
     from types import SimpleNamespace
 
-    from dlojax.reference import _in_doubt, _p
+    from dlojax.testing.reference import field_values, in_doubt
 
     pts, valid, _ = sanitize(jnp.asarray(points))
     arcl = np.asarray(SPEC.arclengths, float)
@@ -108,7 +108,7 @@ def test_a_chain_that_fits_badly_is_in_doubt_and_keeps_its_labels():
         doubt = chain_doubt(pts, valid, o, labels, jnp.asarray(True), SPEC, PARAMS)
         assert bool(doubt) == (order is not true)
         lab = SimpleNamespace(ok=True, order=order, labels=np.asarray(labels))
-        assert _in_doubt(np.asarray(points, float), lab, arcl, _p(PARAMS)) == bool(doubt)
+        assert in_doubt(np.asarray(points, float), lab, arcl, field_values(PARAMS)) == bool(doubt)
 
 
 def test_a_merge_and_hidden_ends_are_not_doubted():

@@ -24,8 +24,8 @@ from dlojax import sensor, shapes
 from dlojax.baselines import label_naive
 from dlojax.families import loops
 from dlojax.labeling import LabelOptions, label
-from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from dlojax.testing.reference import label_reference
 
 N = 16
 SPEC = DLOSpec(N, 1.0 / (N - 1))

@@ -14,8 +14,8 @@ import pytest
 
 import dlojax.field as F
 from dlojax.labeling import LabelOptions, label
-from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from dlojax.testing.reference import label_reference
 
 N, M = 8, 11
 SPACING = 1.0 / (N - 1)

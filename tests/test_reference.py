@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from dlojax.labeling import LabelOptions, label
-from dlojax.reference import label_reference
 from dlojax.spec import DLOSpec
+from dlojax.testing.reference import label_reference
 
 N, M = 8, 11
 SPEC = DLOSpec(N, 1.0 / (N - 1))
@@ -101,7 +101,7 @@ def test_chain_score_scores_the_chosen_chain_as_the_labeler_does(frames):
     """Given the chain the reference labeler chose, :func:`chain_score` walks it back to
     the same score and slots; the same chain with two neighbours' rows swapped scores
     lower; a chain of no row is an error."""
-    from dlojax.reference import chain_score
+    from dlojax.testing.reference import chain_score
 
     pts, anchors = frames
     ref = label_reference(pts, SPEC, anchor=anchors,

@@ -15,7 +15,7 @@ import numpy as np
 
 from dlojax.spec import DLOSpec, FrameStatus, Labeling
 
-__all__ = ["label_reference"]
+__all__ = ["chain_score", "field_values", "in_doubt", "label_reference"]
 
 FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
 EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
@@ -25,7 +25,10 @@ DEFAULT_TANGENT = "either"  # see dlojax.labeling.DEFAULT_TANGENT
 TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
 
 
-def _p(params):
+def field_values(params):
+    """The field's parameters (:class:`dlojax.field.FieldParams`) as the plain floats the
+    reference computes with: covariance entries, log-determinant, slack, penalties,
+    bending weight, tail variance and weight, kink factor."""
     c = np.asarray(params.sigma_chol, float)
     l11, l21, l22 = math.exp(c[0]), float(c[1]), math.exp(c[2])
     return dict(
@@ -581,8 +584,9 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     return Labeling(order, labels, score, True, FrameStatus.OK, np.nan)
 
 
-def _in_doubt(points, lab, arcl, p):
-    """dlojax.labeling.chain_doubt, one frame, loops over slots and rows."""
+def in_doubt(points, lab, arcl, p):
+    """:func:`dlojax.labeling.chain_doubt`, one frame, loops over slots and rows
+    (``lab``: ok, order, labels of the frame; ``p``: :func:`field_values`)."""
     if not lab.ok:
         return True
     n = arcl.shape[0]
@@ -642,7 +646,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, options=
     b = pts.shape[0]
     if params is None:
         params = default_params(spec)
-    p = _p(params)
+    p = field_values(params)
     arcl = np.asarray(spec.arclengths, float)
     spacing = float(spec.mean_spacing)
     max_skip = spec.n_markers - 1 if o.max_skip is None else o.max_skip
@@ -654,7 +658,7 @@ def label_reference(points, spec: DLOSpec, params=None, anchor=None, *, options=
         a = None if anchors is None else anchors[i]
         lab = _frame(pts[i], arcl, p, a, beam, max_skip, tangent, n_starts, tie_margin,
                      spacing, early_exit, merges)
-        if wide_beam and _in_doubt(pts[i], lab, arcl, p):
+        if wide_beam and in_doubt(pts[i], lab, arcl, p):
             wide = _frame(pts[i], arcl, p, a, wide_beam, max_skip, tangent, wide_starts,
                           tie_margin, spacing, False, merges)
             lab = wide if wide.score > lab.score else lab
@@ -697,7 +701,7 @@ def chain_score(points, order, spec: DLOSpec, params=None, anchor=None, *, optio
     n = spec.n_markers
     if pts.ndim != 2 or pts.shape[-1] != 3 or len(np.asarray(order)) != n or not rows:
         raise ValueError("chain_score takes one frame (M, 3) and an order (N,) with a row")
-    p = _p(default_params(spec) if params is None else params)
+    p = field_values(default_params(spec) if params is None else params)
     arcl = np.asarray(spec.arclengths, float)
     ms = n - 1 if o.max_skip is None else o.max_skip
     a = None if anchor is None else np.asarray(anchor, float)
