@@ -407,6 +407,7 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
     from dlojax.labeling import LabelOptions
     from dlojax.progress import Progress
     from dlojax.spec import FrameStatus, status_summary
+    from dlojax.tracking import TrackOptions
 
     estimate = functools.partial(_estimator(), options=LabelOptions(tangent=args.tangent))
     t = rec.n_frames
@@ -461,7 +462,9 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
                     state = TrackState(**saved)
                 chunks = track_chunks(rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
                                       params=params, samples=args.samples,
-                                      refine=not args.no_refine, start=start, state=state)
+                                      refine=not args.no_refine, start=start, state=state,
+                                      options=TrackOptions(labeling=LabelOptions(
+                                          tangent=args.tangent)))
             else:
                 chunks = estimate_chunks(
                     estimate, rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,

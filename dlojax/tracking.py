@@ -75,7 +75,8 @@ class TrackOptions(NamedTuple):
             do not depend on how it is cut into calls (:func:`track` with ``state``) as
             long as the cuts fall at multiples of ``window`` from its first frame.
         velocity_gain: weight of the newest frame in the velocity's running estimate.
-        wide_beam: passed to :func:`dlojax.label` for the fresh labelings.
+        labeling: the :class:`dlojax.labeling.LabelOptions` of the fresh labelings
+            (default: :func:`dlojax.label`'s own).
     """
 
     n_candidates: int = 4
@@ -85,7 +86,7 @@ class TrackOptions(NamedTuple):
     max_passes: int = 12
     window: int = 1024
     velocity_gain: float = 0.8
-    wide_beam: int | None = None
+    labeling: L.LabelOptions = L.DEFAULT_OPTIONS
 
 
 class TrackState(NamedTuple):
@@ -415,8 +416,7 @@ def _fresh(pts, anc, idx, spec, params, opts, cache):
     flat = pts.reshape((-1,) + pts.shape[2:])
     for part, sel in _pieces(todo):
         a = None if anc is None else anc.reshape(-1, 3)[sel]
-        lab = L.label(flat[sel], spec, params, anchor=a,
-                      options=L.LabelOptions(wide_beam=opts.wide_beam))
+        lab = L.label(flat[sel], spec, params, anchor=a, options=opts.labeling)
         lab = jax.tree_util.tree_map(np.asarray, lab)
         for j, i in enumerate(part):
             cache[int(i)] = jax.tree_util.tree_map(lambda x: x[j], lab)
@@ -488,6 +488,9 @@ def track(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     if (options.n_candidates < 1 or options.refresh < 0 or options.max_passes < 1
             or options.window < 1):
         raise ValueError(f"bad options {options}")
+    if not isinstance(options.labeling, L.LabelOptions):
+        raise ValueError("options.labeling must be a dlojax.labeling.LabelOptions, got "
+                         f"{type(options.labeling).__name__}")
     pts, anc, single = _as_recordings(points, anchor)
     params = F.default_params(spec) if params is None else params
     tparams = A.default_track_params() if track_params is None else track_params

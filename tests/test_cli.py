@@ -249,6 +249,33 @@ def test_tangent_rule_reaches_the_labeling(runs, chunked):
     np.testing.assert_array_equal(e["order"], chunked["order"])
 
 
+def test_tangent_rule_reaches_the_fresh_labelings_of_tracking(runs, monkeypatch):
+    """``--track --tangent circle``: the tracker labels its fresh frames with that rule."""
+    from dlojax import tracking
+
+    real, seen = tracking.track, []
+
+    def track(*args, options, **kw):
+        seen.append(options.labeling.tangent)
+        return real(*args, options=options, **kw)
+
+    monkeypatch.setattr(tracking, "track", track)
+    d = runs[0]
+    assert main(["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),
+                 "--anchor", "0", "0", "0", "--track", "--tangent", "circle", "--no-refine",
+                 "--no-progress", "--out", str(d / "track_circle.npz")]) == 0
+    assert seen and set(seen) == {"circle"}
+
+
+def test_track_refuses_labeling_options_of_another_type():
+    from dlojax.spec import DLOSpec
+    from dlojax.tracking import TrackOptions, track
+
+    with pytest.raises(ValueError, match="LabelOptions"):
+        track(np.zeros((2, 3, 3)), DLOSpec(3, 0.1),
+              options=TrackOptions(labeling=dict(tangent="circle")))
+
+
 def test_each_output_format_holds_the_same_estimate(runs, chunked):
     d = runs[0]
     base = ["label", str(d / "rec.npz"), "--markers", str(N), "--spacing", str(SPACING),

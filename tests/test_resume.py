@@ -43,13 +43,17 @@ def _interrupt_after(monkeypatch, commits):
 
 
 def _small_windows(monkeypatch):
-    import functools
-
+    """Tracking windows of 16 frames, whatever else the command's options say."""
     from dlojax import chunked
     from dlojax.tracking import TrackOptions
 
-    monkeypatch.setattr(chunked, "track_chunks", functools.partial(
-        chunked.track_chunks, options=TrackOptions(window=16)))
+    real = chunked.track_chunks
+
+    def track_chunks(*args, options=None, **kw):
+        options = (TrackOptions() if options is None else options)._replace(window=16)
+        return real(*args, options=options, **kw)
+
+    monkeypatch.setattr(chunked, "track_chunks", track_chunks)
 
 
 def _same(a, b):
