@@ -409,7 +409,8 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
     from dlojax.spec import FrameStatus, status_summary
     from dlojax.tracking import TrackOptions
 
-    estimate = functools.partial(_estimator(), options=LabelOptions(tangent=args.tangent))
+    label_options = LabelOptions(tangent=args.tangent)
+    estimate = functools.partial(_estimator(), options=label_options)
     t = rec.n_frames
     vectors = io.WEIGHT_KEYS if args.density is not None else ("centre_of_mass",)
     writer = io.open_estimate_writer(
@@ -463,8 +464,7 @@ def _label_run(args, rec, spec, params, anchor, units, rate, show):
                 chunks = track_chunks(rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,
                                       params=params, samples=args.samples,
                                       refine=not args.no_refine, start=start, state=state,
-                                      options=TrackOptions(labeling=LabelOptions(
-                                          tangent=args.tangent)))
+                                      options=TrackOptions(labeling=label_options))
             else:
                 chunks = estimate_chunks(
                     estimate, rec.chunk, t, spec, chunk=args.chunk, anchor=anchor,

@@ -34,7 +34,7 @@ from experiments._common import command_line
 from experiments.label_families import (
     FAMILIES,
     Family,
-    _pct,
+    percent_and_error,
     cell_frames,
     cells,
     chosen_cells,
@@ -97,7 +97,7 @@ def main(argv=None):
         fam = family(name)
         key = jax.random.PRNGKey(100_000 * args.seed + 1000 * fi + n + 7)
         before, after, gaps, rounds, took = run_cell(fam, n, args.frames, key)
-        (p, se), (q, sq) = _pct(before), _pct(after)
+        (p, se), (q, sq) = percent_and_error(before), percent_and_error(after)
         lines.append(f"| {fam.title} (`{name}`) | {n} | {p:.1f} ± {se:.1f} | "
                      f"{q:.1f} ± {sq:.1f} | {q - p:+.1f} | {gaps.min() * 100:+.1f} to "
                      f"{gaps.max() * 100:+.1f} % | {rounds} | {took:.0f} s |")

@@ -163,14 +163,15 @@ def run_cell(fam, n, frames, wide, key, label_kw):
     return with_anchor, without, naive, close
 
 
-def _pct(x):
+def percent_and_error(x):
+    """Percent of true values in ``x`` and its standard error (binomial), percent."""
     p = 100.0 * float(np.mean(x))
     return p, 100.0 * math.sqrt(max(p / 100 * (1 - p / 100), 0.0) / len(x))
 
 
 def row(name, fam, n, result):
     with_anchor, without, naive, close = result
-    (p, se), (q, _), (r, _) = _pct(with_anchor), _pct(without), _pct(naive)
+    (p, se), (q, _), (r, _) = map(percent_and_error, (with_anchor, without, naive))
     lo, hi = np.percentile(close, [10, 90])
     bar = fam.bars.get(n)
     mark = "—" if bar is None else (f"{'>=' if p >= bar[0] else '<'} {bar[0]:g}"

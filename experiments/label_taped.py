@@ -20,7 +20,6 @@ slot 0 (without an anchor the labeling cannot tell the ends apart).
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import jax
@@ -33,7 +32,7 @@ from dlojax.labeling import LabelOptions, label
 from dlojax.learn import fit_em
 from dlojax.spec import DLOSpec
 from experiments._common import command_line, write
-from experiments.label_families import exact_either_end
+from experiments.label_families import exact_either_end, percent_and_error
 
 N = 10
 SPACING = 0.2  # metres, nominal
@@ -101,11 +100,9 @@ def main(argv=None):
             chords.append(np.diff(arcl))
             for m, labels in methods(pts, spec).items():
                 hits[m].append(exact_either_end(labels, true, N))
-        frames = args.recordings * args.frames
         cells = []
         for m in METHODS:
-            p = 100.0 * float(np.mean(np.concatenate(hits[m])))
-            se = 100.0 * math.sqrt(p / 100 * (1 - p / 100) / frames)
+            p, se = percent_and_error(np.concatenate(hits[m]))
             cells.append(f"{p:.1f} ± {se:.1f} %")
         rows.append(f"| {cell} | {' | '.join(cells)} |")
         print(rows[-1], flush=True)
