@@ -299,11 +299,16 @@ def test_uneven_spacing_and_spacing_given_per_gap():
 
 def test_end_scores_find_the_ends_and_match_every_pair():
     from dlojax.labeling import END_NEIGHBOURS, end_scores
+    from dlojax.labeling.starts import ISOLATED
 
     line = np.stack([np.arange(20.0), np.zeros(20), np.zeros(20)], -1)
     es = np.asarray(end_scores(jnp.asarray(line), jnp.ones(20, bool), 1.0))
     np.testing.assert_allclose(es[[0, -1]], 1.0)  # no opposite pair at an end
     np.testing.assert_allclose(es[1:-1], -1.0, atol=1e-6)
+    # a detection with no other in its ring ranks below the ends, above the interior
+    far = np.concatenate([line, [[5.0, 7.0, 0.0]]])
+    es = np.asarray(end_scores(jnp.asarray(far), jnp.ones(21, bool), 1.0))
+    assert es[-1] == ISOLATED and -1.0 < ISOLATED < 1.0
     # a cloud whose rings (0.3-1.3 spacings) hold at most END_NEIGHBOURS detections:
     # pairing the nearest of each ring is pairing all of it
     pts = np.random.default_rng(5).uniform(0.0, 2.5, size=(16, 3))
@@ -315,7 +320,7 @@ def test_end_scores_find_the_ends_and_match_every_pair():
     assert ring.sum(1).max() <= END_NEIGHBOURS < 15
     u = d / np.where(rho > 0, rho, 1.0)[..., None]
     want = np.array([min([u[i, j] @ u[i, k] for j in np.flatnonzero(ring[i])
-                          for k in np.flatnonzero(ring[i])], default=1.0)
+                          for k in np.flatnonzero(ring[i])], default=ISOLATED)
                      for i in range(16)])
     got = np.asarray(end_scores(jnp.asarray(pts, jnp.float32), jnp.asarray(valid), 1.0))
     np.testing.assert_allclose(got[valid], want[valid], atol=1e-5)

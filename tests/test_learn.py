@@ -299,8 +299,12 @@ def test_save_load_round_trip(tmp_path):
 
 
 def test_em_stops_by_its_rule(data):
+    from dlojax.labeling import LabelOptions
+
     start = F.default_params(SPEC, noise_std=NOISE)
-    res = L.fit_em(data.points, SPEC, start, rounds=6, rtol=0.05)
+    # the rule that ends the rounds is under test, not the wide search (the walk labels)
+    res = L.fit_em(data.points, SPEC, start, rounds=6, rtol=0.05,
+                   label_kwargs=dict(options=LabelOptions(wide_beam=0)))
     assert res.stopped in ("labels unchanged", "labels cycle", "relative loss change")
     assert 2 <= len(res.history) < 6
     last = res.history[-1]
@@ -326,16 +330,19 @@ def test_em_from_far_off_recovers_the_labels(data):
     """From parameters 5x too wide or too narrow, hard EM on the points alone relabels
     the frames as well as the parameters fitted to the true labels do."""
     from dlojax import metrics
-    from dlojax.labeling import label
+    from dlojax.labeling import LabelOptions, label
 
     pts = data.points
     truth = data.labels
     start = L.scale_params(F.default_params(SPEC, noise_std=NOISE), 5.0)
     anchor = _arcs(jax.random.PRNGKey(0), 128)[:, 0]  # the data's slot-0 ends
     sup = L.fit_supervised(pts, data.order, SPEC, start)
+    # EM's rounds, not the wide search, are under test: the walk alone labels (the wide
+    # search's compile for the off parameters' many frames in doubt doubled the test)
+    kw = dict(anchor=anchor, options=LabelOptions(wide_beam=0))
 
     def acc(p):
-        lab = label(pts, SPEC, p, anchor=anchor)
+        lab = label(pts, SPEC, p, **kw)
         return float(jnp.mean(metrics.label_accuracy(lab.labels, truth).frame_marker_fraction))
 
     a_sup = acc(sup.params)
@@ -345,7 +352,7 @@ def test_em_from_far_off_recovers_the_labels(data):
         a_off = acc(off)
         # The default refits the labelings whose spans match the spacing.
         # (every parameter fitted: the penalties and tail are off by the factor too)
-        em = L.fit_em(pts, SPEC, off, rounds=4, hold=(), label_kwargs=dict(anchor=anchor))
+        em = L.fit_em(pts, SPEC, off, rounds=4, hold=(), label_kwargs=kw)
         assert em.history[0]["stopped"] == "converged"
         assert all(0 < h["used"] <= h["ok"] for h in em.history)
         fitted = [h["params"] for h in em.history if "params" in h]
@@ -358,7 +365,7 @@ def test_em_from_far_off_recovers_the_labels(data):
         # On these frames (a ghost in most) the consistency filter keeps the labelings
         # that do not trade a marker for a ghost, and EM reaches the supervised fit.
         em_c = L.fit_em(pts, SPEC, off, rounds=4, refit="consistent", hold=(),
-                        label_kwargs=dict(anchor=anchor))
+                        label_kwargs=kw)
         a_c = acc(em_c.params)
         assert a_c >= a_sup - 0.03, (factor, a_off, a_c, a_sup)
 

@@ -26,8 +26,9 @@ where both calls label it ``ok`` (no frame in doubt) with ``confidence`` at leas
 :data:`SURE`; every batch starts with an easy frame (no hidden marker, no stray, a gentle
 bend) that must be compared, so that no example passes vacuously.
 
-Known faults are pinned by ``xfail(strict=True)`` tests at the end, and the properties
-allow for exactly them (marked KNOWN) until they are fixed.
+Faults found by the properties are pinned by tests at the end (shrunk examples, once
+``xfail(strict=True)``, now fixed); the one the properties still allow for is marked
+KNOWN (starts chosen among tied end scores by row order).
 """
 
 import os
@@ -297,9 +298,9 @@ _END_SCORES = jax.jit(jax.vmap(L.end_scores, (0, 0, None)))
 
 def starts_tied(pts, spec, anchors=None):
     """(B,) frames whose walks' starts (the :data:`dlojax.labeling.DEFAULT_STARTS` most
-    end-like detections) are picked among tied end scores by row order: every isolated
-    detection scores 1, as a true end does. KNOWN: their labels can change with the rows'
-    order (test_strays_in_the_first_rows_do_not_hide_the_cable)."""
+    end-like detections) are picked among tied end scores by row order: every end with
+    one neighbour scores 1, every isolated detection ``ISOLATED``. KNOWN: their labels
+    can change with the rows' order."""
     valid = np.all(np.isfinite(pts), -1)
     p = np.where(valid[..., None], pts, 0.0).astype(np.float32)
     es = np.array(_END_SCORES(p, valid, np.float32(spec.mean_spacing)))
@@ -462,8 +463,6 @@ def test_easy_and_clean_frames_are_labelled_right(batch):
     assert lab.ok[0], "the easy frame is not ok"
     np.testing.assert_array_equal(lab.labels[0], truth[0])
     sure = lab.ok & (lab.confidence >= SURE)
-    # KNOWN: a frame of strays alone is labelled ok, a stray at a slot however far it is
-    # from the anchor (test_detections_beyond_the_cable_s_reach_from_the_anchor_are_not_ok)
     sure &= np.any(truth >= 0, -1)
     for i in np.flatnonzero(sure):
         got, want = lab.labels[i], truth[i]
@@ -680,16 +679,12 @@ def test_an_empty_batch_is_estimated():
     assert est.markers.shape == (0, 2, 3) and est.status.shape == (0,)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "with an anchor, detections beyond the cable's reach from it are labelled ok with "
-    "confidence 1 (a lone stray 4 cable lengths away at slot 0, score -8e3): nothing judges "
-    "the span from the anchor to the first seen slot against its arc "
-    "(chain_checks.too_long looks at seen neighbours only) and confidence is relative to "
-    "the chains walked; track leaves such a stray out (all slots hidden)"))
 @pytest.mark.parametrize("what", ["a lone detection", "the whole cable"])
 def test_detections_beyond_the_cable_s_reach_from_the_anchor_are_not_ok(what):
     """Shrunk from test_easy_and_clean_frames_are_labelled_right (N = 2, both markers
-    hidden, one stray far from the clamp), and the same for a whole cable."""
+    hidden, one stray far from the clamp), and the same for a whole cable: each was ok
+    at confidence 1 (a lone stray 4 cable lengths away at slot 0), where nothing judged
+    the span from the anchor to the first seen slot against its arc."""
     pts = _line2()  # slot 0 at (0.1, 0.2, 0.3), slot 1 5 cm along x
     pts[3] = np.nan
     if what == "a lone detection":
@@ -701,18 +696,12 @@ def test_detections_beyond_the_cable_s_reach_from_the_anchor_are_not_ok(what):
     assert not lab.ok[3], (lab.status[3], lab.confidence[3], lab.order[3], lab.score[3])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a burst of 3 hidden markers next to the anchored end is read as 2 and the frame is ok "
-    "with confidence 1, every later label a slot short (score 2.9 nats below the true "
-    "chain's): the walk from the anchor's end takes the skip's slot count locally (a chord "
-    "4/3 of its arc is within the field's tail and slack and saves an occlusion penalty "
-    "there), only a chain's last skip is judged again, and the walk from the far end that "
-    "would correct it is not among the 8 starts: the strays and the markers beside the "
-    "gaps tie with the true ends at end score 1; n_starts=9 or None labels it right; "
-    "label_reference agrees with label"))
 def test_a_burst_read_a_slot_short_from_the_anchor_is_not_ok():
     """Shrunk from test_easy_and_clean_frames_are_labelled_right: N = 12 at 2 cm, a
-    straight cable from the anchor, markers 1, 2, 3 and 7 hidden, 4 strays 30 cm away."""
+    straight cable from the anchor, markers 1, 2, 3 and 7 hidden, 4 strays 30 cm away.
+    The walk from the anchor's end reads the burst a slot short (a chord 4/3 of its arc
+    is within the field's tail and slack); the walk from the far end corrects it, once
+    the isolated strays no longer tie with the ends for the 8 starts."""
     n, s = 12, 0.02
     spec = DLOSpec(n, s)
     keep = [k for k in range(n) if k not in (1, 2, 3, 7)]
@@ -738,16 +727,10 @@ def test_a_frame_with_a_non_finite_row_is_not_searched_wide():
     assert not bool(frame_in_doubt(pts[3], one, SPEC2, F.default_params(SPEC2)))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "without an anchor, 8 strays in the rows before a clean straight cable hide it: "
-    "NO_CHAIN, where the same rows with the cable first are ok and right. end_scores gives "
-    "every isolated detection 1, as it gives a true end, and the 8 starts (top_k of the "
-    "end scores) take the lowest rows among ties: all 8 walks start at strays, and the "
-    "wide search walks from the same starts. The same ties make labels depend on the "
-    "rows' order (the permutation property, N = 5 and 56) and crowd a far end out of the "
-    "starts (test_a_burst_read_a_slot_short_from_the_anchor_is_not_ok)"))
 def test_strays_in_the_first_rows_do_not_hide_the_cable():
-    """Shrunk from test_labels_follow_the_rows_under_permutation (long profile)."""
+    """Shrunk from test_labels_follow_the_rows_under_permutation (long profile): 8
+    isolated strays before the cable in the rows, which tied with its ends when every
+    isolated detection scored as an end, took all 8 starts (the lowest rows among ties)."""
     n, s = 5, 0.05
     line = np.stack([np.arange(n) * s + 0.3, np.full(n, 0.2), np.full(n, 0.1)], -1)
     ang = np.arange(8) * np.pi / 4  # 8 strays 40 cm from the cable, 30 cm apart

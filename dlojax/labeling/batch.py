@@ -58,12 +58,12 @@ def label_batch(points, anchor, spec, params, *, options: LabelOptions, has_anch
 
     per_frame = _walk_queue(walk, points, anchor, plan, spec.n_markers)
 
-    def finish(p, ch):
+    def finish(p, ch, a):
         pts, valid, bad = sanitize(p)
         return finish_frame(pts, valid, bad, ch, spec, params, tie_margin, has_anchor,
-                            options.tangent, max_skip)
+                            options.tangent, max_skip, anchor=a if has_anchor else None)
 
-    greedy = jax.vmap(finish)(points, per_frame)
+    greedy = jax.vmap(finish)(points, per_frame, anchor)
     wide, wide_starts = options.wide(has_anchor)
     if not wide:
         return greedy

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from dlojax import field as F
+from dlojax.geometry import safe_norm
 from dlojax.labeling.arrays import pick_at, pick_rows
 from dlojax.labeling.placement import anchor_fit, last_skip, orient, place
 from dlojax.labeling.starts import Plan, merge_starts
@@ -127,11 +128,12 @@ def walk_group(pts, valid, starts, g, anchor, spec, params, plan: Plan, *, max_s
 
 
 def finish_frame(pts, valid, bad, chains: Chains, spec, params, tie_margin, has_anchor,
-                 tangent, max_skip) -> Labeling:
+                 tangent, max_skip, anchor=None) -> Labeling:
     """The frame's labeling from all the chains walked (unwalked ones score -inf), its
     last skip judged again (:func:`last_skip`); ``pts``, ``valid``, ``bad`` (M,) from
-    :func:`sanitize`. With an anchor one detection is a chain (the anchor places it);
-    without, a chain needs two."""
+    :func:`sanitize`. With an anchor (3,) one detection is a chain (the anchor places it);
+    without, a chain needs two. A chain whose first seen slot lies beyond the cable's
+    reach from the anchor (:func:`beyond_anchor`) is no chain."""
     m = valid.shape[0]
     fewest = 1 if has_anchor else 2
     n_valid = jnp.sum(valid)
@@ -141,10 +143,11 @@ def finish_frame(pts, valid, bad, chains: Chains, spec, params, tie_margin, has_
                               tangent, max_skip)
     chain_score = (pick_at(chains.score, pick) + regain
                    - F.outlier_penalty(params) * (n_valid - 1).astype(chains.score.dtype))
+    far = False if anchor is None else beyond_anchor(pts, order, anchor, spec, params)
     status = jnp.where(
         jnp.any(bad), FrameStatus.NON_FINITE,
         jnp.where(n_valid < fewest, FrameStatus.TOO_FEW,
-                  jnp.where(~jnp.isfinite(best) | (npts < fewest), FrameStatus.NO_CHAIN,
+                  jnp.where(~jnp.isfinite(best) | (npts < fewest) | far, FrameStatus.NO_CHAIN,
                             FrameStatus.OK))).astype(jnp.int32)
     ok = status == FrameStatus.OK
     order = jnp.where(ok, order, -1).astype(jnp.int32)
@@ -153,6 +156,20 @@ def finish_frame(pts, valid, bad, chains: Chains, spec, params, tie_margin, has_
     confidence = jnp.where(ok, chain_confidence(chains.score, chains.order, pick), 0.0)
     return Labeling(order=order, labels=labels, score=chain_score, ok=ok, status=status,
                     confidence=confidence.astype(chain_score.dtype))
+
+
+def beyond_anchor(pts, order, anchor, spec, params):
+    """Whether the first seen slot k of ``order`` (N,) lies farther from the anchor (3,)
+    than the cable reaches: its arc to slot k and one spacing more (the clamp may sit off
+    slot 0's marker), times the field's slack. The anchor fit judges each chain's
+    placement but cannot rule the frame's best chain out (no chain would be left where
+    the clamp track lags); a stray or a cable several lengths from the clamp is no
+    labeling of it."""
+    k = jnp.argmax(order >= 0)
+    first = pick_at(pts, jnp.maximum(pick_at(order, k), 0))
+    arcl = spec.arclengths.astype(pts.dtype)
+    reach = (pick_at(arcl, k) + spec.mean_spacing) * (1.0 + F.slack(params))
+    return jnp.any(order >= 0) & (safe_norm(first - anchor) > reach)
 
 
 def chain_confidence(score, order, pick):

@@ -13,6 +13,11 @@ from dlojax.labeling.options import EARLY_STARTS, FIRST_STEPS
 
 END_NEIGHBOURS = 10
 """Detections per row that :func:`end_scores` pairs up: the nearest within its ring."""
+ISOLATED = 0.0
+"""The end score of a detection with no other within its ring: below an end's (1, one
+neighbour), as a marker at a right-angle bend scores. A stray far from the cable, or a
+marker whose neighbours are hidden, has none, and where they tied with the true ends the
+starts went to the lowest rows among them and could miss the cable's ends."""
 
 
 def end_scores(pts, valid, spacing):
@@ -22,7 +27,8 @@ def end_scores(pts, valid, spacing):
     them on one side only. The score is minus the best "opposite pair": the most negative
     cosine between the directions to two detections within 0.3-1.3 spacings (of those,
     the :data:`END_NEIGHBOURS` nearest: a ring holds a few, so the pairs cost O(M) rather
-    than O(M^2) per row). Used to restrict the starts of the walk.
+    than O(M^2) per row); a detection with none in its ring scores :data:`ISOLATED`.
+    Used to restrict the starts of the walk.
     """
     m = pts.shape[0]
     d = pts[None, :, :] - pts[:, None, :]
@@ -46,7 +52,8 @@ def end_scores(pts, valid, spacing):
     for j in range(ux.shape[1]):
         c = ux[:, j:j + 1] * ux + uy[:, j:j + 1] * uy + uz[:, j:j + 1] * uz
         worst = jnp.minimum(worst, jnp.where(near[:, j:j + 1] & near & (partner != j), c, 1.0))
-    return jnp.where(valid, jnp.min(worst, -1), -jnp.inf)
+    lone = ~jnp.any(near, -1)
+    return jnp.where(valid, jnp.where(lone, ISOLATED, jnp.min(worst, -1)), -jnp.inf)
 
 
 class Plan(NamedTuple):

@@ -20,6 +20,7 @@ __all__ = ["chain_score", "field_values", "in_doubt", "label_reference"]
 FIRST_STEPS = 2  # see dlojax.labeling.FIRST_STEPS
 EARLY_STARTS = 2  # see dlojax.labeling.EARLY_STARTS
 END_NEIGHBOURS = 10  # see dlojax.labeling.END_NEIGHBOURS
+ISOLATED = 0.0  # see dlojax.labeling.starts.ISOLATED
 MERGE_OCCLUSIONS = 1.5  # see dlojax.field.MERGE_OCCLUSIONS
 DEFAULT_TANGENT = "either"  # see dlojax.labeling.DEFAULT_TANGENT
 TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
@@ -457,7 +458,7 @@ def _end_scores(pts, valid, spacing):
             near = near & np.isin(np.arange(m), keep)
         c = u[near] @ u[near].T
         np.fill_diagonal(c, 1.0)  # a direction with itself is no pair
-        out[i] = min(c.min(), 1.0) if c.size else 1.0
+        out[i] = min(c.min(), 1.0) if c.size else ISOLATED
     return out
 
 
@@ -575,6 +576,10 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     if e["npts"] < fewest:
         return fail._replace(status=FrameStatus.NO_CHAIN)
     order, regain = _last_skip(pts, placed(c, pick), e["npts"], arcl, p, tangent, max_skip)
+    seen = [k for k in range(n) if order[k] >= 0]
+    if anchor is not None and seen and (_norm(pts[order[seen[0]]] - anchor)
+                                        > (arcl[seen[0]] + spacing) * (1.0 + p["slack"])):
+        return fail._replace(status=FrameStatus.NO_CHAIN)  # beyond the cable's reach
     scores = c[1]
     labels = -np.ones(m, int)
     for slot, row in enumerate(order):
