@@ -23,7 +23,9 @@ The pieces, one module each:
   tangent rule, starts, early exit, merges, wide search) and their defaults;
 - :mod:`~dlojax.labeling.walk`: one start's walk, its state, first step and step;
   :mod:`~dlojax.labeling.scorer`: the candidate scorer a step calls (gains, skips,
-  merges under the tangent rules); :mod:`~dlojax.labeling.carry`: the walk's carry;
+  merges under the tangent rules); :mod:`~dlojax.labeling.carry`: the state a walk
+  step reads and writes (:class:`~dlojax.labeling.carry.WalkState`), packed between
+  steps;
 - :mod:`~dlojax.labeling.starts`: how end-like each detection is, which starts are
   walked, in which groups (:class:`~dlojax.labeling.starts.Plan`);
 - :mod:`~dlojax.labeling.placement`: the anchor's fit, orientation and placement of a

@@ -3,7 +3,8 @@ walk entry, under the tangent rule, with its skip over hidden markers and its re
 a line-of-sight merge; and the tangent at a candidate once it is taken.
 
 The one-frame step and the batched step (:func:`dlojax.labeling.walk.step`, ``compact``
-or not) both call :func:`entry_gains` and :func:`new_tangent`.
+or not) both call :func:`entry_gains` and :func:`new_tangent`, on one entry's
+:class:`~dlojax.labeling.carry.WalkState` (vmapped over the beam's K entries).
 
 Line-of-sight merges: a tracker that sees two markers on nearly the same camera ray
 reports one detection at their mean. Once the chain has three points (a tangent), a
@@ -24,6 +25,7 @@ import jax.numpy as jnp
 from dlojax import field as F
 from dlojax.geometry import safe_div, safe_norm
 from dlojax.labeling.arrays import fast_arccos, pick_at
+from dlojax.labeling.carry import WalkState
 
 
 class StepContext(NamedTuple):
@@ -53,21 +55,22 @@ def _cone(d, rho, u, a1):
     return c * ca + sn * sa, jnp.abs(sn * ca - c * sa), jnp.abs(fast_arccos(c) - a1)
 
 
-def _reach(ctx: StepContext, w):
+def _reach(ctx: StepContext, entry: WalkState):
     """(arc_k, gap): arc lengths of steps of 1..max_skip slots from the current slot (None
     where every gap is one spacing: k slots span k spacings) and the next gap (0 past the
     last slot, where nothing is reachable)."""
     n = ctx.n
     if ctx.uniform:
-        return None, jnp.where(w.slot < n - 1, ctx.spacing, 0.0)
-    s0 = pick_at(ctx.arcl, w.slot)
-    ks = w.slot + jnp.arange(1, ctx.max_skip + 1)
+        return None, jnp.where(entry.slot < n - 1, ctx.spacing, 0.0)
+    s0 = pick_at(ctx.arcl, entry.slot)
+    ks = entry.slot + jnp.arange(1, ctx.max_skip + 1)
     hot = (ks[:, None] == jnp.arange(n)[None, :])
     arc_k = jnp.where(ks <= n - 1, jnp.sum(jnp.where(hot, ctx.arcl, 0.0), -1) - s0, 0.0)
     return arc_k, arc_k[0]
 
 
-def _either(ctx: StepContext, w, d, rho, u1, a1, smooth, mask, merge, arc_k, gap, kmax):
+def _either(ctx: StepContext, entry: WalkState, d, rho, u1, a1, smooth, mask, merge, arc_k,
+            gap, kmax):
     """Gains under the ``"either"`` rule: each candidate takes the better of the circle
     (``smooth``: cos, sin, theta of the circle's rule) and the cone of the last chord,
     or else a kink at the current marker."""
@@ -81,7 +84,7 @@ def _either(ctx: StepContext, w, d, rho, u1, a1, smooth, mask, merge, arc_k, gap
     ss = jnp.stack([sin_t, s2])
     tt = jnp.stack([theta, th2])
     out2 = F.fast_gain(jnp.stack([rho, rho]), cc, ss, tt, mask, arc_k, gap, kmax,
-                       ctx.params, back=w.back,
+                       ctx.params, back=entry.back,
                        merge=None if merge is None else jnp.stack([merge, merge]))
     better = out2[0][1] > out2[0][0]
     g, k = (jnp.where(better, x[1], x[0]) for x in out2[:2])
@@ -90,7 +93,8 @@ def _either(ctx: StepContext, w, d, rho, u1, a1, smooth, mask, merge, arc_k, gap
     # A third: a kink at the current marker (the tangent free, one slot on), where a
     # loop's apex or a hairpin turns the chain further within one gap than either smooth
     # reading allows. Not from a merged detection, which lies off its slot.
-    gk, thk = F.kink_gain(rho, gap, mask & (w.npts >= 2) & (w.back <= 0), ctx.params)
+    gk, thk = F.kink_gain(rho, gap, mask & (entry.npts >= 2) & (entry.back <= 0),
+                          ctx.params)
     better = gk > g
     g, k, theta = (jnp.where(better, gk, g), jnp.where(better, 1, k),
                    jnp.where(better, thk, theta))
@@ -98,23 +102,24 @@ def _either(ctx: StepContext, w, d, rho, u1, a1, smooth, mask, merge, arc_k, gap
     return g, k, mg, theta
 
 
-def entry_gains(ctx: StepContext, w):
-    """Gains (M,) of every candidate for one walk entry ``w`` (a view of its carry, see
-    :class:`dlojax.labeling.carry.WalkView`), their skips (slots), merges (bool), thetas
-    (radians) and chord lengths (metres, from the current point); and the last chord's
-    half angle (radians)."""
-    d = ctx.pts - w.point
+def entry_gains(ctx: StepContext, entry: WalkState):
+    """Gains (M,) of every candidate for one walk entry (its state, the fields of
+    :class:`~dlojax.labeling.carry.WalkState` without the K axis), their skips (slots),
+    merges (bool), thetas (radians) and chord lengths (metres, from the current point);
+    and the last chord's half angle (radians)."""
+    d = ctx.pts - entry.point
     rho = safe_norm(d)
     # two Newton steps reach float32's floor from inv_sinc's start (4 by default)
-    a1 = F.inv_sinc(safe_div(w.chord_len, w.arc_last), iters=2)
-    u1 = w.chord_dir
+    a1 = F.inv_sinc(safe_div(entry.chord_len, entry.arc_last), iters=2)
+    u1 = entry.chord_dir
     # One arccos per candidate: against the tangent, or (cone rule) against the last
     # chord, theta = |phi - a1|, with cos/sin of theta by the angle difference.
     # Right after a step over hidden markers the circle through the last three points
     # would assume one curvature across the unseen span and the chord before it; the
     # cone of the last chord assumes only the constant-curvature arc it spans.
-    use_cone = (w.npts < 3) | w.skipped if ctx.tangent != "chord" else jnp.array(True)
-    t = jnp.where(use_cone, u1, w.tan)
+    use_cone = ((entry.npts < 3) | entry.skipped if ctx.tangent != "chord"
+                else jnp.array(True))
+    t = jnp.where(use_cone, u1, entry.tan)
     c = jnp.clip(safe_div(jnp.sum(d * t, -1), rho), -1.0 + 1e-7, 1.0 - 1e-7)
     sn = jnp.sqrt(1.0 - c * c)
     phi = fast_arccos(c)
@@ -122,18 +127,18 @@ def entry_gains(ctx: StepContext, w):
     theta = jnp.where(use_cone, jnp.abs(phi - a1), phi)
     cos_t = jnp.where(use_cone, c * ca + sn * sa, c)
     sin_t = jnp.where(use_cone, jnp.abs(sn * ca - c * sa), sn)
-    mask = ctx.valid & ~w.visited & w.alive
+    mask = ctx.valid & ~entry.visited & entry.alive
     # a merge is judged once the tangent is known (and it leaves the first three chain
     # points markers, which the first step's re-scoring reads by slot)
-    merge = mask & (w.npts >= 3) & ctx.merge_on if ctx.merges else None
-    kmax = jnp.clip(ctx.n - 1 - w.slot, 1, ctx.max_skip)
-    arc_k, gap = _reach(ctx, w)
+    merge = mask & (entry.npts >= 3) & ctx.merge_on if ctx.merges else None
+    kmax = jnp.clip(ctx.n - 1 - entry.slot, 1, ctx.max_skip)
+    arc_k, gap = _reach(ctx, entry)
     if ctx.tangent == "either":
-        g, k, mg, theta = _either(ctx, w, d, rho, u1, a1, (cos_t, sin_t, theta), mask,
-                                  merge, arc_k, gap, kmax)
+        g, k, mg, theta = _either(ctx, entry, d, rho, u1, a1, (cos_t, sin_t, theta),
+                                  mask, merge, arc_k, gap, kmax)
     else:
         out = F.fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, ctx.params,
-                          back=w.back, merge=merge)
+                          back=entry.back, merge=merge)
         g, k = out[:2]
         mg = out[2] if ctx.merges else None
     if mg is None:
@@ -141,13 +146,13 @@ def entry_gains(ctx: StepContext, w):
     return g, k, mg, theta, a1, rho
 
 
-def new_tangent(ctx: StepContext, w, rho, u2, a1):
-    """Tangent (3,) at a candidate, reached from the current point of entry ``w`` by a
+def new_tangent(ctx: StepContext, entry: WalkState, rho, u2, a1):
+    """Tangent (3,) at a candidate, reached from the current point of ``entry`` by a
     chord of length ``rho`` (metres) and unit direction ``u2`` (npts after the step >= 3);
     ``a1``: the last chord's half angle."""
-    u1 = w.chord_dir
+    u1 = entry.chord_dir
     if ctx.tangent in ("circle", "either"):
-        return F.circle_end_tangent(w.chord_len[None], u1, rho[None], u2)
+        return F.circle_end_tangent(entry.chord_len[None], u1, rho[None], u2)
     if ctx.tangent == "reflect":
         # At the third point the tangent at the current one comes from the cone, in the
         # plane of the two chords; afterwards it is carried by reflection.
@@ -155,6 +160,6 @@ def new_tangent(ctx: StepContext, w, rho, u2, a1):
         vn = safe_norm(v)
         v = jnp.where(vn > 1e-9, safe_div(v, vn), 0.0)
         t_cone = jnp.cos(a1) * u1 + jnp.sin(a1) * v
-        t_cur = jnp.where(w.npts >= 3, w.tan, t_cone)
+        t_cur = jnp.where(entry.npts >= 3, entry.tan, t_cone)
         return F.reflect(t_cur, u2)
-    return w.tan
+    return entry.tan

@@ -5,8 +5,10 @@ The walk's state is a :class:`Beam` (K entries); :func:`first_step` makes it fro
 start, :func:`step` extends every entry by one detection (scored by
 :mod:`dlojax.labeling.scorer`), skips hidden markers or stops, and keeps the K best;
 :func:`walk_start` runs them and judges the first step again once the chain has a
-tangent (:func:`rescore_first`). Inside the scan the state travels packed
-(:mod:`dlojax.labeling.carry`).
+tangent (:func:`rescore_first`). Inside the scan a step reads the state as a
+:class:`dlojax.labeling.carry.WalkState` (the beam's fields, the current point and the
+last chord), which travels from step to step packed into two arrays: fewer kernels a
+step on CPU (:mod:`dlojax.labeling.carry`).
 """
 
 from __future__ import annotations
@@ -20,16 +22,18 @@ import jax.numpy as jnp
 from dlojax import field as F
 from dlojax.geometry import safe_div, safe_norm
 from dlojax.labeling.arrays import lookup, pick_at, pick_rows, row_point
-from dlojax.labeling.carry import Carry, WalkView, pack, write
+from dlojax.labeling.carry import Carry, WalkState, pack, unpack, write
 from dlojax.labeling.options import FIRST_STEPS
 from dlojax.labeling.scorer import StepContext, entry_gains, new_tangent
 
 
 class Beam(NamedTuple):
-    """The state of one start's walk: K partial chains (the beam's entries)."""
+    """The state of one start's walk: K partial chains (the beam's entries). Inside the
+    walk's scan a step reads it as a :class:`dlojax.labeling.carry.WalkState`, which adds
+    the current point and the last chord."""
 
     score: jax.Array  # (K,) nats
-    bend: jax.Array  # (K,) sum of theta^2
+    bend: jax.Array  # (K,) sum of theta^2, radians^2
     alive: jax.Array  # (K,) bool: may still extend
     cur: jax.Array  # (K,) row of the current point
     prev: jax.Array  # (K,) row of the previous point
@@ -125,13 +129,13 @@ def walk_start(pts, valid, start, spec, params, k_beam, max_skip, tangent, rank=
                           compact=compact)
         chord = pick_rows(pts, beam.cur) - pick_rows(pts, beam.prev)
         cn = safe_norm(chord)
-        carry = pack(**beam._asdict(), point=pick_rows(pts, beam.cur), chord_len=cn,
-                     chord_dir=safe_div(chord, cn[:, None]))
+        carry = pack(WalkState(**beam._asdict(), point=pick_rows(pts, beam.cur),
+                               chord_len=cn, chord_dir=safe_div(chord, cn[:, None])))
         # two steps a loop pass: fewer passes for a single frame (its latency)
         carry, _ = jax.lax.scan(functools.partial(step, ctx), carry, None, length=n - 2,
                                 unroll=2)
-        w = WalkView(carry, n)
-        beam = Beam(**{f: getattr(w, f) for f in Beam._fields})
+        state = unpack(carry, n)
+        beam = Beam(**{f: getattr(state, f) for f in Beam._fields})
     # (an entry that never had a finite score stays -inf: its first gain is -inf too)
     fix = jax.vmap(lambda b: rescore_first(pts, b, arcl, params, tangent))(beam)
     return beam._replace(score=beam.score + jnp.where(jnp.isfinite(beam.score), fix, 0.0))
@@ -154,21 +158,26 @@ class Taken(NamedTuple):
 
 def step(ctx: StepContext, carry: Carry, _):
     """One step of every entry of a beam (the scan's body): each entry's options are its
-    candidates' extensions and a stop; the K best survive (K = 1: the best)."""
+    candidates' extensions and a stop; the K best survive (K = 1: the best).
+
+    ``carry``: the beam's :class:`WalkState` packed (:func:`dlojax.labeling.carry.pack`);
+    returns the next one, packed."""
     n = ctx.n
-    beam = WalkView(carry, n)
+    state = unpack(carry, n)
     # (K, M): gains, skips, merges, thetas, chord lengths from the current point
-    g, k, mg, theta, a1, rho = jax.vmap(lambda c: entry_gains(ctx, WalkView(c, n)))(carry)
+    g, k, mg, theta, a1, rho = jax.vmap(functools.partial(entry_gains, ctx))(state)
     per = (k, mg, theta, rho, a1)
     if ctx.compact:
-        per = _candidate_table(ctx, carry, beam, g, k, mg, theta, rho, a1)
+        per = _candidate_table(ctx, state, g, k, mg, theta, rho, a1)
         g = per[..., 0]
-    top, choice, parent = _select(ctx, beam, g, k, mg)
+    top, choice, parent = _select(ctx, state, g, k, mg)
     bc = carry
     if parent is not None:
+        # the entries each kept option extends: rows of the two packed arrays (two picks,
+        # not one a field)
         bc, per = jax.tree_util.tree_map(lambda x: pick_rows(x, parent), (carry, per))
-    b = WalkView(bc, n)
-    taken = _read_choice(ctx, b, bc, choice, per)
+    b = unpack(bc, n)
+    taken = _read_choice(ctx, b, choice, per)
     floats, ints, writes = _advance(ctx, b, top, taken)
     if ctx.compact:
         # every column written by one elementwise expression, one kernel (new arrays
@@ -177,21 +186,21 @@ def step(ctx: StepContext, carry: Carry, _):
     return _repacked(b, floats, ints, writes), None
 
 
-def _candidate_table(ctx: StepContext, carry, beam, g, k, mg, theta, rho, a1):
+def _candidate_table(ctx: StepContext, state: WalkState, g, k, mg, theta, rho, a1):
     """(K, M, 13): all a compact step reads of its chosen candidate, one array: gain,
     skip and merge, theta, the point, the chord to it, the tangent there (every
     candidate's: cheap beside kernels of their own); the barrier keeps XLA from taking
     it apart again. One gather reads the chosen row."""
-    pts, n = ctx.pts, ctx.n
-    u2 = safe_div(pts - beam.point[:, None], rho[..., None])  # chord directions
-    tan_c = jax.vmap(lambda c, *a: jax.vmap(
-        lambda r, u: new_tangent(ctx, WalkView(c, n), r, u, a[2]))(*a[:2]))(carry, rho, u2, a1)
+    pts = ctx.pts
+    u2 = safe_div(pts - state.point[:, None], rho[..., None])  # chord directions
+    tan_c = jax.vmap(lambda e, r_e, u_e, a_e: jax.vmap(
+        lambda r, u: new_tangent(ctx, e, r, u, a_e))(r_e, u_e))(state, rho, u2, a1)
     return jax.lax.optimization_barrier(jnp.concatenate(
         [g[..., None], (2 * k + mg)[..., None].astype(pts.dtype), theta[..., None],
          jnp.broadcast_to(pts, g.shape + (3,)), rho[..., None], u2, tan_c], -1))
 
 
-def _select(ctx: StepContext, beam, g, k, mg):
+def _select(ctx: StepContext, beam: WalkState, g, k, mg):
     """The options kept: (score (K,), choice (K,) a row or M for a stop, parent (K,) the
     entry each extends, None where K = 1)."""
     n, m, params = ctx.n, ctx.pts.shape[0], ctx.params
@@ -222,9 +231,10 @@ def _select(ctx: StepContext, beam, g, k, mg):
     return lookup(opts.reshape(-1), idx), idx % (m + 1), idx // (m + 1)
 
 
-def _read_choice(ctx: StepContext, b, bc, choice, per) -> Taken:
+def _read_choice(ctx: StepContext, b: WalkState, choice, per) -> Taken:
     """The chosen options' values, from the compact table ``per`` or, in a batch, each
-    picked on its own (``per``: skips, merges, thetas, chord lengths, half angles)."""
+    picked on its own (``per``: skips, merges, thetas, chord lengths, half angles);
+    ``b``: the state of the entry each option extends."""
     pts, m = ctx.pts, ctx.pts.shape[0]
     is_stop = choice == m
     ok = ~is_stop
@@ -242,17 +252,17 @@ def _read_choice(ctx: StepContext, b, bc, choice, per) -> Taken:
         merged = ok & merged
         q = pick_rows(pts, jj)
         chord_dir = safe_div(q - b.point, chord_len[:, None])  # the chosen chord's only
-        tan_new = jax.vmap(lambda c, *a: new_tangent(ctx, WalkView(c, ctx.n), *a))(
-            bc, chord_len, chord_dir, a1)
+        tan_new = jax.vmap(functools.partial(new_tangent, ctx))(b, chord_len, chord_dir, a1)
     kk = jnp.where(is_stop, 0, kk)
     return Taken(jj, ok, kk, merged, th, q, chord_len, chord_dir, tan_new)
 
 
-def _advance(ctx: StepContext, b, top, t: Taken):
-    """The new value of each field of the carry and where it is written: ``floats``,
-    ``ints`` (name: (value, hit), hit None: everywhere, else where the walk took a step),
-    ``writes`` (the new row's place in head, visited and order), as
-    :func:`dlojax.labeling.carry.write` takes them."""
+def _advance(ctx: StepContext, b: WalkState, top, t: Taken):
+    """The new value of each field of the state (``b``: the state of the entry each
+    option extends) and where it is written: ``floats``, ``ints`` (name: (value, hit),
+    hit None: everywhere, else where the walk took a step), ``writes`` (the new row's
+    place in head, visited and order), as :func:`dlojax.labeling.carry.write` takes
+    them."""
     n, m, arcl = ctx.n, ctx.pts.shape[0], ctx.arcl
     ok, jj, merged = t.ok, t.row, t.merged
     # a merge of slots (first, first + 1): the chain goes on from the second
@@ -280,18 +290,19 @@ def _advance(ctx: StepContext, b, top, t: Taken):
     return floats, ints, writes
 
 
-def _repacked(b, floats, ints, writes) -> Carry:
-    """The carry of the new values (a batch's step: each field its own expression)."""
+def _repacked(b: WalkState, floats, ints, writes) -> Carry:
+    """The carry of the new values (a batch's step: each field its own expression, the
+    new state packed whole)."""
 
     def kept(name, new, hit):
         old = getattr(b, name)
         return new if hit is None else jnp.where(
             hit.reshape(hit.shape + (1,) * (old.ndim - 1)), new, old)
 
-    return pack(**{f: kept(f, *v) for f, v in {**floats, **ints}.items()}, **{
+    return pack(WalkState(**{f: kept(f, *v) for f, v in {**floats, **ints}.items()}, **{
         name: jnp.where(hit[:, None] & (jnp.arange(w) == at[:, None]),
                         jnp.expand_dims(jnp.asarray(val), -1), getattr(b, name))
-        for name, at, val, hit, w in writes})
+        for name, at, val, hit, w in writes}))
 
 
 def rescore_first(pts, b: Beam, arcl, params, tangent):
