@@ -320,3 +320,35 @@ def test_end_scores_find_the_ends_and_match_every_pair():
     got = np.asarray(end_scores(jnp.asarray(pts, jnp.float32), jnp.asarray(valid), 1.0))
     np.testing.assert_allclose(got[valid], want[valid], atol=1e-5)
     assert np.isneginf(got[3])
+
+
+def test_walk_state_unpacks_what_was_packed_and_written():
+    from dlojax.labeling.carry import WalkState, pack, unpack, write
+
+    k, m, n = 3, 7, 5
+    rng = np.random.default_rng(0)
+    shapes = {"tan": (k, 3), "point": (k, 3), "chord_dir": (k, 3), "head": (k, 4),
+              "visited": (k, m), "order": (k, n)}
+    ints = ("cur", "prev", "prev2", "npts", "slot", "head", "order")
+    bools = ("alive", "skipped", "visited")
+    state = WalkState(**{
+        f: (jnp.asarray(rng.integers(-1, m, shapes.get(f, (k,))), jnp.int32) if f in ints
+            else jnp.asarray(rng.random(shapes.get(f, (k,))) < 0.5) if f in bools
+            else jnp.asarray(rng.normal(size=shapes.get(f, (k,))), jnp.float32))
+        for f in WalkState._fields})
+    back = unpack(pack(state), n)
+    for f in WalkState._fields:
+        assert getattr(back, f).dtype == getattr(state, f).dtype, f
+        np.testing.assert_array_equal(getattr(back, f), getattr(state, f), err_msg=f)
+    # a write changes the columns it names, where it hits, and no others
+    hit = jnp.array([True, False, True])
+    new = unpack(write(pack(state), {"tan": (jnp.ones((k, 3)), hit)},
+                       {"slot": (jnp.full((k,), 4), None)},
+                       (("order", jnp.array([0, 1, 4]), 9, hit, n),), n), n)
+    np.testing.assert_array_equal(new.tan, np.where(hit[:, None], 1.0, state.tan))
+    np.testing.assert_array_equal(new.slot, 4)
+    order = np.array(state.order)
+    order[0, 0], order[2, 4] = 9, 9
+    np.testing.assert_array_equal(new.order, order)
+    for f in set(WalkState._fields) - {"tan", "slot", "order"}:
+        np.testing.assert_array_equal(getattr(new, f), getattr(state, f), err_msg=f)
