@@ -50,6 +50,7 @@ __all__ = [
     "default_params",
     "covariance",
     "slack",
+    "reach",
     "occlusion_penalty",
     "outlier_penalty",
     "bend_weight",
@@ -199,6 +200,13 @@ def covariance(params: FieldParams) -> jax.Array:
 def slack(params: FieldParams) -> jax.Array:
     """sigma_L relative to the arc length of the step (dimensionless)."""
     return jnp.exp(params.log_slack)
+
+
+def reach(arc, params: FieldParams) -> jax.Array:
+    """The longest chord (metres) over an arc of ``arc`` metres (any shape) that the field
+    still judges: the arc times ``1 + slack``. The walk's steps, the checks that put a
+    chain in doubt and the anchor's reach share this one bound."""
+    return arc * (1.0 + slack(params))
 
 
 def occlusion_penalty(params: FieldParams) -> jax.Array:
@@ -573,8 +581,7 @@ def candidate_gain(rho, theta, mask, slot, arclengths, params: FieldParams,
         - bend_weight(params) * theta * theta
         + outlier_penalty(params)
     )
-    reach = rho <= arc * (1.0 + sl)
-    gain = jnp.where(mask & arc_ok & reach, gain, -jnp.inf)
+    gain = jnp.where(mask & arc_ok & (rho <= reach(arc, params)), gain, -jnp.inf)
     return (gain, k, theta) if with_theta else (gain, k)
 
 
@@ -667,7 +674,6 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
     dsinc = jnp.where(theta < 1e-3, -theta / 3.0, (th * cos_t - sin_t) / (th * th))
     lvar = locus_variance(dsinc, params)
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
-    sl = slack(params)
     occ = occlusion_penalty(params)
     base = -bend_weight(params) * t2 + outlier_penalty(params) - math.log(2.0 * math.pi) \
         - 0.5 * logdet
@@ -684,7 +690,7 @@ def fast_gain(rho, cos_t, sin_t, theta, mask, arc_k, gap, kmax, params: FieldPar
         e = rho / arc - sinc
         ll = residual_log_density(e, arcs * lvar, params, arcs) - jnp.log(arcs)
         gain = ll + base - occ * hidden
-        return gain, ok & (rho <= arc * (1.0 + sl))
+        return gain, ok & (rho <= reach(arc, params))
 
     def entry(table, i):
         """``table[i - 1]`` per candidate, as a one-hot sum."""

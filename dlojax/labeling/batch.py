@@ -60,8 +60,8 @@ def label_batch(points, anchor, spec, params, *, options: LabelOptions, has_anch
 
     def finish(p, ch, a):
         pts, valid, bad = sanitize(p)
-        return finish_frame(pts, valid, bad, ch, spec, params, tie_margin, has_anchor,
-                            options.tangent, max_skip, anchor=a if has_anchor else None)
+        return finish_frame(pts, valid, bad, ch, spec, params, tie_margin, options.tangent,
+                            max_skip, anchor=a if has_anchor else None)
 
     greedy = jax.vmap(finish)(points, per_frame, anchor)
     wide, wide_starts = options.wide(has_anchor)

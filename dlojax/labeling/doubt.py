@@ -59,7 +59,6 @@ def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
     """The checks of :func:`chain_doubt` one by one (arguments as there)."""
     n = order.shape[0]
     arcl = spec.arclengths.astype(pts.dtype)
-    sl = F.slack(params)
     slots = jnp.arange(n)
     seen = order >= 0
     at = pick_rows(pts, jnp.clip(order, 0, pts.shape[0] - 1))  # (N, 3)
@@ -74,15 +73,15 @@ def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
         nbc = jnp.clip(nb, 0, n - 1)
         arc = jnp.abs(arcl - lookup(arcl, nbc))
         dist = jnp.take_along_axis(d, jnp.broadcast_to(nbc, d.shape), axis=1)
-        return jnp.where(has, dist <= arc * (1.0 + sl), True), has
+        return jnp.where(has, dist <= F.reach(arc, params), True), has
 
     r_b, has_b = within(before)
     r_a, has_a = within(after)
     fillable = jnp.any(left[:, None] & r_b & r_a & (~seen & (has_b | has_a))[None, :])
     lone = ~seen & (before == slots - 1) & (after == slots + 1)
     gap_fillable = jnp.any(left[:, None] & r_b & r_a & lone[None, :])
-    reach = spec.mean_spacing.astype(pts.dtype) * (1.0 + sl)
-    near = jnp.any(seen[None, :] & (d <= reach), axis=1)  # (M,) within a gap of a marker
+    near = jnp.any(seen[None, :] & (d <= F.reach(spec.mean_spacing.astype(pts.dtype),
+                                                  params)), axis=1)  # (M,) within a gap of a marker
     interior = ~seen & (before >= 0) & (after < n)
     # a detection in reach of both seen ends of two hidden slots in a row is their
     # line-of-sight merge, as the labeler read it
@@ -99,7 +98,7 @@ def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
     chord = pick_rows(pts, jnp.clip(q, 0, pts.shape[0] - 1)) - at
     clen = safe_norm(chord)
     arc = lookup(arcl, nxt) - arcl
-    too_long = jnp.any(pair & (clen > arc * (1.0 + sl)))
+    too_long = jnp.any(pair & (clen > F.reach(arc, params)))
     u = safe_div(chord, clen[:, None])
     one_gap = pair & (nxt == slots + 1)
     both = one_gap & jnp.concatenate([one_gap[1:], jnp.zeros((1,), bool)])

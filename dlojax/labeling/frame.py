@@ -70,8 +70,8 @@ def label_unjudged(points, spec: DLOSpec, params: F.FieldParams, anchor,
         chains = group(0).walks()
     else:
         chains = flat_chains(_early_exit_loop(group, plan, n, pts.dtype))
-    return finish_frame(pts, valid, bad, chains, spec, params, tie_margin,
-                        anchor is not None, options.tangent, max_skip, anchor=anchor)
+    return finish_frame(pts, valid, bad, chains, spec, params, tie_margin, options.tangent,
+                        max_skip, anchor=anchor)
 
 
 def wide_options(options: LabelOptions, wide: int, wide_starts) -> LabelOptions:

@@ -110,8 +110,6 @@ def anchor_fit(pts, b: Beam, anchor, arcl, params, tangent):
     g1 = arcl[1] - arcl[0] if n > 1 else jnp.asarray(1.0, pts.dtype)
     l11 = jnp.exp(params.sigma_chol[0])
     logdet = 2.0 * (params.sigma_chol[0] + params.sigma_chol[2])
-    sl = F.slack(params)
-
     # A chain of one detection has no tangent: like a walk's first step, the angle is
     # the one that puts the anchor on the locus of each span (both "ends" are that
     # detection, so each span's angle serves both), and the field takes its closed form
@@ -128,7 +126,7 @@ def anchor_fit(pts, b: Beam, anchor, arcl, params, tangent):
         ll = ll - F.bend_weight(params) * theta * theta
         at = (-0.5 * (rho / g1) ** 2 / (l11 * l11) - jnp.log(2.0 * jnp.pi) - 0.5 * logdet)
         ll = jnp.where(at_slot0, at, ll)
-        ok = (h <= spare) & (at_slot0 | (rho <= arc * (1.0 + sl)))
+        ok = (h <= spare) & (at_slot0 | (rho <= F.reach(arc, params)))
         return jnp.where(ok, ll, -jnp.inf)
 
     both = jnp.stack([fit(rho_a, th_a, arc_h, skip_a, h == 0),
@@ -202,7 +200,7 @@ def last_skip(pts, order, npts, arcl, params, tangent, max_skip):
     arc = lookup(arcl, base + kk) - lookup(arcl, base)
     arc = jnp.where(arc > 0, arc, 1.0)
     ll = F.log_likelihood(rho / arc, theta, params, kk.astype(pts.dtype))
-    ok = (d == 0) | ((d <= free) & (kk <= max_skip) & (rho <= arc * (1.0 + F.slack(params))))
+    ok = (d == 0) | ((d <= free) & (kk <= max_skip) & (rho <= F.reach(arc, params)))
     ll = jnp.where(ok, ll, -jnp.inf)
     grow = jnp.where(on, jnp.argmax(ll), 0)
     gain = jnp.where(on, lookup(ll, grow) - ll[0], 0.0)

@@ -127,15 +127,15 @@ def walk_group(pts, valid, starts, g, anchor, spec, params, plan: Plan, *, max_s
     return Chains(score, flat.bend, flat.npts, order, sure, far, chosen)
 
 
-def finish_frame(pts, valid, bad, chains: Chains, spec, params, tie_margin, has_anchor,
-                 tangent, max_skip, anchor=None) -> Labeling:
+def finish_frame(pts, valid, bad, chains: Chains, spec, params, tie_margin, tangent,
+                 max_skip, anchor=None) -> Labeling:
     """The frame's labeling from all the chains walked (unwalked ones score -inf), its
     last skip judged again (:func:`last_skip`); ``pts``, ``valid``, ``bad`` (M,) from
     :func:`sanitize`. With an anchor (3,) one detection is a chain (the anchor places it);
-    without, a chain needs two. A chain whose first seen slot lies beyond the cable's
+    without (None), a chain needs two. A chain whose first seen slot lies beyond the cable's
     reach from the anchor (:func:`beyond_anchor`) is no chain."""
     m = valid.shape[0]
-    fewest = 1 if has_anchor else 2
+    fewest = 1 if anchor is not None else 2
     n_valid = jnp.sum(valid)
     pick, best = choose(chains.score, chains.bend, tie_margin)
     order, npts = pick_at(chains.order, pick), pick_at(chains.npts, pick)
@@ -168,7 +168,7 @@ def beyond_anchor(pts, order, anchor, spec, params):
     k = jnp.argmax(order >= 0)
     first = pick_at(pts, jnp.maximum(pick_at(order, k), 0))
     arcl = spec.arclengths.astype(pts.dtype)
-    reach = (pick_at(arcl, k) + spec.mean_spacing) * (1.0 + F.slack(params))
+    reach = F.reach(pick_at(arcl, k) + spec.mean_spacing, params)
     return jnp.any(order >= 0) & (safe_norm(first - anchor) > reach)
 
 
