@@ -57,6 +57,8 @@ __all__ = [
     "tail_std",
     "tail_weight",
     "kink_penalty",
+    "turn_cos",
+    "turn_cost",
     "kink_gain",
     "next_gap",
     "residual_log_density",
@@ -105,6 +107,10 @@ class FieldParams(NamedTuple):
         tail_logit: logit of the tail's weight in the residual's mixture.
         log_kink: log of the penalty (nats) for reading a one-slot step as a kink at the
             current marker (:func:`kink_gain`, tangent rule ``"either"``).
+        log_turn: log of the angular standard deviation (radians) of a chord about the
+            direction the circle of the last two spans predicts (:func:`turn_cost`).
+        turn_logit: logit of the weight of that prior's flat part: the steps where the
+            curvature changes at the marker.
     """
 
     sigma_chol: jax.Array
@@ -115,6 +121,8 @@ class FieldParams(NamedTuple):
     log_tail: jax.Array
     tail_logit: jax.Array
     log_kink: jax.Array
+    log_turn: jax.Array
+    turn_logit: jax.Array
 
 
 def default_params(
@@ -128,6 +136,8 @@ def default_params(
     tail: float = 0.15,
     tail_weight: float = 0.3,
     kink: float = 2.5,
+    turn: float = 0.3,
+    turn_floor: float = 0.1,
 ) -> FieldParams:
     """Parameters derived from geometry and the tracker noise.
 
@@ -152,6 +162,12 @@ def default_params(
     times less likely than a smooth step of the same residual, so it is read where both
     smooth readings miss by well over a tail's standard deviation (a hairpin, a taped
     joint), not to gain a nat or two.
+    A smooth step's chord keeps near the direction the circle of the last two spans
+    predicts (:func:`turn_cost`): ``turn`` (rad) is the spread of a cable whose curvature
+    drifts along it, and ``turn_floor`` the weight of the steps where it changes at the
+    marker, which then cost at most ``-log(turn_floor)`` nats (2.3): one such change
+    is cheaper than a kink, a cluster of detections turning in random planes pays at
+    every step.
 
     Args:
         spec: a :class:`dlojax.spec.DLOSpec` for the noise term relative to its mean
@@ -176,6 +192,8 @@ def default_params(
         log_tail=jnp.array(math.log(tail), f),
         tail_logit=jnp.array(math.log(tail_weight / (1.0 - tail_weight)), f),
         log_kink=jnp.array(math.log(kink), f),
+        log_turn=jnp.array(math.log(turn), f),
+        turn_logit=jnp.array(math.log(turn_floor / (1.0 - turn_floor)), f),
     )
 
 
@@ -232,6 +250,35 @@ def tail_std(params: FieldParams) -> jax.Array:
 def kink_penalty(params: FieldParams) -> jax.Array:
     """Nats a step read as a kink at its marker pays (:func:`kink_gain`)."""
     return jnp.exp(params.log_kink)
+
+
+def turn_cos(d, rho, chord_dir, tangent, arc, arc_last):
+    """Cosine of the angle between chords ``d`` (..., 3) of lengths ``rho`` (...) and the
+    direction the circle of the last two spans predicts for a step of ``arc`` metres
+    (...): the tangent ``tangent`` (3,) at the current point turned on, in the plane of
+    the last chord (unit ``chord_dir`` (3,), over an arc of ``arc_last`` metres) and the
+    tangent, by the tangent's angle to that chord times ``arc / arc_last`` (a circle's
+    chords leave a point at half their arc's turn). On a circle or a line it is 1; a
+    chord into another plane, or bending the other way, turns away from it."""
+    nrm = jnp.cross(chord_dir, tangent)
+    sn = safe_norm(nrm, keepdims=True)
+    half = jnp.arctan2(sn[..., 0], jnp.sum(chord_dir * tangent, -1))
+    # toward the circle's centre; none on a straight line, where the tangent is the chord
+    inward = jnp.where(sn > 1e-9, jnp.cross(safe_div(nrm, sn), tangent), 0.0)
+    turn = half * safe_div(arc, arc_last)
+    return safe_div(jnp.sum(d * tangent, -1) * jnp.cos(turn)
+                    + jnp.sum(d * inward, -1) * jnp.sin(turn), rho)
+
+
+def turn_cost(cos_psi, params: FieldParams):
+    """Nats a smooth step pays whose chord lies at angle psi (its cosine ``cos_psi``, any
+    shape, from :func:`turn_cos`) to the predicted direction: ``-log((1 - e)
+    exp(-(1 - cos psi) / s^2) + e)``, a von Mises-Fisher core of spread ``s``
+    (``log_turn``) mixed with a flat part of weight ``e`` (``turn_logit``). Zero for a
+    step on the circle, at most ``-log e`` however the chord turns."""
+    kappa = jnp.exp(-2.0 * params.log_turn)
+    return -jnp.logaddexp(jax.nn.log_sigmoid(-params.turn_logit) - kappa * (1.0 - cos_psi),
+                          jax.nn.log_sigmoid(params.turn_logit))
 
 
 def tail_weight(params: FieldParams) -> jax.Array:
@@ -456,7 +503,8 @@ def step_logits(
         prev_arcs: (H-1,) arc lengths between consecutive ``prev_points`` (metres);
             default: one spacing each.
         tangent: ``"circle"``, ``"chord"`` or ``"either"`` (each candidate the better of
-            the circle, the cone of the last chord and a kink, :func:`kink_gain`).
+            the circle and the cone of the last chord, less :func:`turn_cost` where the
+            circle is known, or else a kink, :func:`kink_gain`).
         max_skip: largest step in slots (skips over up to ``max_skip - 1`` hidden markers);
             None: any step along the cable (N - 1 slots).
 
@@ -489,7 +537,8 @@ def step_logits(
         gap1 = jnp.where(s > 0, jnp.take(arcl, jnp.clip(s, 0, n - 1))
                          - jnp.take(arcl, jnp.clip(s - 1, 0, n - 1)), 0.0)
         circ = safe_arccos(safe_div(jnp.sum(d * tan, -1), rho))
-        theta = jnp.where(stepped_over_hidden(prev_arcs[-1], gap1), cone, circ)
+        after_skip = stepped_over_hidden(prev_arcs[-1], gap1)
+        theta = jnp.where(after_skip, cone, circ)
     else:
         theta = cone
     gain, k = candidate_gain(rho, theta, mask, slot, arcl, params, max_skip)
@@ -499,6 +548,14 @@ def step_logits(
         gc, kc = candidate_gain(rho, cone, mask, slot, arcl, params, max_skip)
         better = gc > gain
         gain, k = jnp.where(better, gc, gain), jnp.where(better, kc, k)
+        if tan is not None:
+            # the smooth readings keep near the circle's direction (not after a skip)
+            n = arcl.shape[0]
+            s = jnp.asarray(slot)
+            arc = (jnp.take(arcl, jnp.clip(s + k, 0, n - 1))
+                   - jnp.take(arcl, jnp.clip(s, 0, n - 1)))
+            cos_psi = turn_cos(d, rho, safe_div(chord, cn), tan, arc, prev_arcs[-1])
+            gain = gain - jnp.where(after_skip, 0.0, turn_cost(cos_psi, params))
         gk, _ = kink_gain(rho, next_gap(arcl, slot), mask, params)
         better = gk > gain
         gain, k = jnp.where(better, gk, gain), jnp.where(better, 1, k)

@@ -3,7 +3,7 @@
     dlojax fit IN --markers N --spacing D [--truth GT.npz] [--supervised | --unsupervised]
                [--method newton|adam] [--steps K] [--tol 1e-6] [--prior-weight 1]
                [--rounds 8] [--refit spans|ok|consistent] [--no-calibrate] [--fixed-spacing]
-               [--hold tail,penalties,kink|none]
+               [--hold tail,penalties,kink,turn|none]
                [--anchor X Y Z | --anchor-track A.npy] [--units m|mm] --out PARAMS.npz
 
 ``IN`` is a recording as every command reads it (:func:`dlojax.io.read_points`: ``.npz``
@@ -43,8 +43,8 @@ __all__ = ["add_fit_arguments", "build_parser", "fit_main", "order_from_labels"]
 
 # dlojax.learn's HOLD_GROUPS and EM_HOLD, named here so that --help needs no JAX (a test
 # checks they agree)
-HOLD_NAMES = ("sigma", "penalties", "bend", "tail", "kink")
-EM_HOLD_NAMES = ("tail", "penalties", "kink")
+HOLD_NAMES = ("sigma", "penalties", "bend", "tail", "kink", "turn")
+EM_HOLD_NAMES = ("tail", "penalties", "kink", "turn")
 
 
 def _hold(text, default):

@@ -108,9 +108,10 @@ __all__ = [
 ]
 
 _FORMAT = "dlojax.FieldParams"
-_VERSION = 3
+_VERSION = 4
 _SINCE_V2 = ("log_tail", "tail_logit")  # leaves a version-1 file lacks
 _SINCE_V3 = ("log_kink",)  # leaves a version-2 file lacks
+_SINCE_V4 = ("log_turn", "turn_logit")  # leaves a version-3 file lacks
 
 
 class FitResult(NamedTuple):
@@ -239,9 +240,14 @@ def frame_loss_terms(points, order, spec: DLOSpec, params: F.FieldParams,
         tan = F.circle_tangent(pts[prev2], pts[prev], p0)
         circ = safe_arccos(safe_div(d @ tan, rho))
         gap1 = jnp.where(rel[t] > 0, arcl[rel[t]] - arcl[jnp.maximum(rel[t] - 1, 0)], 0.0)
-        theta = jnp.where((t >= 2) & ~F.stepped_over_hidden(prev_arc, gap1), circ, cone)
+        circle = (t >= 2) & ~F.stepped_over_hidden(prev_arc, gap1)
+        theta = jnp.where(circle, circ, cone)
         mask = valid & (rank > t)
         g1, k1 = F.candidate_gain(rho, theta, mask, rel[t], arcl, params, max_skip)
+        # the smooth reading's turn off the circle's direction, as the walk's rule reads it
+        arc1 = arcl[jnp.clip(rel[t] + k1, 0, n - 1)] - arcl[rel[t]]
+        cos_psi = F.turn_cos(d, rho, safe_div(chord, cn), tan, arc1, prev_arc)
+        g1 = g1 - jnp.where(circle, F.turn_cost(cos_psi, params), 0.0)
         # or as a kink at the current marker (the walk's default rule, either, reads it
         # too): the two readings as a mixture, smooth in the parameters where the walk
         # takes the better one, so that the kink penalty can be fitted by Newton
@@ -338,6 +344,8 @@ def scale_params(params: F.FieldParams, factor: float) -> F.FieldParams:
         log_tail=params.log_tail + lf,
         tail_logit=params.tail_logit,
         log_kink=params.log_kink + lf,
+        log_turn=params.log_turn + lf,
+        turn_logit=params.turn_logit,
     )
 
 
@@ -467,6 +475,7 @@ HOLD_GROUPS = {
     "bend": ((5,), ("log_bend",)),
     "tail": ((6, 7), ("log_tail", "tail_logit")),
     "kink": ((8,), ("log_kink",)),
+    "turn": ((9, 10), ("log_turn", "turn_logit")),
 }
 """Parameters a fit can hold at their start (``hold=``): each group's coordinates of the
 fitted vector (:func:`_to_vec`) and its leaves of :class:`dlojax.field.FieldParams`."""
@@ -480,26 +489,26 @@ def _check_hold(hold):
     return tuple(sorted(set(hold)))
 
 
-# The fit moves these nine coordinates; the slack is a hard gate (zero gradient), held.
+# The fit moves these eleven coordinates; the slack is a hard gate (zero gradient), held.
 def _to_vec(p: F.FieldParams):
     return jnp.concatenate([p.sigma_chol, p.log_occlusion[None], p.log_outlier[None],
                             p.log_bend[None], p.log_tail[None], p.tail_logit[None],
-                            p.log_kink[None]])
+                            p.log_kink[None], p.log_turn[None], p.turn_logit[None]])
 
 
 def _from_vec(v, log_slack) -> F.FieldParams:
     return F.FieldParams(sigma_chol=v[:3], log_slack=log_slack, log_occlusion=v[3],
                          log_outlier=v[4], log_bend=v[5], log_tail=v[6], tail_logit=v[7],
-                         log_kink=v[8])
+                         log_kink=v[8], log_turn=v[9], turn_logit=v[10])
 
 
 class Prior(NamedTuple):
     """A Gaussian prior on the free coordinates of the parameters (see :func:`default_prior`).
 
     Attributes:
-        center: (9,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend,
-            log tau, tail logit, log kink]``.
-        scale: (9,) standard deviation of each coordinate.
+        center: (11,) ``[log l11, l21, log l22, log occlusion, log outlier, log bend,
+            log tau, tail logit, log kink, log turn, turn logit]``.
+        scale: (11,) standard deviation of each coordinate.
     """
 
     center: jax.Array
@@ -763,7 +772,7 @@ def consistent_frames(points, order):
     return (n_lab == order.shape[-1]) | (n_lab == n_valid)
 
 
-EM_HOLD = ("tail", "penalties", "kink")
+EM_HOLD = ("tail", "penalties", "kink", "turn")
 """What hard EM keeps at its start by default: the residual's tail (its weight and
 width), the occlusion and outlier penalties and the kink penalty. Hard EM refits the
 chains the current field labelled, and cannot see what that selection leaves out. The
@@ -772,7 +781,8 @@ changes at a marker); the refitted chains' residuals are short-tailed by selecti
 would thin the tail and the next label less robustly. The penalties are pulled down by
 the stops of chains the walk broke off (see :func:`fit_em`). The kink penalty, like
 the tail, stands for steps the smooth readings miss: a chain the walk did not find
-because it read no kink is not among the refitted ones. Sigma, the bending weight
+because it read no kink is not among the refitted ones; so for the turn prior: a chain
+that turns where the prior says it should not was not found. Sigma, the bending weight
 and the gaps are fitted (tests/test_learn.py checks the fitted field against the
 nominal start)."""
 
@@ -1005,6 +1015,9 @@ def load_fit(path):
             leaves[name] = getattr(ref, name)
         elif name in _SINCE_V3 and version < 3:
             # a fit from before the kink reading: its walk read none, so the default
+            leaves[name] = getattr(ref, name)
+        elif name in _SINCE_V4 and version < 4:
+            # a fit from before the turn prior: the default one
             leaves[name] = getattr(ref, name)
         else:
             raise ValueError(f"'{path}': missing parameter {name!r}")

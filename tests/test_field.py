@@ -300,3 +300,100 @@ def test_a_kink_reads_a_hairpin_the_smooth_rules_miss(params):
     g2, _ = F.kink_gain(rho, jnp.float32(0.1), mask, dear)
     assert float(gk[0] - g2[0]) == pytest.approx(math.exp(float(params.log_kink)), abs=1e-4)
     assert not np.isfinite(float(F.kink_gain(rho, jnp.float32(0.0), mask, params)[0][0]))
+
+
+def _circle(radius, angles):
+    """Points (len(angles), 3) on a circle in the xy plane, metres."""
+    a = np.asarray(angles, float)
+    return np.stack([radius * np.cos(a), radius * np.sin(a), 0 * a], -1)
+
+
+def _rotate(v, axis, angle):
+    """Rodrigues: ``v`` (..., 3) turned by ``angle`` about the unit ``axis`` (numpy)."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return (v * math.cos(angle) + np.cross(axis, v) * math.sin(angle)
+            + np.outer(v @ axis, axis).reshape(np.shape(v)) * (1 - math.cos(angle)))
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_turn_cos_is_one_along_the_circle_and_rigid_motion_keeps_it(k):
+    """The next point of the circle through the last three, one arc on or k, lies in the
+    predicted direction; off the plane at the same angle to the tangent, or bending the
+    other way (an S-bend), it does not; a rotation and a shift of everything change
+    nothing."""
+    step = 0.3  # radians of the circle a gap
+    p = _circle(0.2, [0.0, step, 2 * step, (2 + k) * step])
+    tan = np.array([-math.sin(2 * step), math.cos(2 * step), 0.0])  # at p[2]
+    v = p[3] - p[2]
+    cands = np.stack([p[3], p[2] + _rotate(v, tan, 0.9), p[2] + _rotate(v, tan, math.pi)])
+
+    def cosines(pts, cands):
+        pts, cands = (jnp.asarray(x, jnp.float32) for x in (pts, cands))
+        u1 = (pts[2] - pts[1]) / jnp.linalg.norm(pts[2] - pts[1])
+        t = F.circle_tangent(pts[0], pts[1], pts[2])
+        d = cands - pts[2]
+        return np.asarray(F.turn_cos(d, jnp.linalg.norm(d, axis=-1), u1, t,
+                                     k * 0.2 * step, 0.2 * step))
+
+    c = cosines(p, cands)
+    assert c[0] == pytest.approx(1.0, abs=1e-5)
+    # at angle theta to the tangent, turned phi about it: cos = cos^2 theta + sin^2 cos phi
+    theta = k * step / 2
+    expect = [math.cos(theta) ** 2 + math.sin(theta) ** 2 * math.cos(a) for a in (0.9, math.pi)]
+    np.testing.assert_allclose(c[1:], expect, atol=2e-5)
+    rot = np.array([0.3, -1.1, 0.7])
+
+    def move(x):
+        return _rotate(x, rot, 1.3) + np.array([1.0, -2.0, 0.5])
+
+    np.testing.assert_allclose(cosines(move(p), move(cands)), c, atol=2e-5)
+
+
+def test_turn_cos_on_a_line_is_the_angle_to_it():
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], np.float32)
+    tan = F.circle_tangent(*(jnp.asarray(x) for x in line))
+    d = jnp.asarray([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [-0.1, 0.0, 0.0]], jnp.float32)
+    c = F.turn_cos(d, jnp.linalg.norm(d, axis=-1), jnp.asarray([1.0, 0, 0]), tan, 0.1, 0.1)
+    np.testing.assert_allclose(np.asarray(c), [1.0, 0.0, -1.0], atol=1e-6)
+
+
+def test_turn_cost_is_zero_on_the_circle_bounded_and_has_gradients(params):
+    e = 1.0 / (1.0 + math.exp(-float(params.turn_logit)))
+    kappa = math.exp(-2.0 * float(params.log_turn))
+    c = jnp.asarray([1.0, 0.99, 0.5, -1.0], jnp.float32)
+    cost = np.asarray(F.turn_cost(c, params))
+    expect = -np.log((1 - e) * np.exp(-kappa * (1 - np.asarray(c, float))) + e)
+    np.testing.assert_allclose(cost, expect, rtol=1e-5, atol=1e-6)
+    assert cost[0] == pytest.approx(0.0, abs=1e-6)
+    assert np.all(np.diff(cost) > 0) and cost[-1] <= -math.log(e) + 1e-5
+    check_grads(lambda lt, tl: F.turn_cost(c, params._replace(log_turn=lt, turn_logit=tl)),
+                (params.log_turn, params.turn_logit), order=1, modes=["rev"], eps=1e-2,
+                atol=1e-2, rtol=1e-2)
+
+
+def test_either_rule_prefers_the_circle_to_a_turn_into_another_plane(params):
+    """Two candidates at the same distance and the same angle to the circle's tangent,
+    one on the circle, one turned about the tangent out of its plane: the old rules see
+    them alike; the either rule charges the second the turn prior's cost."""
+    spec = DLOSpec(8, 0.06)
+    step = 0.8  # radians of a circle whose arcs are the spacing: a tight loop
+    p = _circle(0.075, [0.0, step, 2 * step, 3 * step]).astype(np.float32)
+    tan = np.asarray(F.circle_tangent(*(jnp.asarray(x) for x in p[:3])), float)
+    v = p[3] - p[2]
+    # v turned by 90 degrees about the tangent
+    along = np.dot(v, tan) * tan
+    perp = v - along
+    out = p[2] + along + np.linalg.norm(perp) * np.cross(tan, perp / np.linalg.norm(perp))
+    cands = jnp.asarray(np.stack([p[3], out]), jnp.float32)
+    mask = jnp.array([True, True])
+    prev = jnp.asarray(p[:3])
+    circle, _ = F.step_logits(prev, cands, mask, spec, params, slot=2, tangent="circle")
+    either, _ = F.step_logits(prev, cands, mask, spec, params, slot=2, tangent="either")
+    assert float(circle[0]) == pytest.approx(float(circle[1]), abs=1e-4)
+    rho = jnp.linalg.norm(cands - prev[-1], axis=-1)
+    u1 = (prev[2] - prev[1]) / jnp.linalg.norm(prev[2] - prev[1])
+    cost = F.turn_cost(F.turn_cos(cands - prev[-1], rho, u1, jnp.asarray(tan, jnp.float32),
+                                  0.06, 0.06), params)
+    assert float(cost[0]) < 1e-3 and float(cost[1]) > 0.5
+    # (the cone of the last chord reads the second a little straighter: hundredths of a nat)
+    assert float(either[0] - either[1]) == pytest.approx(float(cost[1] - cost[0]), abs=0.05)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from dlojax import field as F
 from dlojax.geometry import safe_div, safe_norm
-from dlojax.labeling.arrays import fast_arccos, pick_at
+from dlojax.labeling.arrays import fast_arccos, lookup, pick_at
 from dlojax.labeling.carry import WalkState
 
 
@@ -73,7 +73,8 @@ def _either(ctx: StepContext, entry: WalkState, d, rho, u1, a1, smooth, mask, me
             gap, kmax):
     """Gains under the ``"either"`` rule: each candidate takes the better of the circle
     (``smooth``: cos, sin, theta of the circle's rule) and the cone of the last chord,
-    or else a kink at the current marker."""
+    less the turn away from the circle's direction (:func:`dlojax.field.turn_cost`), or
+    else a kink at the current marker."""
     cos_t, sin_t, theta = smooth
     # Two hypotheses for the tangent at the current point: the curvature of the last two
     # spans continues (circle), or it changes at this marker and the tangent is anywhere
@@ -90,6 +91,12 @@ def _either(ctx: StepContext, entry: WalkState, d, rho, u1, a1, smooth, mask, me
     g, k = (jnp.where(better, x[1], x[0]) for x in out2[:2])
     mg = jnp.where(better, out2[2][1], out2[2][0]) if ctx.merges else None
     theta = jnp.where(better, th2, theta)
+    # Either smooth reading keeps near the direction the circle of the last two spans
+    # predicts, where there is one (not after a skip, nor from a merged detection).
+    arc = k.astype(rho.dtype) * gap if arc_k is None else lookup(arc_k, k - 1)
+    cos_psi = F.turn_cos(d, rho, u1, entry.tan, arc, entry.arc_last)
+    circle = (entry.npts >= 3) & ~entry.skipped & (entry.back <= 0)
+    g = g - jnp.where(circle, F.turn_cost(cos_psi, ctx.params), 0.0)
     # A third: a kink at the current marker (the tangent free, one slot on), where a
     # loop's apex or a hairpin turns the chain further within one gap than either smooth
     # reading allows. Not from a merged detection, which lies off its slot.

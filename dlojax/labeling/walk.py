@@ -330,6 +330,12 @@ def rescore_first(pts, b: Beam, arcl, params, tangent):
     g = (F.log_likelihood(rho / arc, theta, params, k0) - F.bend_weight(params) * theta**2
          - F.occlusion_penalty(params) * (k0 - 1) + F.outlier_penalty(params))
     if tangent == "either":  # or a kink at the second point, as the walk reads steps
+        # the circle's direction where the walk's rule would know it (see entry_gains)
+        arc_last = pick_at(arcl, s2) - arc
+        cos_psi = F.turn_cos(d, rho, safe_div(chord, cn), tb, arc, arc_last)
+        circle = (b.npts >= 4) & ~F.stepped_over_hidden(arc_last,
+                                                        pick_at(arcl, k0 + 1) - arc)
+        g = g - jnp.where(circle, F.turn_cost(cos_psi, params), 0.0)
         gk, _ = F.kink_gain(rho, jnp.where(k0 == 1, arc, 0.0), True, params)
         g = jnp.maximum(g, gk)
     return jnp.where(b.npts >= 3, g - b.gain0, 0.0)

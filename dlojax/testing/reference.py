@@ -29,7 +29,8 @@ TURN_DOUBT = 1.0  # see dlojax.labeling.TURN_DOUBT
 def field_values(params):
     """The field's parameters (:class:`dlojax.field.FieldParams`) as the plain floats the
     reference computes with: covariance entries, log-determinant, slack, penalties,
-    bending weight, tail variance and weight, kink factor."""
+    bending weight, tail variance and weight, kink factor, the turn prior's concentration
+    and flat weight."""
     c = np.asarray(params.sigma_chol, float)
     l11, l21, l22 = math.exp(c[0]), float(c[1]), math.exp(c[2])
     return dict(
@@ -42,6 +43,8 @@ def field_values(params):
         tau2=math.exp(2.0 * float(params.log_tail)),
         w=1.0 / (1.0 + math.exp(-float(params.tail_logit))),
         kink=math.exp(float(params.log_kink)),
+        kappa=math.exp(-2.0 * float(params.log_turn)),
+        floor=1.0 / (1.0 + math.exp(-float(params.turn_logit))),
     )
 
 
@@ -186,6 +189,18 @@ def _top(opts, k):
     return opts[idx], idx
 
 
+def _turn(d, rho, u1, tan, arc, arc_last, p):
+    """Nats a smooth step pays for turning off the circle's direction (see
+    dlojax.field.turn_cost): rotate the tangent on about the normal of (u1, tan)."""
+    nrm = np.cross(u1, tan)
+    sn = _norm(nrm)
+    half = math.atan2(sn, float(np.dot(u1, tan)))
+    inward = np.cross(nrm / sn, tan) if sn > 1e-9 else np.zeros(3)
+    turn = half * _div(arc, arc_last)
+    c = _div((d @ tan) * np.cos(turn) + (d @ inward) * np.sin(turn), rho)
+    return -np.log((1.0 - p["floor"]) * np.exp(-p["kappa"] * (1.0 - c)) + p["floor"])
+
+
 def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, force=None):
     m, n = pts.shape[0], arcl.shape[0]
     rho0 = _norm(pts - pts[start])
@@ -247,6 +262,10 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, fo
                     g, k = np.where(better, gc, g), np.where(better, kc, k)
                     mg = np.where(better, mc, mg)
                     theta = np.where(better, cone, theta)
+                    if e["npts"] >= 3 and not e["skipped"] and e["back"] <= 0:
+                        s = e["slot"]
+                        arc = arcl[np.minimum(s + k, n - 1)] - arcl[s]
+                        g = g - _turn(d, rho, u1, e["tan"], arc, e["arc_last"], p)
                     # or a kink at the current marker, not from a merged detection
                     s = e["slot"]
                     gap = arcl[s + 1] - arcl[s] if s < n - 1 else 0.0
@@ -341,6 +360,10 @@ def _walk(pts, valid, start, arcl, p, k_beam, max_skip, tangent, merges=True, fo
             theta = float(_acos(_div(np.dot(d, tb), rho)))
         g = (_ll(rho / arc, theta, k0_, p) - p["bend"] * theta**2 - p["occ"] * (k0_ - 1)
              + p["out"])
+        if (tangent == "either" and e["npts"] >= 4
+                and not arcl[s2] - arc > 1.5 * (arcl[k0_ + 1] - arc)):
+            g = g - float(_turn(d[None], np.array([rho]), _div(chord, cn), tb, arc,
+                                arcl[s2] - arc, p)[0])
         if tangent == "either" and k0_ == 1:  # or a kink at the second point
             g = max(float(g), float(_kink(np.array([rho]), arc, np.array([True]), p)[0][0]))
         e["score"] = e["score"] + float(g) - e["gain0"]
