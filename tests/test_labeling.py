@@ -1,6 +1,7 @@
 """Labeling on analytic and random cables; every case of one shape shares a compile."""
 
 import _synth as S
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -357,3 +358,20 @@ def test_walk_state_unpacks_what_was_packed_and_written():
     np.testing.assert_array_equal(new.order, order)
     for f in set(WalkState._fields) - {"tan", "slot", "order"}:
         np.testing.assert_array_equal(getattr(new, f), getattr(state, f), err_msg=f)
+
+
+def test_a_new_tie_margin_compiles_nothing_and_a_traced_one_agrees(batch):
+    _, pts, _, anchors, _ = batch
+    label(pts, SPEC, anchor=anchors, tie_margin=0.0)
+    n0 = trace_count()
+    loose = label(pts, SPEC, anchor=anchors, tie_margin=1e3)
+    assert trace_count() == n0
+    strict = label(pts, SPEC, anchor=anchors, tie_margin=0.0)
+    # with every chain within the margin the least bending wins, not the likeliest
+    assert np.any(np.asarray(loose.score) < np.asarray(strict.score) - 1e-3)
+    f = jax.jit(lambda t: label(pts, SPEC, anchor=anchors, tie_margin=t).labels)
+    for t, want in ((0.0, strict), (1e3, loose)):
+        np.testing.assert_array_equal(np.asarray(f(jnp.float32(t))), np.asarray(want.labels))
+    for bad in (-1.0, float("nan"), "one", [1.0, 2.0], True):
+        with pytest.raises(ValueError, match="tie_margin"):
+            label(pts, SPEC, tie_margin=bad)

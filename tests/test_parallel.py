@@ -65,8 +65,12 @@ def test_label_cut_over_threads_equals_one_call(monkeypatch):
     whole = label(pts, spec)
     monkeypatch.setenv("DLOJAX_THREADS", "2")  # 75 frames a slice
     cut = label(pts, spec)
-    for a, c in zip(whole, cut):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    for name, a, c in zip(whole._fields, whole, cut):
+        if name in ("score", "confidence"):
+            # programs of other batch sizes fuse the same sums otherwise: float32 ulps
+            np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(c), err_msg=name)
 
 
 def test_label_in_vmapped_chunks_equals_frame_by_frame():

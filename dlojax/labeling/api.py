@@ -64,6 +64,17 @@ def check_inputs(points, spec, anchor):
     return pts, a, has_anchor, single
 
 
+def _check_margin(tie_margin):
+    """``tie_margin`` as the jitted cores take it: a concrete one checked (a finite
+    number >= 0), a traced one passed on."""
+    if not concrete(tie_margin):
+        return tie_margin
+    t = np.asarray(tie_margin)
+    if t.shape != () or not np.issubdtype(t.dtype, np.number) or not np.isfinite(t) or t < 0:
+        raise ValueError(f"tie_margin must be a finite number >= 0 (nats), got {tie_margin!r}")
+    return float(t)
+
+
 def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=None, *,
           options: LabelOptions = DEFAULT_OPTIONS, tie_margin=1.0) -> Labeling:
     """Order unordered detections along the cable (PCLG), batched and jitted.
@@ -77,8 +88,8 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
         options: :class:`LabelOptions`, the walk's structural choices (beam, tangent
             rule, starts, early exit, merges, wide search); each set compiles its own
             program.
-        tie_margin: nats within which the least-bending chain wins (a Python number,
-            static: each margin compiles its own program).
+        tie_margin: nats within which the least-bending chain wins, >= 0: a number or
+            a scalar array, traced (a new margin compiles nothing).
 
     Returns:
         :class:`dlojax.spec.Labeling` with a leading batch axis (also for a single frame
@@ -102,11 +113,10 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
     pts, a, has_anchor, _ = check_inputs(points, spec, anchor)
     if pts.shape[0] == 0:  # an empty batch: nothing to walk (the walk's queue needs a frame)
         return _empty_labeling(pts.shape[1], spec.n_markers, pts.dtype)
-    # static: a traced margin moved scores by a few float32 ulps between batch sizes
-    tie = float(tie_margin)
+    tie = _check_margin(tie_margin)
     kw = dict(spec=spec, params=params, tie_margin=tie, has_anchor=has_anchor)
     if not (concrete(pts) and concrete(a) and all(map(concrete, jax.tree_util.tree_leaves(
-            (spec, params))))):
+            (spec, params, tie))))):
         # under the caller's jit or vmap: one program, the wide search inside it
         lab = batched_core(pts, a, options=options, **kw)
         return _judge_batch(pts, lab, spec, params, anchored=has_anchor)

@@ -31,7 +31,7 @@ def label_batch(points, anchor, spec, params, *, options: LabelOptions, has_anch
     """Label every frame of ``points`` (B, M, 3) metres (NaN rows empty), unjudged.
 
     ``anchor`` (B, 3) metres, read where ``has_anchor`` (static); ``params`` None for
-    the defaults of ``spec``; ``options`` and ``tie_margin`` (nats; both static) as
+    the defaults of ``spec``; ``options`` (static) and ``tie_margin`` (nats, traced) as
     :func:`dlojax.labeling.label`'s. The wide search (:meth:`LabelOptions.wide`) runs
     inside, on the frames in doubt. Returns a :class:`dlojax.spec.Labeling` (B, ...).
     """
@@ -173,7 +173,7 @@ def search_wide(points, anchor, greedy: Labeling, spec, params, tie_margin, *, h
                               (jnp.asarray(0, jnp.int32), greedy))[1]
 
 
-batched_core = xla.jit(label_batch, static_argnames=("options", "has_anchor", "tie_margin"))
+batched_core = xla.jit(label_batch, static_argnames=("options", "has_anchor"))
 
 
 CHUNK_ENTRIES = 16384

@@ -92,5 +92,5 @@ def _wide_batch(points, anchor, spec, params, tie_margin, *, options: LabelOptio
     return jax.tree_util.tree_map(lambda x: x.reshape((k * c,) + x.shape[2:])[:b], out)
 
 
-wide_core = xla.jit(_wide_batch, static_argnames=("options", "has_anchor", "tie_margin"))
+wide_core = xla.jit(_wide_batch, static_argnames=("options", "has_anchor"))
 doubt_core = xla.jit(_doubt_batch)
