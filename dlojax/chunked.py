@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterator
 import jax
 import numpy as np
 
-from dlojax.parallel import map_slices
+from dlojax.sharding import map_frames
 
 __all__ = ["estimate_chunks", "track_chunks", "DEFAULT_CHUNK", "ROW_BUCKET", "bucket_rows"]
 
@@ -123,8 +123,10 @@ def estimate_chunks(
 
     def call(pts, anc, prm):
         try:
-            # each chunk cut over the cores (the compiled estimator runs on one)
-            return map_slices(lambda p, a: state["call"](p, a, prm), pts, anc)
+            if state["call"] is direct:  # its own stages shard their batches
+                return direct(pts, anc, prm)
+            # each chunk sharded over the devices (the compiled estimator runs on one)
+            return map_frames(state["call"], (pts, anc), (prm,))
         except Exception as e:
             # An estimator whose Python side needs concrete values cannot be traced as a
             # whole; it is then called as it is (its own jitted stages still compile once

@@ -883,6 +883,9 @@ def main(argv=None) -> int:
     try:
         if args.command not in ("plot", "animate"):  # drawing compiles nothing
             use_compile_cache()
+            from dlojax.sharding import use_cpu_cores  # (imports JAX: not for --help)
+
+            use_cpu_cores()  # one CPU device a core, the batches sharded over them
         return args.func(args)
     except (CLIError, ValueError, OSError) as e:
         if os.environ.get("DLOJAX_DEBUG"):

@@ -9,9 +9,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dlojax.parallel import map_slices
 from dlojax.reconstruction import reconstruct
 from dlojax.refine import RefineParams
+from dlojax.sharding import map_frames
 from dlojax.spec import DLOSpec, Estimate, FrameStatus, Labeling
 
 __all__ = ["estimate"]
@@ -60,23 +60,24 @@ def estimate(points, spec: DLOSpec, params=None, anchor=None, samples: int = 128
             raise ValueError(f"labeling.order must have shape ({points.shape[0]}, "
                              f"{spec.n_markers}), got {labeling.order.shape}")
 
-    def run(pts, anc, given=None):
-        lab = (label(pts, spec, params, anc, options=options, tie_margin=tie_margin)
-               if given is None else given)
-        markers, curve, recon = reconstruct(pts, lab.order, spec, samples=samples,
-                                            refine=refine, refine_params=refine_params)
-        ok = lab.ok & recon.ok
-        status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
-        return Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
-                        score=lab.score, ok=ok, status=status.astype(jnp.int32),
-                        confidence=lab.confidence)
-
-    # label and reconstruct both run a batch as one loop on one core: the batch is cut
-    # over the cores here, once for the two stages.
     if labeling is None:
-        est = map_slices(run, points, anchor)
-    else:
-        est = map_slices(lambda p, a, *f: run(p, a, Labeling(*f)), points, anchor, *labeling)
+        labeling = label(points, spec, params, anchor, options=options, tie_margin=tie_margin)
+    # reconstruct runs a batch as one loop on one device: the batch is sharded here
+    est = map_frames(_reconstruct, (points, *labeling), (spec, refine_params),
+                     dict(samples=samples, refine=refine))
     if single:
         est = jax.tree_util.tree_map(lambda a: a[0], est)
     return est
+
+
+def _reconstruct(points, *rest, samples, refine):
+    """The :class:`Estimate` of labelled frames: ``points`` (B, M, 3), the six fields of a
+    :class:`Labeling` (B, ...), then the spec and the refinement's parameters."""
+    lab, (spec, refine_params) = Labeling(*rest[:6]), rest[6:]
+    markers, curve, recon = reconstruct(points, lab.order, spec, samples=samples,
+                                        refine=refine, refine_params=refine_params)
+    ok = lab.ok & recon.ok
+    status = jnp.where(lab.status != FrameStatus.OK, lab.status, recon.status)
+    return Estimate(order=lab.order, labels=lab.labels, markers=markers, curve=curve,
+                    score=lab.score, ok=ok, status=status.astype(jnp.int32),
+                    confidence=lab.confidence)

@@ -1,4 +1,8 @@
-"""A batch of frames split over the CPU's cores.
+"""A batch of frames split over the CPU's cores by threads, on one device.
+
+The path :func:`dlojax.sharding.map_frames` takes where JAX has one device: a library
+user's process, in which JAX makes one CPU device of all the cores unless asked otherwise
+before it starts (the command line asks for one a core and shards instead).
 
 XLA on CPU runs a compiled loop (the labeling walk: ``lax.map`` over frames, ``lax.scan``
 over steps) on one core: its iterations are sequential and each is too small to be split
@@ -24,7 +28,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-__all__ = ["workers", "map_slices", "concrete", "MIN_SLICE"]
+__all__ = ["workers", "map_slices", "concrete", "inside_slice", "MIN_SLICE"]
 
 MIN_SLICE = 64
 """Fewest frames per slice: below it a batch runs whole (a call costs ~0.1 ms to dispatch,
@@ -57,6 +61,12 @@ def concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def inside_slice() -> bool:
+    """Whether this thread is running a slice of :func:`map_slices` (whose batch is not
+    to be cut again)."""
+    return getattr(_INSIDE, "flag", False)
+
+
 def map_slices(fn: Callable[..., Any], *args, n_workers: int | None = None,
                min_slice: int = MIN_SLICE):
     """``fn(*args)`` for arrays ``args`` sharing a leading batch axis B, over the cores.
@@ -77,7 +87,7 @@ def map_slices(fn: Callable[..., Any], *args, n_workers: int | None = None,
         return fn(*args)
     w = workers() if n_workers is None else int(n_workers)
     w = min(w, b // max(int(min_slice), 1))
-    if w < 2 or getattr(_INSIDE, "flag", False) or not all(map(concrete, arrays)):
+    if w < 2 or inside_slice() or not all(map(concrete, arrays)):
         return fn(*args)
     size = -(-b // w)
     pad = size * w - b

@@ -113,3 +113,22 @@ def assert_same_labeling(got, ref, score_atol=1e-3):
     ok = ref.ok
     np.testing.assert_allclose(np.asarray(got.score)[ok], ref.score[ok], rtol=1e-4,
                                atol=score_atol)
+
+
+def assert_same_batch_result(a, b):
+    """Two results (``Labeling`` or ``Estimate``) of the same frames by programs of other
+    batch sizes (cut over threads, sharded, whole): every integer and boolean field
+    exactly; scores to float32 ulps; the confidence, a posterior over the distinct
+    chains the beams kept, to 0.01 (an ulp can swap a chain far from the best in or out
+    of a beam, never the chosen one); positions to 20 micrometres (the refinement's
+    iterations from ulp-apart starts, where hidden markers are filled in)."""
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if name == "confidence":
+            np.testing.assert_allclose(x, y, atol=1e-2, err_msg=name)
+        elif name in ("markers", "curve"):
+            np.testing.assert_allclose(x, y, atol=2e-5, err_msg=name)
+        elif np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)

@@ -19,6 +19,11 @@ for _flag, _value in _TEST_FLAGS.items():
     if _flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
 
+# Two CPU devices in every test process and the CLI's subprocesses, whatever the
+# machine's cores: the batches take the sharded path (dlojax.sharding) as the command
+# line's do; tests of the one-device path ask for it.
+os.environ.setdefault("JAX_NUM_CPU_DEVICES", "2")
+
 # One compilation cache for the run: the two test processes and the CLI subprocesses
 # compile many of the same small computations, and each compile is work a cache read
 # saves. Made by the process that starts the others (they inherit the environment) and

@@ -61,16 +61,12 @@ def test_label_cut_over_threads_equals_one_call(monkeypatch):
     rng = np.random.default_rng(3)
     frames = [S.observe(rng, S.smooth(rng, n), m_rows=m) for _ in range(b)]
     pts = np.stack([f[0] for f in frames]).astype(np.float32)
+    monkeypatch.setenv("DLOJAX_DEVICES", "1")  # the one-device path: threads
     monkeypatch.setenv("DLOJAX_THREADS", "1")
     whole = label(pts, spec)
     monkeypatch.setenv("DLOJAX_THREADS", "2")  # 75 frames a slice
     cut = label(pts, spec)
-    for name, a, c in zip(whole._fields, whole, cut):
-        if name in ("score", "confidence"):
-            # programs of other batch sizes fuse the same sums otherwise: float32 ulps
-            np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-6, err_msg=name)
-        else:
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(c), err_msg=name)
+    S.assert_same_batch_result(whole, cut)
 
 
 def test_label_in_vmapped_chunks_equals_frame_by_frame():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +14,8 @@ from dlojax.labeling.doubt import judged
 from dlojax.labeling.frame import wide_options
 from dlojax.labeling.options import DEFAULT_OPTIONS, LabelOptions
 from dlojax.labeling.wide import widen
-from dlojax.parallel import concrete, map_slices
+from dlojax.parallel import concrete
+from dlojax.sharding import map_frames
 from dlojax.spec import DLOSpec, Labeling
 
 
@@ -138,18 +138,19 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
 
 def _label_greedy(pts, a, options: LabelOptions, kw) -> Labeling:
     """The batched core on concrete frames ``pts`` (B, M, 3), anchors ``a`` (B, 3), cut
-    over the cores; a batch longer than :data:`BATCH_FRAMES` in pieces of that many (the
+    over the devices (:func:`dlojax.sharding.map_frames`); a batch longer than :data:`BATCH_FRAMES` in pieces of that many (the
     last filled up with copies of its final frame, so that every piece has one compiled
     shape): the core keeps every chain it walked for each frame until the frame's choice
     is made."""
-    core = functools.partial(batched_core, options=options, **kw)
+    shared = (kw["spec"], kw["params"], kw["tie_margin"])
+    static = dict(options=options, has_anchor=kw["has_anchor"])
     b = pts.shape[0]
     if b <= BATCH_FRAMES:
-        return map_slices(core, pts, a)
+        return map_frames(batched_core, (pts, a), shared, static)
     parts = []
     for lo in range(0, b, BATCH_FRAMES):
         idx = np.minimum(np.arange(lo, lo + BATCH_FRAMES), b - 1)
-        parts.append(map_slices(core, pts[idx], a[idx]))
+        parts.append(map_frames(batched_core, (pts[idx], a[idx]), shared, static))
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:b], *parts)
 
 

@@ -26,8 +26,8 @@ from dlojax.spec import Labeling
 _TRACES = {"n": 0}
 
 
-def label_batch(points, anchor, spec, params, *, options: LabelOptions, has_anchor,
-                tie_margin=1.0) -> Labeling:
+def label_batch(points, anchor, spec, params, tie_margin=1.0, *, options: LabelOptions,
+                has_anchor) -> Labeling:
     """Label every frame of ``points`` (B, M, 3) metres (NaN rows empty), unjudged.
 
     ``anchor`` (B, 3) metres, read where ``has_anchor`` (static); ``params`` None for

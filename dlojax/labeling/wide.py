@@ -10,7 +10,6 @@ caller's trace the search runs inside the batched core instead
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +22,7 @@ from dlojax.labeling.doubt import frame_in_doubt
 from dlojax.labeling.frame import label_unjudged
 from dlojax.labeling.options import LabelOptions
 from dlojax.labeling.starts import plan_walks
-from dlojax.parallel import map_slices
+from dlojax.sharding import map_frames
 from dlojax.spec import Labeling
 
 
@@ -46,13 +45,13 @@ def widen(pts, a, greedy: Labeling, spec, params, tie_margin, options: LabelOpti
 
     # (never more than the batch's own power of two: a single frame walks alone)
     size = min(max(pow2(idx.size), WIDE_MIN_BATCH), pow2(pts.shape[0]), most)
-    core = functools.partial(wide_core, spec=spec, params=params, tie_margin=tie_margin,
-                             options=options, has_anchor=has_anchor)
+    shared = (spec, params, tie_margin)
+    static = dict(options=options, has_anchor=has_anchor)
     pts, a = np.asarray(pts), np.asarray(a)
     got = []
     for lo in range(0, idx.size, size):
         part = idx[np.minimum(np.arange(lo, lo + size), idx.size - 1)]
-        got.append(jax.tree_util.tree_map(np.asarray, map_slices(core, pts[part], a[part])))
+        got.append(jax.tree_util.tree_map(np.asarray, map_frames(wide_core, (pts[part], a[part]), shared, static)))
     # the frames in doubt put back in numpy: eager JAX indexing would compile a gather
     # and a scatter for every count of frames in doubt
     got = jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:idx.size], *got)

@@ -1,0 +1,145 @@
+"""A batch of frames sharded over the devices: JAX's engine for many cores and GPUs.
+
+Frames are independent, so a batched kernel runs on every device of a one-axis
+:class:`jax.sharding.Mesh` at once, each on its share of the frames
+(:func:`jax.shard_map`): the same program a device, the shares padded to one size by
+repeating the batch's final frame, the padding dropped from the result. A frame's labels
+do not depend on how the batch was cut (its score may move by float32 ulps between
+programs of other batch sizes).
+
+On a CPU, JAX makes one device of all the cores unless asked before it starts
+(``jax_num_cpu_devices``): :func:`use_cpu_cores` asks for one a core, and the command
+line calls it. With a single device, :func:`map_frames` falls back on
+:func:`dlojax.parallel.map_slices` (threads), which is how a library user who has not
+asked gets the cores.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable, Hashable
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+from dlojax import xla
+from dlojax.parallel import MIN_SLICE, concrete, inside_slice, map_slices, workers
+
+__all__ = ["use_cpu_cores", "frame_mesh", "map_frames", "AXIS"]
+
+AXIS = "frames"
+"""The mesh axis the batch is sharded over."""
+
+
+def use_cpu_cores(n: int | None = None) -> int:
+    """Ask JAX for ``n`` CPU devices (default: the environment variable
+    ``DLOJAX_CPU_DEVICES``, else :func:`dlojax.parallel.workers`, one a core), so that
+    :func:`map_frames` shards a batch over the cores. Only before JAX has started its
+    CPU backend (the first computation); afterwards, and where ``JAX_NUM_CPU_DEVICES`` or
+    ``XLA_FLAGS`` already choose, nothing changes. Returns the CPU devices there are (or
+    will be)."""
+    if n is None:
+        env = os.environ.get("DLOJAX_CPU_DEVICES")
+        if env:
+            try:
+                n = int(env)
+            except ValueError:
+                raise ValueError(
+                    f"DLOJAX_CPU_DEVICES must be a positive integer, got {env!r}") from None
+        else:
+            n = workers()
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"the number of CPU devices must be >= 1, got {n}")
+    chosen = ("JAX_NUM_CPU_DEVICES" in os.environ
+              or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""))
+    if chosen or _backend_started():
+        return len(jax.devices("cpu"))
+    jax.config.update("jax_num_cpu_devices", n)
+    return n
+
+
+def _backend_started() -> bool:
+    from jax._src import xla_bridge  # no public query; the config raises once started
+
+    return bool(getattr(xla_bridge, "_backends", {}))
+
+
+@functools.cache
+def _mesh(devices: tuple) -> Mesh:
+    return Mesh(np.asarray(devices, dtype=object), (AXIS,))
+
+
+def frame_mesh() -> Mesh:
+    """The one-axis mesh (axis :data:`AXIS`) over this process's devices of the default
+    backend: the first ``DLOJAX_DEVICES`` of them where that environment variable is set
+    (1: no sharding), else all."""
+    devices = tuple(jax.local_devices())
+    env = os.environ.get("DLOJAX_DEVICES")
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"DLOJAX_DEVICES must be a positive integer, got {env!r}")
+        devices = devices[:n]
+    return _mesh(devices)
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded(kernel: Callable, static: tuple, n_batched: int, n_shared: int, mesh: Mesh):
+    fn = functools.partial(kernel, **dict(static))
+    specs = (PartitionSpec(AXIS),) * n_batched + (PartitionSpec(),) * n_shared
+    body = jax.shard_map(lambda *a: fn(*a), mesh=mesh, in_specs=specs,
+                         out_specs=PartitionSpec(AXIS), check_vma=False)
+    opts = xla.compiler_options()
+    return jax.jit(body, **({} if opts is None else dict(compiler_options=opts)))
+
+
+def map_frames(kernel: Callable[..., Any], batched: tuple, shared: tuple = (),
+               static: dict[str, Hashable] | None = None, *, min_frames: int = MIN_SLICE):
+    """``kernel(*batched, *shared, **static)`` over the devices, frame by frame.
+
+    Args:
+        kernel: a pure function of arrays (B, ...) ``batched``, pytrees ``shared`` (the
+            same for every frame: parameters, the spec) and hashable keywords ``static``
+            (options), returning a pytree of arrays (B, ...) whose frame i depends on the
+            inputs' frame i only. A module-level function: its compiled program is kept
+            for the next call by identity.
+        batched: arrays sharing the leading batch axis B, or None (passed on).
+        shared: pytrees replicated on every device.
+        static: keywords fixed at compile time.
+        min_frames: fewest frames a device; a shorter batch runs on one.
+
+    Returns:
+        The pytree the kernel returns, as jax arrays on the default device. With one
+        device, or inside a trace, or inside a slice of :func:`dlojax.parallel.map_slices`,
+        the kernel is called on the whole batch (threads cut it where there is one
+        device and several cores).
+    """
+    static = {} if static is None else dict(static)
+    call = functools.partial(kernel, **static)
+    b = next(x for x in batched if x is not None).shape[0]
+    mesh = frame_mesh()
+    d = mesh.devices.size
+    leaves = jax.tree_util.tree_leaves((batched, shared))
+    if d < 2 or inside_slice() or not all(map(concrete, leaves)):
+        if d < 2 and all(map(concrete, leaves)):
+            return map_slices(lambda *a: call(*a, *shared), *batched, min_slice=min_frames)
+        return call(*batched, *shared)
+    d = min(d, b // max(int(min_frames), 1))
+    if d < 2:
+        return call(*batched, *shared)
+    if d < mesh.devices.size:
+        mesh = _mesh(tuple(mesh.devices.flat)[:d])
+    size = -(-b // d) * d
+    idx = np.minimum(np.arange(size), b - 1)
+    parts = [np.asarray(x)[idx] if size > b and x is not None else x for x in batched]
+    fn = _sharded(kernel, tuple(sorted(static.items())), len(parts), len(shared), mesh)
+    out = fn(*parts, *shared)
+    home = jax.devices()[0]
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, home)[:b], out)
