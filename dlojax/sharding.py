@@ -4,8 +4,9 @@ Frames are independent, so a batched kernel runs on every device of a one-axis
 :class:`jax.sharding.Mesh` at once, each on its share of the frames
 (:func:`jax.shard_map`): the same program a device, the shares padded to one size by
 repeating the batch's final frame, the padding dropped from the result. A frame's labels
-do not depend on how the batch was cut (its score may move by float32 ulps between
-programs of other batch sizes).
+do not depend on how the batch was cut; its score may move by float32 ulps between
+programs of other batch sizes, and its confidence (a posterior over the chains the beams
+kept, which an ulp can change far from the best) by more.
 
 On a CPU, JAX makes one device of all the cores unless asked before it starts
 (``jax_num_cpu_devices``): :func:`use_cpu_cores` asks for one a core, and the command
