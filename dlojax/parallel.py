@@ -28,7 +28,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-__all__ = ["workers", "map_slices", "concrete", "inside_slice", "MIN_SLICE"]
+__all__ = ["env_count", "workers", "map_slices", "concrete", "inside_slice", "MIN_SLICE"]
 
 MIN_SLICE = 64
 """Fewest frames per slice: below it a batch runs whole (a call costs ~0.1 ms to dispatch,
@@ -38,17 +38,26 @@ _POOL: dict[int, ThreadPoolExecutor] = {}
 _INSIDE = threading.local()
 
 
+def env_count(name: str) -> int | None:
+    """The positive integer the environment variable ``name`` holds, None where it is
+    unset or empty; a ValueError naming it for anything else."""
+    env = os.environ.get(name)
+    if not env:
+        return None
+    try:
+        n = int(env)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"{name} must be a positive integer, got {env!r}")
+    return n
+
+
 def workers() -> int:
     """Number of slices to cut a batch into: the environment variable ``DLOJAX_THREADS``
     if set, else the cores this process may run on."""
-    env = os.environ.get("DLOJAX_THREADS")
-    if env:
-        try:
-            w = int(env)
-        except ValueError:
-            raise ValueError(f"DLOJAX_THREADS must be a positive integer, got {env!r}") from None
-        if w < 1:
-            raise ValueError(f"DLOJAX_THREADS must be a positive integer, got {env!r}")
+    w = env_count("DLOJAX_THREADS")
+    if w is not None:
         return w
     try:
         return len(os.sched_getaffinity(0))

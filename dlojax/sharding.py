@@ -27,7 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from dlojax import xla
-from dlojax.parallel import MIN_SLICE, concrete, inside_slice, map_slices, workers
+from dlojax.parallel import MIN_SLICE, concrete, env_count, inside_slice, map_slices, workers
 
 __all__ = ["use_cpu_cores", "frame_mesh", "map_frames", "AXIS"]
 
@@ -43,15 +43,7 @@ def use_cpu_cores(n: int | None = None) -> int:
     ``XLA_FLAGS`` already choose, nothing changes. Returns the CPU devices there are (or
     will be)."""
     if n is None:
-        env = os.environ.get("DLOJAX_CPU_DEVICES")
-        if env:
-            try:
-                n = int(env)
-            except ValueError:
-                raise ValueError(
-                    f"DLOJAX_CPU_DEVICES must be a positive integer, got {env!r}") from None
-        else:
-            n = workers()
+        n = env_count("DLOJAX_CPU_DEVICES") or workers()
     n = int(n)
     if n < 1:
         raise ValueError(f"the number of CPU devices must be >= 1, got {n}")
@@ -79,23 +71,15 @@ def frame_mesh() -> Mesh:
     backend: the first ``DLOJAX_DEVICES`` of them where that environment variable is set
     (1: no sharding), else all."""
     devices = tuple(jax.local_devices())
-    env = os.environ.get("DLOJAX_DEVICES")
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f"DLOJAX_DEVICES must be a positive integer, got {env!r}")
-        devices = devices[:n]
-    return _mesh(devices)
+    n = env_count("DLOJAX_DEVICES")
+    return _mesh(devices if n is None else devices[:n])
 
 
 @functools.lru_cache(maxsize=64)
 def _sharded(kernel: Callable, static: tuple, n_batched: int, n_shared: int, mesh: Mesh):
     fn = functools.partial(kernel, **dict(static))
     specs = (PartitionSpec(AXIS),) * n_batched + (PartitionSpec(),) * n_shared
-    body = jax.shard_map(lambda *a: fn(*a), mesh=mesh, in_specs=specs,
+    body = jax.shard_map(fn, mesh=mesh, in_specs=specs,
                          out_specs=PartitionSpec(AXIS), check_vma=False)
     opts = xla.compiler_options()
     return jax.jit(body, **({} if opts is None else dict(compiler_options=opts)))
@@ -128,10 +112,10 @@ def map_frames(kernel: Callable[..., Any], batched: tuple, shared: tuple = (),
     mesh = frame_mesh()
     d = mesh.devices.size
     leaves = jax.tree_util.tree_leaves((batched, shared))
-    if d < 2 or inside_slice() or not all(map(concrete, leaves)):
-        if d < 2 and all(map(concrete, leaves)):
-            return map_slices(lambda *a: call(*a, *shared), *batched, min_slice=min_frames)
+    if inside_slice() or not all(map(concrete, leaves)):
         return call(*batched, *shared)
+    if d < 2:  # one device: threads over the cores
+        return map_slices(lambda *a: call(*a, *shared), *batched, min_slice=min_frames)
     d = min(d, b // max(int(min_frames), 1))
     if d < 2:
         return call(*batched, *shared)

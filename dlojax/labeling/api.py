@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -137,11 +136,11 @@ def label(points, spec: DLOSpec, params: F.FieldParams | None = None, anchor=Non
 
 
 def _label_greedy(pts, a, options: LabelOptions, kw) -> Labeling:
-    """The batched core on concrete frames ``pts`` (B, M, 3), anchors ``a`` (B, 3), cut
-    over the devices (:func:`dlojax.sharding.map_frames`); a batch longer than :data:`BATCH_FRAMES` in pieces of that many (the
-    last filled up with copies of its final frame, so that every piece has one compiled
-    shape): the core keeps every chain it walked for each frame until the frame's choice
-    is made."""
+    """The batched core on concrete frames ``pts`` (B, M, 3), anchors ``a`` (B, 3),
+    sharded over the devices (:func:`dlojax.sharding.map_frames`); a batch longer than
+    :data:`BATCH_FRAMES` in pieces of that many (the last filled up with copies of its
+    final frame, so that every piece has one compiled shape): the core keeps every chain
+    it walked for each frame until the frame's choice is made."""
     shared = (kw["spec"], kw["params"], kw["tie_margin"])
     static = dict(options=options, has_anchor=kw["has_anchor"])
     b = pts.shape[0]

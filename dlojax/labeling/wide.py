@@ -10,7 +10,6 @@ caller's trace the search runs inside the batched core instead
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,7 +50,8 @@ def widen(pts, a, greedy: Labeling, spec, params, tie_margin, options: LabelOpti
     got = []
     for lo in range(0, idx.size, size):
         part = idx[np.minimum(np.arange(lo, lo + size), idx.size - 1)]
-        got.append(jax.tree_util.tree_map(np.asarray, map_frames(wide_core, (pts[part], a[part]), shared, static)))
+        found = map_frames(wide_core, (pts[part], a[part]), shared, static)
+        got.append(jax.tree_util.tree_map(np.asarray, found))
     # the frames in doubt put back in numpy: eager JAX indexing would compile a gather
     # and a scatter for every count of frames in doubt
     got = jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:idx.size], *got)
