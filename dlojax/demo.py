@@ -80,7 +80,7 @@ def run(out: str | None = "dlojax_demo.png", frames: int = 200, seed: int = 0) -
     Returns 0 (the exit status of ``dlojax demo``).
     """
     from dlojax.chunked import estimate_chunks
-    from dlojax.cli import _estimator
+    from dlojax.estimator import estimate
     from dlojax.report import markdown_table, measures
     from dlojax.spec import DLOSpec, Estimate, status_summary
     from dlojax.synthetic import make_recording
@@ -92,7 +92,6 @@ def run(out: str | None = "dlojax_demo.png", frames: int = 200, seed: int = 0) -
     print(f"simulated {t} frames of a moving {rec.length:g} m cable: {N_MARKERS} markers, "
           f"0.25 mm noise, {100 * (1 - rec.visible.mean()):.0f} % hidden, "
           f"up to 1 outlier a frame ({m} rows)")
-    estimate = _estimator()
     parts = []
     start = time.perf_counter()
     for _, _, e in estimate_chunks(estimate, lambda a, b: rec.points[a:b], t, spec, chunk=t,

@@ -94,6 +94,23 @@ class Progress:
             self.stream.flush()
             self._drawn = True
 
+    def skip(self, n: int) -> None:
+        """Counts ``n`` frames done earlier (a resumed run's) without timing them: the rate
+        stays that of the frames done now."""
+        self.done = min(self.done + int(n), self.total)
+        if self._first is not None:
+            self._first = (self._first[0], self._first[1] + int(n))
+
+    def say(self, text: str, file=None) -> None:
+        """Prints a line (to ``file``, default stdout) above the bar: the bar's line is
+        cleared first and drawn again at the next update."""
+        file = sys.stdout if file is None else file
+        if self.enabled and self._drawn:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self._last_draw = -float("inf")
+        print(text, file=file, flush=True)
+
     def close(self) -> None:
         """Ends the line (with the final count, elapsed time and the wait before the first
         frames where it was long) if anything was drawn."""

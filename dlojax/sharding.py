@@ -13,6 +13,12 @@ On a CPU, JAX makes one device of all the cores unless asked before it starts
 line calls it. With a single device, :func:`map_frames` falls back on
 :func:`dlojax.parallel.map_slices` (threads), which is how a library user who has not
 asked gets the cores.
+
+Several processes, on one machine or many, join one job with :func:`start_processes`
+(``jax.distributed``): the mesh then spans every process's devices, each process holds
+the whole batch (every process reads the same input), computes the frames of its own
+devices, and gets every frame back, so that the code after a kernel runs as in one
+process. Every process must make the same calls in the same order.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from jax.sharding import Mesh, PartitionSpec
 from dlojax import xla
 from dlojax.parallel import MIN_SLICE, concrete, env_count, inside_slice, map_slices, workers
 
-__all__ = ["use_cpu_cores", "frame_mesh", "map_frames", "AXIS"]
+__all__ = ["use_cpu_cores", "start_processes", "frame_mesh", "map_frames", "AXIS"]
 
 AXIS = "frames"
 """The mesh axis the batch is sharded over."""
@@ -55,6 +61,54 @@ def use_cpu_cores(n: int | None = None) -> int:
     return n
 
 
+def start_processes(coordinator: str | None = None, num_processes: int | None = None,
+                    process_id: int | None = None) -> int:
+    """Joins this process to a job of ``num_processes`` (:func:`jax.distributed.initialize`),
+    so that :func:`map_frames` shards batches over the devices of all of them.
+
+    Args:
+        coordinator: ``host:port`` of process 0 (default: the environment variable
+            ``JAX_COORDINATOR_ADDRESS``).
+        num_processes: processes in the job (default: ``JAX_NUM_PROCESSES``).
+        process_id: this one's index, 0 to ``num_processes - 1`` (default:
+            ``JAX_PROCESS_ID``).
+
+    Returns:
+        The processes in the job: 1, doing nothing, where none of the three is given (or
+        there is one process). Call before the first computation, after
+        :func:`use_cpu_cores`.
+
+    Raises:
+        ValueError: some of the three given and not the others, or out of range.
+    """
+    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
+    if num_processes is None:
+        num_processes = env_count("JAX_NUM_PROCESSES")
+    if process_id is None and os.environ.get("JAX_PROCESS_ID", "").strip():
+        text = os.environ["JAX_PROCESS_ID"].strip()
+        if not text.isdigit():
+            raise ValueError(f"JAX_PROCESS_ID must be a process index (0, 1, ...), got {text!r}")
+        process_id = int(text)
+    given = {"coordinator address": coordinator, "number of processes": num_processes,
+             "process id": process_id}
+    if all(v is None for v in given.values()):
+        return 1
+    missing = [k for k, v in given.items() if v is None]
+    if missing:
+        raise ValueError(f"a job of several processes needs the {', '.join(missing)} too "
+                         "(--coordinator HOST:PORT, --num-processes P, --process-id I)")
+    if int(num_processes) < 1 or not 0 <= int(process_id) < int(num_processes):
+        raise ValueError(f"the process id must be 0 to {int(num_processes) - 1} and the "
+                         f"number of processes at least 1, got {process_id} of {num_processes}")
+    host, _, port = str(coordinator).rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"the coordinator address must be HOST:PORT, got {coordinator!r}")
+    if int(num_processes) == 1:
+        return 1
+    jax.distributed.initialize(str(coordinator), int(num_processes), int(process_id))
+    return int(num_processes)
+
+
 def _backend_started() -> bool:
     from jax._src import xla_bridge  # no public query; the config raises once started
 
@@ -69,7 +123,9 @@ def _mesh(devices: tuple) -> Mesh:
 def frame_mesh() -> Mesh:
     """The one-axis mesh (axis :data:`AXIS`) over this process's devices of the default
     backend: the first ``DLOJAX_DEVICES`` of them where that environment variable is set
-    (1: no sharding), else all."""
+    (1: no sharding), else all; in a job of several processes, every process's devices."""
+    if jax.process_count() > 1:
+        return _mesh(tuple(jax.devices()))
     devices = tuple(jax.local_devices())
     n = env_count("DLOJAX_DEVICES")
     return _mesh(devices if n is None else devices[:n])
@@ -117,7 +173,8 @@ def map_frames(kernel: Callable[..., Any], batched: tuple, shared: tuple = (),
     if d < 2:  # one device: threads over the cores
         return map_slices(lambda *a: call(*a, *shared), *batched, min_slice=min_frames)
     d = min(d, b // max(int(min_frames), 1))
-    if d < 2:
+    several = jax.process_count() > 1
+    if d < 2 or (several and d < mesh.devices.size):  # (every process: the whole batch)
         return call(*batched, *shared)
     if d < mesh.devices.size:
         mesh = _mesh(tuple(mesh.devices.flat)[:d])
@@ -125,6 +182,23 @@ def map_frames(kernel: Callable[..., Any], batched: tuple, shared: tuple = (),
     idx = np.minimum(np.arange(size), b - 1)
     parts = [np.asarray(x)[idx] if size > b and x is not None else x for x in batched]
     fn = _sharded(kernel, tuple(sorted(static.items())), len(parts), len(shared), mesh)
+    if several:
+        return _across_processes(fn, parts, shared, mesh, b)
     out = fn(*parts, *shared)
     home = jax.devices()[0]
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, home)[:b], out)
+
+
+def _across_processes(fn, parts, shared, mesh: Mesh, b: int):
+    """``fn`` over a mesh spanning several processes: every process holds the whole
+    (padded) batch and gives its devices their frames; every frame comes back to all."""
+    from jax.experimental import multihost_utils
+
+    frames = jax.sharding.NamedSharding(mesh, PartitionSpec(AXIS))
+    parts = [x if x is None else jax.make_array_from_callback(
+        np.shape(x), frames, lambda i, x=np.asarray(x): x[i]) for x in parts]
+    shared = multihost_utils.host_local_array_to_global_array(
+        jax.tree_util.tree_map(np.asarray, tuple(shared)), mesh, PartitionSpec())
+    out = fn(*parts, *shared)
+    gathered = multihost_utils.process_allgather(out, tiled=True)
+    return jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x[:b]), gathered)

@@ -263,7 +263,7 @@ def test_slot_jump_check_sees_reversed_and_shifted_frames():
 
 def test_evaluate_reads_each_file_in_its_unit_or_refuses(rec, capsys):
     d, r = rec
-    from dlojax.cli import _rows_as_in_csv
+    from dlojax.cli.simulate import _rows_as_in_csv
 
     r.save_truth(d / "truth.npz", units="m")
     _rows_as_in_csv(d / "truth.npz", np.asarray(r.points))  # rows as the CSV holds them

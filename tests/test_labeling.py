@@ -209,7 +209,7 @@ def test_the_last_skip_is_judged_over_the_free_slots_after_the_chain():
     A chain with no free slot after it or with a merge on it is kept as it is, and no
     step grows past max_skip."""
     from dlojax.field import default_params
-    from dlojax.fit_cli import order_from_labels
+    from dlojax.cli.fit import order_from_labels
     from dlojax.labeling import last_skip
     from dlojax.testing.reference import label_reference
 

@@ -474,23 +474,23 @@ def test_bad_input():
 
 
 def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
-    from dlojax import fit_cli
+    from dlojax import cli
+    from dlojax.cli import fit as fit_cli
 
     rec = tmp_path / "rec.npz"
     np.savez(rec, points=np.asarray(data.points), labels=np.asarray(data.labels))
     np.testing.assert_array_equal(
         fit_cli.order_from_labels(np.asarray(data.labels), N), np.asarray(data.order))
     out = tmp_path / "p.npz"
-    rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
-                       "--steps", "20", "--noise", str(NOISE),
-                       "--out", str(out)])
+    rc = cli.main(["fit", str(rec), "--markers", str(N), "--spacing",
+                   str(float(SPEC.spacing)), "--steps", "20", "--noise", str(NOISE),
+                   "--out", str(out)])
     assert rc == 0
     p, spec, meta = L.load_fit(out)
     assert meta["mode"] == "supervised" and spec.n_markers == N and meta["hold"] == []
     assert meta["stopped"] in ("converged", "no decrease", "max iterations")
     assert np.all(np.isfinite(np.asarray(p.sigma_chol)))
     # ``dlojax label --params`` reads the file and labels as the library does with it.
-    from dlojax import cli
     from dlojax.labeling import label
 
     est = tmp_path / "est.npz"
@@ -505,19 +505,19 @@ def test_fit_command_writes_params_label_reads(data, tmp_path, capsys):
     np.testing.assert_allclose(np.asarray(spec.gaps), np.asarray(SPEC.gaps), rtol=0.01)
     np.testing.assert_array_equal(got, np.asarray(label(data.points[:8], spec, p).labels))
     np.savez(rec, points=np.asarray(data.points))
-    rc = fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
-                       "--steps", "20", "--rounds", "2", "--noise",
-                       str(NOISE), "--out", str(out)])
+    rc = cli.main(["fit", str(rec), "--markers", str(N), "--spacing",
+                   str(float(SPEC.spacing)), "--steps", "20", "--rounds", "2", "--noise",
+                   str(NOISE), "--out", str(out)])
     assert rc == 0
     _, _, meta = L.load_fit(out)
     assert meta["mode"] == "unsupervised" and 1 <= meta["rounds"] <= 2
     assert meta["hold"] == list(L.EM_HOLD)  # hard EM's default; the supervised fit's none
     assert fit_cli.HOLD_NAMES == tuple(L.HOLD_GROUPS) and fit_cli.EM_HOLD_NAMES == L.EM_HOLD
-    assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", str(float(SPEC.spacing)),
-                         "--hold", "tail,noise", "--out", str(out)]) == 1
+    assert cli.main(["fit", str(rec), "--markers", str(N), "--spacing",
+                     str(float(SPEC.spacing)), "--hold", "tail,noise", "--out", str(out)]) == 1
     assert "--hold takes" in capsys.readouterr().err
-    assert fit_cli.main([str(rec), "--markers", str(N), "--spacing", "0.1", "--supervised",
-                         "--out", str(out)]) == 1
+    assert cli.main(["fit", str(rec), "--markers", str(N), "--spacing", "0.1", "--supervised",
+                     "--out", str(out)]) == 1
     assert "needs" in capsys.readouterr().err
 
 
@@ -597,7 +597,7 @@ def test_fit_on_a_csv_without_truth_runs_hard_em(data, tmp_path):
 
 def test_fit_reports_object_arrays_in_one_line(tmp_path, capsys):
     # numpy's "allow_pickle" message names neither the file nor the array: fit says which
-    from dlojax import cli, fit_cli
+    from dlojax import cli
 
     good = np.zeros((3, 4, 3))
     cases = {"points.npz": dict(points=np.array([[1.0, "a"]], dtype=object)),
@@ -611,12 +611,11 @@ def test_fit_reports_object_arrays_in_one_line(tmp_path, capsys):
             [str(tmp_path / "good.npz"), "--truth", str(tmp_path / "truth.npz")]]
     for run in runs:
         argv = [*run, "--markers", "4", "--spacing", "0.1", "--out", str(tmp_path / "p.npz")]
-        for run_fit in (lambda: cli.main(["fit", *argv]), lambda: fit_cli.main(argv)):
-            rc, err = run_fit(), capsys.readouterr().err
-            assert rc == 1, err
-            assert err.startswith("dlojax fit: error: ") and err.count("\n") == 1, err
-            assert "pickle" not in err and "Python objects" in err, err
-            assert os.path.basename(run[-1]) in err, err
+        rc, err = cli.main(["fit", *argv]), capsys.readouterr().err
+        assert rc == 1, err
+        assert err.startswith("dlojax fit: error: ") and err.count("\n") == 1, err
+        assert "pickle" not in err and "Python objects" in err, err
+        assert os.path.basename(run[-1]) in err, err
     assert not (tmp_path / "p.npz").exists()
 
 

@@ -21,24 +21,22 @@ convergence with the weak prior of :func:`dlojax.learn.default_prior` (``--metho
 for minibatch Adam on recordings too large for memory). ``PARAMS.npz`` is read back by
 :func:`dlojax.learn.load_params` (``dlojax label --params PARAMS.npz``).
 
-The command line hooks in through :func:`add_fit_arguments` (fills a parser or
-subparser) and :func:`fit_main` (runs on the parsed arguments, returns an exit code; bad
-input raises ``ValueError`` or ``OSError``, which ``dlojax``'s :func:`dlojax.cli.main`, as
-for every command, and :func:`main` here print as one line, exit status 1).
+:func:`fit_main` runs on the parsed arguments and returns an exit code; bad input raises
+``ValueError`` or ``OSError``, which :func:`dlojax.cli.main` prints as one line, exit
+status 1, as for every command.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import zipfile
 
 import numpy as np
 
 from dlojax import io
 
-__all__ = ["add_fit_arguments", "build_parser", "fit_main", "order_from_labels"]
+__all__ = ["add_parser", "add_fit_arguments", "fit_main", "order_from_labels"]
 
 
 # dlojax.learn's HOLD_GROUPS and EM_HOLD, named here so that --help needs no JAX (a test
@@ -126,12 +124,6 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """A stand-alone parser for ``dlojax fit``."""
-    return add_fit_arguments(argparse.ArgumentParser(
-        prog="dlojax fit", description="learn the labeling field's parameters"))
-
-
 def order_from_labels(labels, n_markers: int) -> np.ndarray:
     """(T, N) row of each slot from (T, M) slot of each row (-1: none); -1 where absent."""
     labels = np.asarray(labels)
@@ -141,11 +133,6 @@ def order_from_labels(labels, n_markers: int) -> np.ndarray:
     slot = np.where((labels >= 0) & (labels < n_markers), labels, n_markers)
     order[np.arange(t)[:, None], slot] = rows
     return order[:, :n_markers].astype(np.int32)
-
-
-def _one_line(e: BaseException) -> str:
-    text = " ".join(str(e).split())
-    return text or type(e).__name__
 
 
 def _header_dtype(f) -> np.dtype:
@@ -318,18 +305,20 @@ def describe_gaps(nominal, spec) -> str:
             f"{new[k] * 1e3:.1f} mm for {old[k] * 1e3:.1f} mm); saved with the parameters")
 
 
-def main(argv=None) -> int:
-    """``dlojax fit`` on its own: bad input is one line on stderr and exit status 1, as
-    under ``dlojax`` (:func:`dlojax.cli.main`); ``DLOJAX_DEBUG=1`` shows the traceback."""
-    args = build_parser().parse_args(argv)
-    try:
-        return fit_main(args)
-    except (ValueError, OSError) as e:
-        if os.environ.get("DLOJAX_DEBUG"):
-            raise
-        print(f"dlojax fit: error: {_one_line(e)}", file=sys.stderr)
-        return 1
+_FIT_EXAMPLE = """example:
+  dlojax simulate --frames 2000 --markers 16 --out rec.npz   # also writes rec_truth.npz
+  dlojax fit rec.npz --truth rec_truth.npz --markers 16 --spacing 0.0667 --out params.npz
+  dlojax fit take.csv --markers 12 --spacing 80 --units mm --out params.npz   # hard EM
+  dlojax label rec.npz --markers 16 --spacing 0.0667 --params params.npz --out est.npz
+"""
 
 
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+def add_parser(sub, **kw) -> None:
+    fit = sub.add_parser(
+        "fit", help="learn the labeling field's parameters from a recording",
+        description="Fits the field's noise covariance and penalties by gradient descent: "
+        "supervised where the recording carries its true order or labels, else hard EM.",
+        epilog=_FIT_EXAMPLE, **kw,
+    )
+    add_fit_arguments(fit)
+    fit.set_defaults(func=fit_main)
