@@ -46,14 +46,16 @@ def _run(argv) -> tuple[float, float]:
     return seconds, usage.ru_maxrss / 1024  # KiB on Linux
 
 
-def _check(out: Path, frames: int, like: Path | None = None) -> None:
+def _check(out: Path, frames: int, like: Path | None = None) -> int:
+    """Checks every frame is in ``out``, in order; returns the frames whose labels differ
+    from ``like``'s (0 where not given)."""
     with np.load(out) as z:
         if len(z["frame"]) != frames or not np.array_equal(z["frame"], np.arange(frames)):
             raise SystemExit(f"{out}: frames missing or out of order")
-        if like is not None:
-            with np.load(like) as y:
-                if not np.array_equal(z["labels"], y["labels"]):
-                    raise SystemExit(f"{out}: labels differ from {like}'s")
+        if like is None:
+            return 0
+        with np.load(like) as y:
+            return int(np.any(z["labels"] != y["labels"], axis=1).sum())
 
 
 def main(argv=None):
@@ -89,9 +91,9 @@ def main(argv=None):
                            d / "takes" / f"take{i:03d}_anchor.npy", "--out", d / f"one{i}.npz"])
             one_s, one_mib = one_s + s, max(one_mib, mib)
             _check(d / f"one{i}.npz", args.frames)
-        for i in range(args.recordings):
-            _check(d / "out" / f"take{i:03d}.npz", args.frames,
-                   d / f"one{i}.npz" if i < k else None)
+        differ = sum(_check(d / "out" / f"take{i:03d}.npz", args.frames,
+                            d / f"one{i}.npz" if i < k else None)
+                     for i in range(args.recordings))
     total = args.recordings * args.frames
     rows = [{"how": f"one `--out-dir` call, {args.recordings} recordings",
              "frames": f"{total:,}", "wall s": f"{many_s:.0f}",
@@ -105,9 +107,10 @@ def main(argv=None):
              f"{'no refinement' if args.no_refine else 'refined'}; wall time of each "
              "command from its start (JAX's import, compiling with the command's compilation "
              "cache, reading, labelling, writing); peak memory the command's resident set. "
-             f"Every output holds its {args.frames:,} frames in order; the first {k} "
-             "outputs of the one call have the labels of the one-by-one runs'. Throughput "
-             f"ratio, one call over one by one: {(total / many_s) / (k * args.frames / one_s):.2f}.")
+             f"Every output holds its {args.frames:,} frames in order; of the first {k} "
+             f"outputs' {k * args.frames:,} frames, {differ} have labels other than the "
+             "one-by-one runs'. Throughput ratio, one call over one by one: "
+             f"{(total / many_s) / (k * args.frames / one_s):.2f}.")
     _common.write("bench_many_recordings", "Many recordings in one call",
                   markdown_table(rows), notes)
 

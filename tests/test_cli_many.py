@@ -117,7 +117,7 @@ def test_a_bad_plan_or_recording_writes_nothing(takes, capsys, argv, message):
     assert main(["label", *argv, *ARGS]) == 1
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1, err
-    assert not (takes / "o").exists() or not any((takes / "o").iterdir())
+    assert not (takes / "o").exists()
 
 
 def _free_port() -> int:

@@ -284,6 +284,20 @@ def test_progress_bar_rate_and_eta():
     assert format_duration(3725) == "1:02:05"
 
 
+def test_progress_bar_says_a_line_above_itself_and_skips_untimed():
+    now = [0.0]
+    out, said = pyio.StringIO(), pyio.StringIO()
+    bar = Progress(1000, "label", stream=out, enabled=True, min_interval=0, clock=lambda: now[0])
+    now[0] = 1.0
+    bar.update(100)
+    bar.say("take1.npz: 100 frames", file=said)
+    assert out.getvalue().endswith("\r\x1b[K") and said.getvalue() == "take1.npz: 100 frames\n"
+    bar.skip(400)  # a resumed recording's frames: done, but not in the rate
+    now[0] = 2.0
+    bar.update(100)
+    assert out.getvalue().endswith("600/1000 100 frames/s ETA 0:04\x1b[K")
+
+
 def test_progress_bar_silent_off_a_terminal_unless_forced():
     quiet = pyio.StringIO()
     with Progress(10, stream=quiet) as bar:

@@ -4,6 +4,7 @@ checks of number options and output paths, the progress options."""
 from __future__ import annotations
 
 import argparse
+import glob
 import math
 import sys
 from pathlib import Path
@@ -130,3 +131,19 @@ def name_for(template: str, path: str, option: str) -> str:
     except (KeyError, IndexError, ValueError):
         raise CLIError(f"{option} {template!r} may name {{stem}}, {{name}} and {{dir}} of "
                        "each file, nothing else") from None
+
+
+def expand(patterns, what: str) -> list[str]:
+    """The files named: each path as given, or a pattern's matches in sorted order (for
+    shells that do not expand ``*``); a pattern that matches nothing is an error naming
+    ``what`` it should have matched."""
+    out = []
+    for pattern in patterns:
+        if Path(pattern).exists() or not glob.has_magic(pattern):
+            out.append(pattern)
+            continue
+        found = sorted(glob.glob(pattern))
+        if not found:
+            raise CLIError(f"no {what} matches '{pattern}'")
+        out += found
+    return out

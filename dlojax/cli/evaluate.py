@@ -3,11 +3,10 @@ row an estimate."""
 
 from __future__ import annotations
 
-import glob
 from pathlib import Path
 
 from dlojax import io
-from dlojax.cli.common import PROG, CLIError, name_for
+from dlojax.cli.common import PROG, CLIError, expand, name_for
 
 
 def _pairs(args) -> list[tuple[str, str]]:
@@ -19,13 +18,7 @@ def _pairs(args) -> list[tuple[str, str]]:
                            f"each one's truth (e.g. --truth 'sims/{{stem}}_truth.npz'); got "
                            f"{len(args.files)} files")
         return [tuple(args.files)]
-    preds = []
-    for pattern in args.files:
-        found = ([pattern] if Path(pattern).exists() or not glob.has_magic(pattern)
-                 else sorted(glob.glob(pattern)))
-        if not found:
-            raise CLIError(f"no estimate matches '{pattern}'")
-        preds += found
+    preds = expand(args.files, "estimate")
     if len(preds) > 1 and "{" not in args.truth:
         raise CLIError("one --truth for several estimates: name each one's with {stem}, "
                        "e.g. --truth 'sims/{stem}_truth.npz'")

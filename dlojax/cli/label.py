@@ -4,7 +4,6 @@ before, one progress bar over all the frames, and a summary after."""
 
 from __future__ import annotations
 
-import glob
 import json
 import math
 import os
@@ -15,8 +14,8 @@ from pathlib import Path
 from dlojax import io
 from dlojax.cli.checks import parse_columns
 from dlojax.cli.common import (CHUNK, DEFAULT_TANGENT, EXIT_CHECK, PROG, TANGENTS, CLIError,
-                               check_output, fmt, name_for, positive, progress_options, show_progress,
-                               warn)
+                               check_output, expand, fmt, name_for, positive,
+                               progress_options, show_progress, warn)
 from dlojax.cli.run import Job, label_recording, prepare, read, report, run_key
 
 DONE = ".dlojax-label.json"
@@ -51,21 +50,6 @@ def _check_options(args) -> None:
         raise CLIError("--frame-id must name a frame (e.g. world)")
 
 
-def _inputs(patterns) -> list[str]:
-    """The recordings named: each path as given, or a pattern's matches in sorted order
-    (for shells that do not expand ``*``)."""
-    out = []
-    for pattern in patterns:
-        if Path(pattern).exists() or not glob.has_magic(pattern):
-            out.append(pattern)
-            continue
-        found = sorted(glob.glob(pattern))
-        if not found:
-            raise CLIError(f"no recording matches '{pattern}'")
-        out += found
-    return out
-
-
 def _track_of(template: str | None, path: str, several: bool) -> str | None:
     if template is None or "{" not in template:
         if template is not None and several:
@@ -77,7 +61,7 @@ def _track_of(template: str | None, path: str, several: bool) -> str | None:
 
 def _jobs(args) -> list[Job]:
     """Each recording with its output and anchor track; outputs of one name refused."""
-    inputs = _inputs(args.inputs)
+    inputs = expand(args.inputs, "recording")
     if args.out is not None:
         if len(inputs) > 1:
             raise CLIError(f"{len(inputs)} recordings and one --out: give --out-dir DIR "
@@ -98,14 +82,14 @@ def _jobs(args) -> list[Job]:
     return jobs
 
 
-def _finished(args, jobs) -> dict:
+def _finished(args, jobs) -> set:
     """The outputs of an earlier run in ``--out-dir`` that ``--resume`` need not redo."""
     if args.out_dir is None or not args.resume:
-        return {}
+        return set()
     try:
         done = json.loads((Path(args.out_dir) / DONE).read_text())
     except (OSError, ValueError):
-        return {}
+        return set()
     return {j.out for j in jobs
             if Path(j.out).exists() and done.get(Path(j.out).name) == run_key(args, j)}
 
@@ -152,8 +136,6 @@ def cmd_label(args) -> int:
 
     skip = _finished(args, jobs)
     show = show_progress(args) and primary
-    if args.out_dir is not None and primary:
-        Path(args.out_dir).mkdir(parents=True, exist_ok=True)
     # every recording read and checked before any is labelled: a bad one stops the run
     # before anything is written
     prepared = []
@@ -163,9 +145,11 @@ def cmd_label(args) -> int:
         except CLIError as e:
             raise CLIError(f"{job.input}: {e}" if several else str(e)) from None
         prepared.append(prep._replace(rec=None) if several else prep)
+    if args.out_dir is not None and primary:
+        Path(args.out_dir).mkdir(parents=True, exist_ok=True)
     if show:
         _say_plan(args, jobs, prepared, skip)
-    return _label_all(args, jobs, prepared, skip, show, primary, agree, told)
+    return _label_all(args, jobs, prepared, skip, show, primary, agree)
 
 
 def _say_plan(args, jobs, prepared, skip) -> None:
@@ -183,7 +167,7 @@ def _say_plan(args, jobs, prepared, skip) -> None:
           f"apart{where}", file=sys.stderr, flush=True)
 
 
-def _label_all(args, jobs, prepared, skip, show, primary, agree, told) -> int:
+def _label_all(args, jobs, prepared, skip, show, primary, agree) -> int:
     from dlojax.chunked import bucket_rows
     from dlojax.compile_cache import compile_cache_dir
     from dlojax.progress import Progress
@@ -350,6 +334,11 @@ def add_parser(sub, **kw) -> None:
                      "same command (npz or CSV output): the output is the same as an "
                      "uninterrupted run's")
     progress_options(lab)
+    _job_options(lab)
+    lab.set_defaults(func=cmd_label)
+
+
+def _job_options(lab) -> None:
     job = lab.add_argument_group(
         "several processes", "one job over the devices of several processes or machines "
         "(jax.distributed): start the same command in each, every process reading the same "
@@ -358,4 +347,3 @@ def add_parser(sub, **kw) -> None:
     job.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
     job.add_argument("--num-processes", type=int, metavar="P", help="processes in the job")
     job.add_argument("--process-id", type=int, metavar="I", help="this one's index, 0 to P-1")
-    lab.set_defaults(func=cmd_label)

@@ -142,6 +142,13 @@ class NoOutput:
         return None
 
 
+@functools.lru_cache(maxsize=8)
+def _estimate(options):
+    """The estimator under ``options``, one object for all the recordings of a run: its
+    compiled programs are kept by identity (:func:`dlojax.chunked.estimate_chunks`)."""
+    return functools.partial(estimator(), options=options)
+
+
 def _checks(spec, anchor):
     from dlojax.diagnose import FixedEndCheck, MarkerCountCheck, SlotJumpCheck, SpacingCheck
 
@@ -207,8 +214,7 @@ def label_recording(args, job: Job, prep: Prepared, bar, primary: bool = True, a
                                   state=None if saved is None else TrackState(**saved),
                                   options=TrackOptions(labeling=label_options))
         else:
-            estimate = functools.partial(estimator(), options=label_options)
-            chunks = estimate_chunks(estimate, rec.chunk, t, spec, **common)
+            chunks = estimate_chunks(_estimate(label_options), rec.chunk, t, spec, **common)
         for a, b, est in chunks:
             pts = judge(a, b, est)
             est.update(_weigh(est["curve"], anchor(a, b) if callable(anchor) else anchor,
@@ -228,15 +234,20 @@ def label_recording(args, job: Job, prep: Prepared, bar, primary: bool = True, a
         writer.abort()
         raise
     writer.close()
+    return counts, _findings(args, prep, spacing, count, fixed, swaps)
+
+
+def _findings(args, prep: Prepared, spacing, count, fixed, swaps) -> list:
+    """What the checks found, as (line, grave) pairs."""
     findings = [(line, False) for line in spacing.messages()]
-    line = count.message(spec.n_markers)
+    line = count.message(prep.spec.n_markers)
     if line:
         findings.append((line, True))
     if fixed is not None:
         line = fixed.message(io.UNITS[prep.units], prep.units) or swaps.message(args.track)
         if line:
             findings.append((line, True))
-    return counts, findings
+    return findings
 
 
 def report(args, job: Job, prep: Prepared, counts, findings, say=print, tell=warn,
