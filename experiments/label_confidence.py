@@ -9,7 +9,9 @@ apart than their arc allows, or another chain it walked is nearly as likely
 experiments/label_accuracy.py and the families of experiments/label_families.py (develop
 and wide ranges) this counts, per cell, the frames labelled wrong (not every detection's
 true label) and how many of them are flagged (not ``ok``), and the share of the frames
-labelled right that are flagged.
+labelled right that are flagged; first of all on the recording ``dlojax simulate`` writes
+(a moving cable, markers hidden in bursts, a spurious detection near it): what a new
+user labels first.
 
     python3 -m experiments.label_confidence [--frames 300] [--n 16,32]
         [--ranges develop|wide|both] [--out FILE]
@@ -35,6 +37,12 @@ from experiments._common import command_line
 def cells(frames, ns, ranges=(False, True)):
     """(name, N, points, true labels, anchors) of every cell (``ranges``: the families'
     develop ranges, False, and the wide ones, True)."""
+    from dlojax.synthetic import make_recording
+
+    for n in ns:  # dlojax simulate's recording, as the command writes it
+        rec = make_recording(seed=n, n_frames=frames, n_markers=n)
+        yield "`dlojax simulate` (moving, 10 % hidden, a stray)", n, rec.points, rec.labels, \
+            rec.anchor
     for si, name in enumerate(A.SCENARIOS):
         for n in ns:
             spec, obs, anchor = A.frames(jax.random.PRNGKey(7_000 + 100 * si + n), n, name,

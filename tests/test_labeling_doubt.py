@@ -131,6 +131,30 @@ def test_a_merge_and_hidden_ends_are_not_doubted():
     assert not bool(c.gap_fillable) and not bool(c.left_near)
 
 
+def test_a_stray_beside_the_middle_of_a_chain_with_a_hidden_slot_is_no_doubt():
+    """A marker hidden in the middle and a stray beside the cable there, more than a
+    spacing from both ends: what a tracker reports (the true chain is not in doubt, by
+    the kernel or the numpy reference). The same stray beside an end marker, where a
+    chain shifted by a skipped slot leaves its last marker, is."""
+    from types import SimpleNamespace
+
+    from dlojax.testing.reference import field_values, in_doubt
+
+    rng = np.random.default_rng(4)
+    mk = S.arc(N, SPACING, 2.0)
+    arcl = np.asarray(SPEC.arclengths, float)
+    for beside, doubted in ((4, False), (N - 1, True)):
+        stray = mk[beside] + np.array([0.0, 0.0, 0.3 * SPACING])
+        points, _, order = S.observe(rng, mk, m_rows=M, hide=(2,), ghosts=[stray])
+        c = _check(points, order)
+        assert bool(c.left_near) == doubted
+        got = judged(jnp.asarray(points), _labeling(points, order), SPEC, PARAMS)
+        assert (int(got.status) == FrameStatus.IN_DOUBT) == doubted
+        labels = labels_from_order(jnp.asarray(order, jnp.int32), M)
+        lab = SimpleNamespace(ok=True, order=order, labels=np.asarray(labels))
+        assert in_doubt(np.asarray(points, float), lab, arcl, field_values(PARAMS)) == doubted
+
+
 def test_label_reports_confidence_and_doubt():
     """Clean frames: ok and sure. A frame whose chain is in doubt keeps its labels and is
     counted as such; the labels are those of the same frames labelled under jit."""

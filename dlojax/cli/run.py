@@ -266,7 +266,7 @@ def report(args, job: Job, prep: Prepared, counts, findings, say=print, tell=war
     doubt = counts.get(FrameStatus.NAMES[FrameStatus.IN_DOUBT], 0)
     if doubt and doubts:
         tell(f"{doubt} of {t} frames ({100 * doubt / max(t, 1):.1f} %) are in doubt (ok "
-             "false, labels kept): a detection near the chain left out, a span longer than "
+             "false, labels kept): a detection left out beside an end, a span longer than "
              "its arc, or another chain nearly as likely; their 'confidence' in the output "
              "says how sure each chain is")
     mild = [f for f, grave in findings if not grave]

@@ -28,9 +28,10 @@ class ChainChecks(NamedTuple):
     # merge hides two slots in a row and leaves its detection out: not this)
     gap_fillable: jax.Array
     # a slot between seen ones is hidden and a detection left out (not read as the
-    # merge of two hidden slots in a row) lies within a gap of a seen marker: a walk
-    # that skipped a slot, and the rest of the chain shifted by it, leaves out the
-    # marker it had no slot for
+    # merge of two hidden slots in a row) lies within a gap of an end of the chain: a
+    # walk that skipped a slot, and the rest of the chain shifted by it, leaves out the
+    # marker it had no slot for, beyond the end it shifted towards (a stray elsewhere
+    # beside the cable is what a tracker reports, not a sign of a shift)
     left_near: jax.Array
 
 
@@ -40,9 +41,9 @@ def chain_doubt(pts, valid, order, labels, ok, spec, params):
     A chain is in doubt where it was not found at all (``~ok``); where a detection it left
     out could fill one of its hidden slots (within reach of the seen markers on both sides
     of that slot: a greedy step that skipped a detected marker, e.g. a gap shorter than
-    the spacing); where a detection left out lies within a gap of a seen marker of a
-    chain with a hidden slot between seen ones (a skipped slot that shifted the rest of
-    the chain, see :class:`ChainChecks`); where two seen neighbours lie further apart
+    the spacing); where a detection left out lies within a gap of an end of a chain with
+    a hidden slot between seen ones (a skipped slot that shifted the rest of the chain,
+    see :class:`ChainChecks`); where two seen neighbours lie further apart
     than their arc allows; or where it turns by more than :data:`TURN_DOUBT` between
     consecutive chords (loops, crossings). Such a frame is labelled again by a beam over
     whole chains (:data:`WIDE_BEAM`), and the likelier chain is kept.
@@ -80,8 +81,11 @@ def chain_checks(pts, valid, order, labels, spec, params) -> ChainChecks:
     fillable = jnp.any(left[:, None] & r_b & r_a & (~seen & (has_b | has_a))[None, :])
     lone = ~seen & (before == slots - 1) & (after == slots + 1)
     gap_fillable = jnp.any(left[:, None] & r_b & r_a & lone[None, :])
-    near = jnp.any(seen[None, :] & (d <= F.reach(spec.mean_spacing.astype(pts.dtype),
-                                                  params)), axis=1)  # (M,) within a gap of a marker
+    first = jnp.argmax(seen)
+    last = n - 1 - jnp.argmax(seen[::-1])
+    end = seen & ((slots == first) | (slots == last))
+    near = jnp.any(end[None, :] & (d <= F.reach(spec.mean_spacing.astype(pts.dtype),
+                                                params)), axis=1)  # (M,) within a gap of an end
     interior = ~seen & (before >= 0) & (after < n)
     # a detection in reach of both seen ends of two hidden slots in a row is their
     # line-of-sight merge, as the labeler read it
@@ -127,8 +131,8 @@ walked being about as likely, is in doubt."""
 def judged(points, lab: Labeling, spec, params, *, anchored: bool = True) -> Labeling:
     """``lab`` (one frame) with status ``IN_DOUBT`` (and ``ok`` False, its labels kept)
     where its chain fits badly (:func:`chain_checks`): a detection left out could fill a
-    hidden slot between two seen neighbours, or lies within a gap of a seen marker of a
-    chain with a hidden slot between seen ones; two seen neighbours lie further apart
+    hidden slot between two seen neighbours, or lies within a gap of an end of a chain
+    with a hidden slot between seen ones; two seen neighbours lie further apart
     than their arc allows; or another chain the labeler walked is nearly as likely
     (confidence under :data:`CONFIDENT`).
 

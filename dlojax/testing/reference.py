@@ -631,12 +631,12 @@ def in_doubt(points, lab, arcl, p):
             if nbs and all(_norm(points[row] - at[k]) <= abs(arcl[h] - arcl[k]) * reach
                            for k in nbs):
                 return True
-    # a hidden slot between seen ones, and a detection left out within a gap of a seen
-    # marker that is not the merge of two hidden slots in a row
+    # a hidden slot between seen ones, and a detection left out within a gap of an end
+    # of the chain that is not the merge of two hidden slots in a row
     interior = [h for h in range(n) if lab.order[h] < 0 and seen and seen[0] < h < seen[-1]]
     gap = arcl[-1] / max(n - 1, 1) * reach
     for row in np.where(valid & (lab.labels < 0))[0] if interior else ():
-        near = any(_norm(points[row] - at[k]) <= gap for k in seen)
+        near = any(_norm(points[row] - at[k]) <= gap for k in (seen[0], seen[-1]))
         merge = any(b - a == 3 and all(_norm(points[row] - at[k]) <= arcl[b] - arcl[a]
                                        for k in (a, b))
                     for a, b in zip(seen[:-1], seen[1:], strict=True))
