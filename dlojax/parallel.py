@@ -38,18 +38,19 @@ _POOL: dict[int, ThreadPoolExecutor] = {}
 _INSIDE = threading.local()
 
 
-def env_count(name: str) -> int | None:
-    """The positive integer the environment variable ``name`` holds, None where it is
-    unset or empty; a ValueError naming it for anything else."""
-    env = os.environ.get(name)
+def env_count(name: str, minimum: int = 1) -> int | None:
+    """The integer of at least ``minimum`` the environment variable ``name`` holds, None
+    where it is unset or empty; a ValueError naming it for anything else."""
+    env = os.environ.get(name, "").strip()
     if not env:
         return None
     try:
         n = int(env)
     except ValueError:
-        n = 0
-    if n < 1:
-        raise ValueError(f"{name} must be a positive integer, got {env!r}")
+        n = minimum - 1
+    if n < minimum:
+        what = "a positive integer" if minimum == 1 else f"an integer of at least {minimum}"
+        raise ValueError(f"{name} must be {what}, got {env!r}")
     return n
 
 

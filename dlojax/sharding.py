@@ -84,11 +84,8 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
     coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
     if num_processes is None:
         num_processes = env_count("JAX_NUM_PROCESSES")
-    if process_id is None and os.environ.get("JAX_PROCESS_ID", "").strip():
-        text = os.environ["JAX_PROCESS_ID"].strip()
-        if not text.isdigit():
-            raise ValueError(f"JAX_PROCESS_ID must be a process index (0, 1, ...), got {text!r}")
-        process_id = int(text)
+    if process_id is None:
+        process_id = env_count("JAX_PROCESS_ID", minimum=0)
     given = {"coordinator address": coordinator, "number of processes": num_processes,
              "process id": process_id}
     if all(v is None for v in given.values()):

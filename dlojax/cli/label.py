@@ -42,12 +42,17 @@ def _check_options(args) -> None:
         raise CLIError("--gravity must be three finite numbers (m/s^2)")
     if args.out is not None:
         check_output(args.out, io.ESTIMATE_FORMATS)
-    elif f".{args.format.lstrip('.')}".lower() not in io.ESTIMATE_FORMATS:
+    elif _out_suffix(args) not in io.ESTIMATE_FORMATS:
         raise CLIError(f"--format takes one of {', '.join(io.ESTIMATE_FORMATS)}, "
                        f"got {args.format!r}")
     args.columns = parse_columns(args.columns)
     if not args.frame_id.strip():
         raise CLIError("--frame-id must name a frame (e.g. world)")
+
+
+def _out_suffix(args) -> str:
+    """The suffix of the outputs ``--out-dir`` writes (``--format``)."""
+    return "." + args.format.lstrip(".").lower()
 
 
 def _track_of(template: str | None, path: str, several: bool) -> str | None:
@@ -70,7 +75,7 @@ def _jobs(args) -> list[Job]:
     out_dir = Path(args.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise CLIError(f"--out-dir '{out_dir}' is a file, not a folder")
-    ext = "." + args.format.lstrip(".").lower()
+    ext = _out_suffix(args)
     jobs, seen = [], {}
     for path in inputs:
         out = str(out_dir / (Path(path.rstrip("/")).stem + ext))
@@ -123,17 +128,24 @@ def _processes():
     return jax.process_index(), agree
 
 
+def _silent(*args, **kwargs) -> None:
+    """What a process other than the first says: nothing (process 0 says it)."""
+
+
+def _teller(job, several: bool, primary: bool, emit):
+    """The warner of ``job``'s lines: ``emit`` on process 0, each line naming its
+    recording where there are several."""
+    if not primary:
+        return _silent
+    return (lambda line: emit(f"{job.input}: {line}")) if several else emit
+
+
 def cmd_label(args) -> int:
     _check_options(args)
     jobs = _jobs(args)
     index, agree = _processes()
     primary = index == 0
     several = len(jobs) > 1
-    tell = warn if primary else (lambda line: None)
-
-    def told(job):  # a warning names its recording where there are several
-        return (lambda line: tell(f"{job.input}: {line}")) if several else tell
-
     skip = _finished(args, jobs)
     show = show_progress(args) and primary
     # every recording read and checked before any is labelled: a bad one stops the run
@@ -141,7 +153,8 @@ def cmd_label(args) -> int:
     prepared = []
     for job in jobs:
         try:
-            prep = prepare(args, job, quiet=not primary or bool(prepared), tell=told(job))
+            prep = prepare(args, job, quiet=not primary or bool(prepared),
+                           tell=_teller(job, several, primary, warn))
         except CLIError as e:
             raise CLIError(f"{job.input}: {e}" if several else str(e)) from None
         prepared.append(prep._replace(rec=None) if several else prep)
@@ -178,10 +191,13 @@ def _label_all(args, jobs, prepared, skip, show, primary, agree) -> int:
     shape = f"{bucket_rows(rows)} rows x " if rows else ""
     waiting = (f"compiling for {shape}{args.chunk} frames (once per shape"
                f"{'; kept for later runs' if compile_cache_dir() else ''})")
-    say = print if primary else (lambda *a, **k: None)
     status, table, start = 0, [], time.perf_counter()
     with Progress(total, "label", enabled=show, waiting=waiting) as bar:
-        out = bar.say if primary else say
+        say = bar.say if primary else _silent
+
+        def warn_above(line):  # a warning printed above the bar
+            bar.say(f"{PROG}: warning: {line}", file=sys.stderr)
+
         for job, prep in zip(jobs, prepared):
             if job.out in skip:
                 bar.skip(prep.n_frames)
@@ -191,13 +207,8 @@ def _label_all(args, jobs, prepared, skip, show, primary, agree) -> int:
             counts, findings = label_recording(args, job, prep, bar, primary, agree)
             if primary:
                 _mark_finished(args, job)
-
-            def tell(line, job=job):
-                if primary:
-                    bar.say(f"{PROG}: warning: {job.input + ': ' if several else ''}{line}",
-                            file=sys.stderr)
-
-            status = max(status, report(args, job, prep, counts, findings, say=out, tell=tell,
+            tell = _teller(job, several, primary, warn_above)
+            status = max(status, report(args, job, prep, counts, findings, say=say, tell=tell,
                                         doubts=not several))
             table.append((job, prep.n_frames, counts, findings))
     if several and primary:
