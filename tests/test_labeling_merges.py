@@ -75,6 +75,18 @@ def test_merges_agree_with_reference(frames, kw):
                            label_reference(pts, SPEC, anchor=a, options=o))
 
 
+def test_empty_rows_change_no_chain_of_the_wide_search(frames):
+    # The wide search's beam (32 chains where an anchor is given) was capped at M + 1
+    # entries, so that empty rows appended to frames of 11 widened it and it found
+    # another chain (a likelier one, in one of these frames).
+    pts, _, anchors = frames
+    pad = np.concatenate([pts, np.full((pts.shape[0], 5, 3), np.nan, pts.dtype)], 1)
+    few, more = label(pts, SPEC, anchor=anchors), label(pad, SPEC, anchor=anchors)
+    np.testing.assert_array_equal(np.asarray(few.order), np.asarray(more.order))
+    np.testing.assert_array_equal(np.asarray(few.labels), np.asarray(more.labels)[:, :M])
+    np.testing.assert_allclose(np.asarray(few.score), np.asarray(more.score), atol=1e-4)
+
+
 def test_merge_reading_of_one_candidate():
     """On a straight line, a detection 1.5 spacings ahead is the mean of the next two
     markers: the field at an arc of 1.5 spacings, two markers hidden, the detection

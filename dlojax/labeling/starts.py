@@ -80,7 +80,7 @@ def plan_walks(m, beam, n_starts, early_exit, merges=True) -> Plan:
     first: a clean frame needs only those. Otherwise one group walks every start and
     rank. With ``merges`` the first block's groups are walked again, reading merges (see
     :func:`merge_starts`)."""
-    k_beam = int(min(beam, m + 1))
+    k_beam = int(beam)  # (not capped by the rows: empty rows would widen the beam)
     ranked = not (n_starts is None or n_starts >= m)
     early = bool(early_exit and ranked and k_beam == 1 and n_starts > EARLY_STARTS)
     first_steps = min(FIRST_STEPS, m + 1) if k_beam == 1 else 1

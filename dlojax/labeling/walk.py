@@ -68,7 +68,11 @@ def first_step(pts, valid, start, n, arcl, params, k_beam, max_skip, rank=None) 
                                          with_theta=True)
     opts = jnp.concatenate([gain0, F.null_logit(params, n - 1)[None].astype(dt)])
     if rank is None:
+        # a beam wider than the options: the entries beyond them dead (stops at -inf),
+        # so that K, and the chains found, do not depend on how many rows are empty
+        opts = jnp.concatenate([opts, jnp.full((max(k_beam - m - 1, 0),), -jnp.inf, dt)])
         top, idx = jax.lax.top_k(opts, k_beam)
+        idx = jnp.minimum(idx, m)
     else:
         top, idx = jax.lax.top_k(opts, min(FIRST_STEPS, m + 1))
         top, idx = pick_at(top, rank)[None], pick_at(idx, rank)[None]

@@ -497,7 +497,7 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
     if valid.sum() < fewest:
         return fail._replace(status=FrameStatus.TOO_FEW)
     pts = np.where(valid[:, None], points, 0.0)
-    k_beam = min(beam, m + 1)
+    k_beam = beam
     ranked = not (n_starts is None or n_starts >= m)
     routes = {}
     if force is not None:  # walked from either end of the given chain
