@@ -13,7 +13,9 @@ either end): the chain it chose, and the true chain. A wrong frame is then
 - a score failure where the chosen chain scores at least as high: no search helps;
 - read otherwise where the walk, following the true chain's detections, places them in
   other slots than the truth (a step of one gap read as two, or a chain the walk stops
-  before its end): the walk's step rule cannot express the true chain;
+  before its end): the walk's step rule cannot express the true chain; counted apart
+  where that reading has more runs of hidden slots than the truth (a burst of hidden
+  markers read short, its other slots hidden at an end);
 - not followed where the walk cannot follow the chosen chain (a chain with a merge,
   whose detection no single slot holds).
 
@@ -51,16 +53,24 @@ def order_of(labels, n):
     return order
 
 
+def hidden_runs(order):
+    """How many runs of consecutive hidden slots (-1) an order (N,) has."""
+    hidden = np.asarray(order) < 0
+    return int(np.sum(hidden & ~np.concatenate([[False], hidden[:-1]])))
+
+
 def classify(points, chosen, true, spec, params, anchor):
-    """The kind of one wrong frame (see the module docstring) and the score margin of the
-    true chain over the chosen one, nats (NaN where either cannot be followed)."""
+    """The kind of one wrong frame (see the module docstring), the score margin of the
+    true chain over the chosen one, nats (NaN where either cannot be followed), and
+    whether the walk's reading of the true chain has more runs of hidden slots than the
+    truth (a burst read short and its other slots hidden elsewhere)."""
     s_true, placed = chain_score(points, true, spec, params, anchor)
     s_chosen, _ = chain_score(points, chosen, spec, params, anchor)
     if not np.array_equal(placed, true):
-        return "read otherwise", s_true - s_chosen
+        return "read otherwise", s_true - s_chosen, hidden_runs(placed) > hidden_runs(true)
     if not np.isfinite(s_chosen):
-        return "not followed", np.nan
-    return ("search" if s_true > s_chosen else "score"), s_true - s_chosen
+        return "not followed", np.nan, False
+    return ("search" if s_true > s_chosen else "score"), s_true - s_chosen, False
 
 
 def run_cell(fam, n, frames, key):
@@ -70,14 +80,15 @@ def run_cell(fam, n, frames, key):
     lab = label(points, spec, params, anchor=anchor)
     right = exact(lab.labels, true)
     counts = dict.fromkeys(KINDS, 0)
-    margins = []
+    margins, more_runs = [], 0
     for f in np.flatnonzero(~right):
-        kind, margin = classify(points[f], order_of(lab.labels[f], n), order_of(true[f], n),
-                                spec, params, anchor[f])
+        kind, margin, more = classify(points[f], order_of(lab.labels[f], n),
+                                      order_of(true[f], n), spec, params, anchor[f])
         counts[kind] += 1
+        more_runs += more
         if kind in ("search", "score"):
             margins.append(margin)
-    return right, counts, np.asarray(margins)
+    return right, counts, np.asarray(margins), more_runs
 
 
 def main(argv=None):
@@ -98,21 +109,24 @@ def main(argv=None):
              "(`dlojax.testing.reference.chain_score`). Search: the true chain scores higher. "
              "Score: the chosen one scores at least as high. Read otherwise: following the "
              "true chain's detections, the walk puts them in other slots (a gap read as "
-             "two, or a stop before the end). Not followed: the chosen chain has a merge. "
+             "two, or a stop before the end); more runs: of those, the frames where that "
+             "reading has more runs of hidden slots than the truth (a burst read short, "
+             "its other slots hidden elsewhere). Not followed: the chosen chain has a merge. "
              "Margin: true minus chosen score, nats, median over the search and score "
              "frames.", "",
-             "| family | N | exact | wrong | search | score | read otherwise | not followed "
-             "| margin |", "|---|---|---|---|---|---|---|---|---|"]
+             "| family | N | exact | wrong | search | score | read otherwise | more runs | "
+             "not followed | margin |", "|---|---|---|---|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
     for fi, name, n in cells(names, ns):
         fam = FAMILIES[name]
         key = jax.random.PRNGKey(100_000 * args.seed + 1000 * fi + n + 13)
         t = time.perf_counter()
-        right, counts, margins = run_cell(fam, n, args.frames, key)
+        right, counts, margins, more_runs = run_cell(fam, n, args.frames, key)
         med = f"{np.median(margins):+.1f}" if margins.size else "-"
+        kinds = [str(counts[k]) for k in KINDS]
+        kinds.insert(3, str(more_runs))
         lines.append(f"| {fam.title} (`{name}`) | {n} | {100 * right.mean():.1f} % | "
-                     f"{int((~right).sum())} | "
-                     + " | ".join(str(counts[k]) for k in KINDS) + f" | {med} |")
+                     f"{int((~right).sum())} | " + " | ".join(kinds) + f" | {med} |")
         print(lines[-1], f"  ({time.perf_counter() - t:.0f} s)", flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
