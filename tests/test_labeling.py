@@ -328,6 +328,44 @@ def test_end_scores_find_the_ends_and_match_every_pair():
     assert np.isneginf(got[3])
 
 
+def test_tied_ends_start_the_same_walks_whatever_the_rows_order():
+    """Markers in pairs, a hidden one between (slots 2, 5, 8, ... hidden): each of the
+    12 detections has one neighbour in its ring, so all 12 score exactly 1, more than
+    the 8 starts. The starts are the farthest from the detections' centroid (the cable's
+    two ends among them), the same detections in any order of the rows, and after a
+    rigid motion; a frame's empty rows start nothing."""
+    from dlojax.labeling import DEFAULT_STARTS, end_scores
+    from dlojax.labeling.starts import ranked_starts
+
+    n = 17
+    slots = np.array([s for s in range(n) if s % 3 != 2])
+    line = np.stack([0.1 * slots, 0.02 * np.sin(slots), np.zeros(slots.size)], -1)
+    valid = np.ones(slots.size, bool)
+
+    def started(pts):
+        es = end_scores(jnp.asarray(pts, jnp.float32), jnp.asarray(valid), 0.1)
+        assert np.sum(np.asarray(es) == 1.0) > DEFAULT_STARTS  # the tie this is about
+        rows = ranked_starts(es, jnp.asarray(pts, jnp.float32), jnp.asarray(valid),
+                             DEFAULT_STARTS)
+        return np.asarray(rows)
+
+    base = set(slots[started(line)])
+    assert {0, n - 1} <= base  # the cable's ends, farthest from the centroid
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        perm = rng.permutation(slots.size)  # new row j holds old row perm[j]
+        assert set(slots[perm][started(line[perm])]) == base
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    assert set(slots[started(line @ q.T + np.array([0.3, -1.0, 2.0]))]) == base
+    # empty rows (sanitized to the origin, not valid) rank last
+    padded = np.concatenate([line, np.zeros((4, 3))])
+    v2 = np.concatenate([valid, np.zeros(4, bool)])
+    es = end_scores(jnp.asarray(padded, jnp.float32), jnp.asarray(v2), 0.1)
+    rows = np.asarray(ranked_starts(es, jnp.asarray(padded, jnp.float32), jnp.asarray(v2),
+                                    slots.size + 2))
+    assert set(rows[-2:]) <= set(range(slots.size, slots.size + 4))
+
+
 def test_walk_state_unpacks_what_was_packed_and_written():
     from dlojax.labeling.carry import WalkState, pack, unpack, write
 

@@ -27,8 +27,9 @@ where both calls label it ``ok`` (no frame in doubt) with ``confidence`` at leas
 bend) that must be compared, so that no example passes vacuously.
 
 Faults found by the properties are pinned by tests at the end (shrunk examples, once
-``xfail(strict=True)``, now fixed); the one the properties still allow for is marked
-KNOWN (starts chosen among tied end scores by row order).
+``xfail(strict=True)``, now fixed). The properties allow for one case: duplicate
+detections among the walks' starts, which no order of rows tells apart
+(:func:`starts_tied`).
 """
 
 import os
@@ -298,20 +299,26 @@ _END_SCORES = jax.jit(jax.vmap(L.end_scores, (0, 0, None)))
 
 def starts_tied(pts, spec, anchors=None):
     """(B,) frames whose walks' starts (the :data:`dlojax.labeling.DEFAULT_STARTS` most
-    end-like detections) are picked among tied end scores by row order: every end with
-    one neighbour scores 1, every isolated detection ``ISOLATED``. KNOWN: their labels
-    can change with the rows' order."""
+    end-like detections) are picked among rows tied in both the end score and the
+    distance from the detections' centroid (duplicate detections): there the rows'
+    order decides, and a detection and its duplicate may swap labels."""
     valid = np.all(np.isfinite(pts), -1)
     p = np.where(valid[..., None], pts, 0.0).astype(np.float32)
     es = np.array(_END_SCORES(p, valid, np.float32(spec.mean_spacing)))
     if anchors is not None:  # the detection nearest the anchor always starts
         d = np.where(valid, np.linalg.norm(pts - anchors[:, None], axis=-1), np.inf)
         es[np.arange(len(es)), np.argmin(d, 1)] = np.inf
+    w = valid[..., None].astype(np.float32)
+    centre = (p * w).sum(1) / np.maximum(w.sum(1), 1.0)
+    far = np.where(valid, np.linalg.norm(p - centre[:, None], axis=-1), -np.inf)
     k = L.DEFAULT_STARTS
     if es.shape[1] <= k:  # every detection starts
         return np.zeros(len(es), bool)
-    top = -np.sort(-es, 1)
-    return (valid.sum(1) > k) & (top[:, k - 1] == top[:, k])
+    key = np.stack([es, far], -1)  # (B, M, 2), ranked by es, then far
+    order = np.lexsort((-far, -es), axis=-1)
+    ranked = np.take_along_axis(key, order[..., None], 1)
+    cut = np.all(ranked[:, k - 1] == ranked[:, k], -1)
+    return (valid.sum(1) > k) & cut
 
 
 def _anchored(spec, drawn):
@@ -325,7 +332,8 @@ def _anchored(spec, drawn):
 def test_labels_follow_the_rows_under_permutation(batch, seed, anchored):
     """Each detection keeps its label when the rows are shuffled (with the anchor or
     without: then slot 0 is the end nearer the origin), except where the walks' starts
-    are a tie that the rows' order breaks (KNOWN, :func:`starts_tied`)."""
+    are duplicate detections, which only the rows' order tells apart
+    (:func:`starts_tied`)."""
     spec, m, fs = batch
     pts, _, anchors, count = stack(fs, m)
     anchored = _anchored(spec, anchored)
@@ -341,7 +349,7 @@ def test_labels_follow_the_rows_under_permutation(batch, seed, anchored):
     check_labeling(b, moved, spec.n_markers, anchored)
     same = _compared(a, b)
     assert same[0], "the easy frame is not labelled ok and sure"
-    same &= ~starts_tied(pts, spec, anchors)  # KNOWN: starts chosen by row order
+    same &= ~starts_tied(pts, spec, anchors)  # duplicates: only the row order differs
     got = np.take_along_axis(a.labels, perm, 1)  # each detection's label, in the new rows
     np.testing.assert_array_equal(b.labels[same], got[same])
 

@@ -46,7 +46,7 @@ def end_scores(pts, valid, spacing):
     # (a fifth of a batch's kernel time at N = 8, in a profile of the labeling).
     ux, uy, uz, near = jax.lax.optimization_barrier((u[..., 0], u[..., 1], u[..., 2], near))
     # (a direction with itself is no pair: a lone neighbour scores exactly 1, so that
-    # ends tie exactly and the lower row starts first, whatever the rounding of u.u)
+    # ends tie exactly, whatever the rounding of u.u, and ranked_starts breaks the tie)
     worst = jnp.ones(ux.shape, ux.dtype)
     partner = jnp.arange(ux.shape[1])
     for j in range(ux.shape[1]):
@@ -101,6 +101,24 @@ def merge_starts(plan: Plan) -> int:
     return min(EARLY_STARTS, plan.n_walk) if plan.ranked else plan.n_walk
 
 
+def ranked_starts(es, pts, valid, k):
+    """The ``k`` rows of highest end score ``es`` (M,), ties broken by the distance from
+    the centroid of the detections, the farthest first (an end with one neighbour scores
+    exactly 1, a detection with none :data:`ISOLATED`, and at a cable's ends the far one
+    is the more end-like): which rows start does not depend on their order, nor on a
+    rigid motion of the frame. Rows tied in both (duplicate detections) go by row."""
+    m = pts.shape[0]
+    w = valid.astype(pts.dtype)[:, None]
+    centre = jnp.sum(pts * w, 0) / jnp.maximum(jnp.sum(w), 1.0)
+    far = jnp.where(valid, safe_norm(pts - centre), -jnp.inf)
+    # above[i, j]: row j ranks above row i
+    above = (es[None, :] > es[:, None]) | ((es[None, :] == es[:, None])
+                                           & (far[None, :] > far[:, None]))
+    place = jnp.sum(above, axis=1) * m + jnp.arange(m)  # distinct: the row breaks the rest
+    _, rows = jax.lax.top_k(-place.astype(jnp.float32), k)
+    return rows
+
+
 def walk_starts(pts, valid, spec, anchor, plan: Plan):
     """(groups * per_group,) rows the walks start from, most end-like first (padding:
     row 0, never walked)."""
@@ -113,6 +131,6 @@ def walk_starts(pts, valid, spec, anchor, plan: Plan):
             # slot 0 sits at the anchor: the detection nearest it always starts a walk.
             da = jnp.where(valid, safe_norm(pts - jnp.asarray(anchor, pts.dtype)), jnp.inf)
             es = jnp.where(jnp.arange(m) == jnp.argmin(da), jnp.inf, es)
-        _, starts = jax.lax.top_k(es, plan.n_walk)
+        starts = ranked_starts(es, pts, valid, plan.n_walk)
     pad = plan.blocks * plan.per_group - plan.n_walk
     return jnp.concatenate([starts, jnp.zeros((pad,), starts.dtype)]).astype(jnp.int32)

@@ -510,7 +510,9 @@ def _frame(points, arcl, p, anchor, beam, max_skip, tangent, n_starts, tie_margi
         if anchor is not None:
             da = np.where(valid, _norm(pts - anchor), np.inf)
             es[int(np.argmin(da))] = np.inf
-        starts = np.argsort(-es, kind="stable")[:n_starts]
+        # ties broken by the distance from the detections' centroid, the farthest first
+        far = np.where(valid, _norm(pts - pts[valid].mean(0)), -np.inf)
+        starts = np.lexsort((-far, -es))[:n_starts]
 
     walked = {}
 
