@@ -114,8 +114,8 @@ def ranked_starts(es, pts, valid, k):
     # above[i, j]: row j ranks above row i
     above = (es[None, :] > es[:, None]) | ((es[None, :] == es[:, None])
                                            & (far[None, :] > far[:, None]))
-    place = jnp.sum(above, axis=1) * m + jnp.arange(m)  # distinct: the row breaks the rest
-    _, rows = jax.lax.top_k(-place.astype(jnp.float32), k)
+    place = jnp.sum(above, axis=1, dtype=jnp.int32) * m + jnp.arange(m, dtype=jnp.int32)
+    _, rows = jax.lax.top_k(-place, k)  # distinct places: the row breaks what is left
     return rows
 
 
